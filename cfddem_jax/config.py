@@ -1,0 +1,498 @@
+"""Configuration: frozen dataclasses, validated once at the edge.
+
+Everything that changes array shapes or control flow (grid, boundary types,
+particle count, substeps, contact model, drag law) lives here and is closed
+over by :func:`cfddem_jax.step.make_step`. Everything a gradient may flow
+through (the drag constants) is copied into the traced ``Params`` pytree by
+:func:`cfddem_jax.init`.
+
+All quantities are SI: metres, seconds, kilograms, pascals.
+
+Dotted keys (``fluid.mu``, ``drag.a`` ...) address the fields below; the
+command line's ``--set KEY=VALUE`` goes through :func:`with_updates`, and
+:func:`validate` raises :class:`ConfigError` whose message starts with the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Optional, Tuple
+
+FACE_KINDS = ("periodic", "wall", "inlet", "outlet")
+FACE_NAMES = ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi")
+DRAG_LAWS = ("di_felice", "stokes", "schiller_naumann", "gidaspow")
+SLIP_CONVENTIONS = ("superficial", "interstitial")
+CONTACT_MODELS = ("linear", "hertz")
+KERNELS = ("trilinear", "centroid")
+ADVECTION_SCHEMES = ("upwind", "central")
+PRECISIONS = ("float32", "float64")
+
+
+class ConfigError(ValueError):
+    """A configuration value outside its allowed range; the message names the key."""
+
+    def __init__(self, key: str, value: Any, allowed: str):
+        self.key = key
+        self.value = value
+        self.allowed = allowed
+        super().__init__(f"{key} = {value!r}: {allowed}")
+
+
+@dataclass(frozen=True)
+class DomainConfig:
+    """Box [0, size] on a uniform grid; one boundary kind per face.
+
+    A face is ``periodic`` (both faces of the axis), ``wall`` (no-slip, also a
+    DEM plane wall), ``inlet`` (fluid enters normal to the face at
+    ``inlet_velocity``, m/s; a DEM wall) or ``outlet`` (pressure
+    ``outlet_pressure`` in Pa, zero-gradient velocity; a DEM wall).
+    """
+
+    size: Tuple[float, float, float] = (0.4, 0.4, 0.8)
+    cells: Tuple[int, int, int] = (8, 8, 16)
+    x_lo: str = "wall"
+    x_hi: str = "wall"
+    y_lo: str = "wall"
+    y_hi: str = "wall"
+    z_lo: str = "wall"
+    z_hi: str = "wall"
+    inlet_velocity: float = 0.0
+    outlet_pressure: float = 0.0
+
+    def face(self, axis: int, side: int) -> str:
+        return getattr(self, FACE_NAMES[2 * axis + side])
+
+    @property
+    def periodic(self) -> Tuple[bool, bool, bool]:
+        return tuple(self.face(a, 0) == "periodic" for a in range(3))
+
+    @property
+    def spacing(self) -> Tuple[float, float, float]:
+        return tuple(s / n for s, n in zip(self.size, self.cells))
+
+    @property
+    def cell_volume(self) -> float:
+        dx, dy, dz = self.spacing
+        return dx * dy * dz
+
+
+@dataclass(frozen=True)
+class FluidConfig:
+    """Newtonian fluid: density rho (kg/m^3), dynamic viscosity mu (Pa s)."""
+
+    rho: float = 1000.0
+    mu: float = 1.0e-3
+    advection: str = "upwind"
+    cfl_max: float = 0.5
+    cg_tol: float = 1.0e-6
+    cg_maxiter: int = 400
+
+
+@dataclass(frozen=True)
+class ParticlesConfig:
+    """Spheres: either ``count`` placed at random in ``region`` without overlap,
+    or explicit ``positions`` (and optionally ``velocities``/``radii``).
+
+    ``radius`` (m) gives equal spheres; ``radius_range`` (m, m) a uniform
+    distribution of radii instead. ``rho`` is the solid density (kg/m^3).
+    """
+
+    count: int = 200
+    radius: float = 0.006
+    radius_range: Optional[Tuple[float, float]] = None
+    rho: float = 2500.0
+    region: Optional[Tuple[Tuple[float, float, float], Tuple[float, float, float]]] = None
+    positions: Optional[Tuple[Tuple[float, float, float], ...]] = None
+    velocities: Optional[Tuple[Tuple[float, float, float], ...]] = None
+    radii: Optional[Tuple[float, ...]] = None
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ContactConfig:
+    """Soft-sphere contacts.
+
+    ``linear``: normal spring ``stiffness`` k_n (N/m), tangential spring
+    ``tangential_ratio`` * k_n. ``hertz``: Hertz–Mindlin from
+    ``youngs_modulus`` E (Pa) and ``poisson`` nu. Both: viscous damping from the
+    coefficient of ``restitution`` e, Coulomb ``friction`` coefficient. The DEM
+    step must satisfy dt_dem <= t_c / ``dt_factor`` (t_c the contact time; for
+    Hertz evaluated at ``impact_velocity`` m/s). ``skin`` (m) is added to the
+    neighbour-list cutoff 2 r_max; the list is rebuilt when a particle has
+    moved skin/2.
+    """
+
+    model: str = "linear"
+    stiffness: float = 1.0e4
+    tangential_ratio: float = 2.0 / 7.0
+    youngs_modulus: float = 5.0e6
+    poisson: float = 0.45
+    restitution: float = 0.5
+    friction: float = 0.5
+    wall_friction: float = 0.5
+    dt_factor: float = 20.0
+    impact_velocity: float = 1.0
+    skin: Optional[float] = None
+
+
+@dataclass(frozen=True)
+class DragConfig:
+    """Drag law and its constants (see :mod:`cfddem_jax.exchange`).
+
+    Di Felice: chi = a - b exp(-(c - log10 Re)^2 / 2), C_D = (d + e / sqrt(Re))^2.
+    ``slip``: ``superficial`` (Di Felice 1994: U = eps (u - v) in force and Re,
+    the default) or ``interstitial`` (the reference paper: U = u - v).
+    """
+
+    law: str = "di_felice"
+    slip: str = "superficial"
+    a: float = 3.7
+    b: float = 0.65
+    c: float = 1.5
+    d: float = 0.63
+    e: float = 4.8
+
+
+@dataclass(frozen=True)
+class CouplingConfig:
+    """Fluid–particle coupling.
+
+    ``two_way``: particles act on the fluid (voidage and reaction force);
+    with ``False`` the fluid stays at rest (eps = 1) and particles feel drag
+    and buoyancy from it. ``substeps``: DEM steps per fluid step (the
+    coupling interval). ``kernel``: ``trilinear`` (cloud-in-cell, smooth in
+    position, default) or ``centroid``. ``eps_floor``: lower clamp of the
+    voidage; how often it fired is counted in the state diagnostics, and
+    ``on_eps_floor`` says whether reaching it is a warning or an error.
+    """
+
+    two_way: bool = True
+    substeps: int = 50
+    kernel: str = "trilinear"
+    eps_floor: float = 0.3
+    on_eps_floor: str = "warn"
+
+
+@dataclass(frozen=True)
+class TimeConfig:
+    """Fluid time step ``dt`` (s) and end time ``t_end`` (s)."""
+
+    dt: float = 2.0e-3
+    t_end: float = 1.0
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """HDF5 output ``path`` and the interval between frames ``interval`` (s)."""
+
+    path: str = "cfddem-out.h5"
+    interval: float = 0.05
+
+
+@dataclass(frozen=True)
+class Config:
+    name: str = "custom"
+    domain: DomainConfig = field(default_factory=DomainConfig)
+    fluid: FluidConfig = field(default_factory=FluidConfig)
+    particles: ParticlesConfig = field(default_factory=ParticlesConfig)
+    contact: ContactConfig = field(default_factory=ContactConfig)
+    drag: DragConfig = field(default_factory=DragConfig)
+    coupling: CouplingConfig = field(default_factory=CouplingConfig)
+    time: TimeConfig = field(default_factory=TimeConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    gravity: Tuple[float, float, float] = (0.0, 0.0, -9.81)
+    precision: str = "float32"
+
+    # -- derived, host-side -------------------------------------------------
+    @property
+    def dt_dem(self) -> float:
+        return self.time.dt / self.coupling.substeps
+
+    @property
+    def n_steps(self) -> int:
+        return max(1, int(round(self.time.t_end / self.time.dt)))
+
+    @property
+    def save_every(self) -> int:
+        return max(1, int(round(self.output.interval / self.time.dt)))
+
+
+# ---------------------------------------------------------------------------
+# dotted-key access
+
+
+def _sections(cfg: Config):
+    return {f.name for f in dataclasses.fields(cfg) if dataclasses.is_dataclass(getattr(cfg, f.name))}
+
+
+def keys(cfg: Config | None = None):
+    """All dotted keys, e.g. ``['name', 'domain.size', ..., 'fluid.mu', ...]``."""
+    cfg = cfg or Config()
+    out = []
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out += [f"{f.name}.{g.name}" for g in dataclasses.fields(v)]
+        else:
+            out.append(f.name)
+    return out
+
+
+def _parse_value(key: str, text: str, current: Any):
+    """Turn command-line text into the type of the current value."""
+    import ast
+
+    if isinstance(current, bool):
+        low = text.strip().lower()
+        if low in ("true", "1", "yes", "on"):
+            return True
+        if low in ("false", "0", "no", "off"):
+            return False
+        raise ConfigError(key, text, "must be true or false")
+    if isinstance(current, str):
+        return text
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        if isinstance(current, (int, float)):
+            raise ConfigError(key, text, "must be a number") from None
+        raise ConfigError(key, text, "must be a Python literal (number, tuple or None)") from None
+    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if isinstance(current, int) and not isinstance(current, bool) and isinstance(value, float):
+        if not value.is_integer():
+            raise ConfigError(key, text, "must be an integer")
+        value = int(value)
+    if isinstance(current, (int, float)) and not isinstance(value, (int, float)):
+        raise ConfigError(key, text, "must be a number")
+    if isinstance(value, list):
+        value = tuple(value)
+    return value
+
+
+def with_updates(cfg: Config, updates) -> Config:
+    """Apply ``{"fluid.mu": "0.1", ...}`` (strings are parsed) and validate.
+
+    Values that are not strings are used as they are.
+    """
+    items = updates.items() if isinstance(updates, dict) else updates
+    sections = {}
+    top = {}
+    for key, raw in items:
+        parts = key.split(".")
+        if len(parts) == 1 and parts[0] in {f.name for f in dataclasses.fields(cfg)} and parts[0] not in _sections(cfg):
+            current = getattr(cfg, parts[0])
+            top[parts[0]] = _parse_value(key, raw, current) if isinstance(raw, str) else raw
+            continue
+        if len(parts) != 2 or parts[0] not in _sections(cfg):
+            raise ConfigError(key, raw, "unknown key; known keys: " + ", ".join(keys(cfg)))
+        sec, name = parts
+        sub = sections.get(sec, getattr(cfg, sec))
+        if name not in {f.name for f in dataclasses.fields(sub)}:
+            raise ConfigError(key, raw, "unknown key; known keys in this section: "
+                              + ", ".join(k for k in keys(cfg) if k.startswith(sec + ".")))
+        current = getattr(sub, name)
+        value = _parse_value(key, raw, current) if isinstance(raw, str) else raw
+        if sec == "particles" and name == "radius" and cfg.particles.radius_range is not None:
+            # An explicit radius means equal spheres.
+            sub = dataclasses.replace(sub, radius_range=None)
+        sections[sec] = dataclasses.replace(sub, **{name: value})
+    new = dataclasses.replace(cfg, **top, **sections)
+    validate(new)
+    return new
+
+
+# ---------------------------------------------------------------------------
+# validation
+
+
+def _positive(key, value, unit=""):
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
+        raise ConfigError(key, value, f"must be a finite number > 0{(' ' + unit) if unit else ''}")
+
+
+def _in_range(key, value, lo, hi, lo_open=False, hi_open=False):
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if ok:
+        ok = (value > lo if lo_open else value >= lo) and (value < hi if hi_open else value <= hi)
+    if not ok:
+        lb = "(" if lo_open else "["
+        rb = ")" if hi_open else "]"
+        raise ConfigError(key, value, f"must be in {lb}{lo}, {hi}{rb}")
+
+
+def _choice(key, value, allowed):
+    if value not in allowed:
+        raise ConfigError(key, value, "must be one of " + ", ".join(allowed))
+
+
+def _triple(key, value, kind=float):
+    if not (isinstance(value, tuple) and len(value) == 3):
+        raise ConfigError(key, value, "must be a tuple of 3 numbers")
+    for v in value:
+        if kind is int and (not isinstance(v, int) or isinstance(v, bool)):
+            raise ConfigError(key, value, "must be 3 integers")
+
+
+def particle_radii_bounds(cfg: Config) -> Tuple[float, float]:
+    p = cfg.particles
+    if p.radii is not None:
+        return min(p.radii), max(p.radii)
+    if p.radius_range is not None:
+        return tuple(p.radius_range)
+    return p.radius, p.radius
+
+
+def particle_count(cfg: Config) -> int:
+    p = cfg.particles
+    return len(p.positions) if p.positions is not None else p.count
+
+
+def validate(cfg: Config) -> Config:
+    """Check every field once; raise :class:`ConfigError` naming the first bad key."""
+    d = cfg.domain
+    _triple("domain.size", d.size)
+    for s in d.size:
+        _positive("domain.size", s, "m")
+    _triple("domain.cells", d.cells, int)
+    for n in d.cells:
+        if n < 2:
+            raise ConfigError("domain.cells", d.cells, "each must be an integer >= 2")
+    for name in FACE_NAMES:
+        _choice(f"domain.{name}", getattr(d, name), FACE_KINDS)
+    for axis in range(3):
+        lo, hi = d.face(axis, 0), d.face(axis, 1)
+        if (lo == "periodic") != (hi == "periodic"):
+            raise ConfigError(f"domain.{FACE_NAMES[2 * axis]}", lo,
+                              f"periodic must be set on both faces of the axis (other face is {hi!r})")
+    kinds = [getattr(d, n) for n in FACE_NAMES]
+    if "inlet" in kinds and "outlet" not in kinds:
+        raise ConfigError("domain.inlet_velocity", d.inlet_velocity,
+                          "an inlet needs an outlet face somewhere to let the fluid out")
+    _in_range("domain.inlet_velocity", d.inlet_velocity, -1e3, 1e3)
+    _in_range("domain.outlet_pressure", d.outlet_pressure, -1e12, 1e12)
+
+    f = cfg.fluid
+    _positive("fluid.rho", f.rho, "kg/m^3")
+    _positive("fluid.mu", f.mu, "Pa s")
+    _choice("fluid.advection", f.advection, ADVECTION_SCHEMES)
+    _in_range("fluid.cfl_max", f.cfl_max, 0.0, 1.0, lo_open=True)
+    _in_range("fluid.cg_tol", f.cg_tol, 0.0, 1e-2, lo_open=True)
+    if not isinstance(f.cg_maxiter, int) or f.cg_maxiter < 1:
+        raise ConfigError("fluid.cg_maxiter", f.cg_maxiter, "must be an integer >= 1")
+
+    p = cfg.particles
+    if p.positions is None:
+        if not isinstance(p.count, int) or isinstance(p.count, bool) or p.count < 0:
+            raise ConfigError("particles.count", p.count, "must be an integer >= 0")
+    if p.radius_range is not None:
+        if not (isinstance(p.radius_range, tuple) and len(p.radius_range) == 2):
+            raise ConfigError("particles.radius_range", p.radius_range, "must be (r_min, r_max) in m")
+        _positive("particles.radius_range", p.radius_range[0], "m")
+        if p.radius_range[1] < p.radius_range[0]:
+            raise ConfigError("particles.radius_range", p.radius_range, "r_max must be >= r_min")
+    else:
+        _positive("particles.radius", p.radius, "m")
+    _positive("particles.rho", p.rho, "kg/m^3")
+    if p.radii is not None:
+        for r in p.radii:
+            _positive("particles.radii", r, "m")
+    r_min, r_max = particle_radii_bounds(cfg)
+    if 2 * r_max >= min(d.size):
+        raise ConfigError("particles.radius", r_max, f"diameter must be < the smallest box side {min(d.size)} m")
+    if p.positions is not None:
+        n = len(p.positions)
+        for name in ("velocities", "radii"):
+            arr = getattr(p, name)
+            if arr is not None and len(arr) != n:
+                raise ConfigError(f"particles.{name}", f"{len(arr)} entries", f"must have one entry per position ({n})")
+        for i, x in enumerate(p.positions):
+            for axis in range(3):
+                if not (0.0 <= x[axis] <= d.size[axis]):
+                    raise ConfigError("particles.positions", f"particle {i} at {tuple(x)}",
+                                      f"must lie inside the domain [0, {d.size[axis]}] along axis {'xyz'[axis]}")
+    if p.region is not None:
+        lo, hi = p.region
+        for axis in range(3):
+            if not (0.0 <= lo[axis] < hi[axis] <= d.size[axis]):
+                raise ConfigError("particles.region", p.region,
+                                  f"must satisfy 0 <= lo < hi <= {d.size[axis]} along axis {'xyz'[axis]}")
+
+    c = cfg.contact
+    _choice("contact.model", c.model, CONTACT_MODELS)
+    _positive("contact.stiffness", c.stiffness, "N/m")
+    _in_range("contact.tangential_ratio", c.tangential_ratio, 0.0, 1.0)
+    _positive("contact.youngs_modulus", c.youngs_modulus, "Pa")
+    _in_range("contact.poisson", c.poisson, -1.0, 0.5, lo_open=True, hi_open=True)
+    _in_range("contact.restitution", c.restitution, 0.0, 1.0, lo_open=True)
+    _in_range("contact.friction", c.friction, 0.0, 10.0)
+    _in_range("contact.wall_friction", c.wall_friction, 0.0, 10.0)
+    _in_range("contact.dt_factor", c.dt_factor, 1.0, 1e6)
+    _positive("contact.impact_velocity", c.impact_velocity, "m/s")
+    if c.skin is not None:
+        _positive("contact.skin", c.skin, "m")
+
+    g = cfg.drag
+    _choice("drag.law", g.law, DRAG_LAWS)
+    _choice("drag.slip", g.slip, SLIP_CONVENTIONS)
+    for name in ("a", "d", "e"):
+        _positive(f"drag.{name}", getattr(g, name))
+    _in_range("drag.b", g.b, 0.0, 100.0)
+    _in_range("drag.c", g.c, -10.0, 10.0)
+
+    k = cfg.coupling
+    if not isinstance(k.two_way, bool):
+        raise ConfigError("coupling.two_way", k.two_way, "must be true or false")
+    if not isinstance(k.substeps, int) or isinstance(k.substeps, bool) or k.substeps < 1:
+        raise ConfigError("coupling.substeps", k.substeps, "must be an integer >= 1")
+    _choice("coupling.kernel", k.kernel, KERNELS)
+    _in_range("coupling.eps_floor", k.eps_floor, 0.0, 1.0, lo_open=True, hi_open=True)
+    _choice("coupling.on_eps_floor", k.on_eps_floor, ("warn", "error"))
+
+    t = cfg.time
+    _positive("time.dt", t.dt, "s")
+    _positive("time.t_end", t.t_end, "s")
+    _positive("output.interval", cfg.output.interval, "s")
+    if not isinstance(cfg.output.path, str) or not cfg.output.path:
+        raise ConfigError("output.path", cfg.output.path, "must be a file path")
+    _triple("gravity", cfg.gravity)
+    _choice("precision", cfg.precision, PRECISIONS)
+
+    _check_time_steps(cfg)
+    return cfg
+
+
+def _check_time_steps(cfg: Config) -> None:
+    """Stability limits known before the run starts (the run checks CFL too)."""
+    from . import dem, fluid  # formulas live there
+
+    n = particle_count(cfg)
+    if n > 0:
+        t_c = dem.contact_time(cfg)
+        limit = t_c / cfg.contact.dt_factor
+        if cfg.dt_dem > limit * (1 + 1e-12):
+            need = math.ceil(cfg.time.dt / limit)
+            raise ConfigError(
+                "coupling.substeps", cfg.coupling.substeps,
+                f"DEM step time.dt/substeps = {cfg.dt_dem:.3g} s exceeds the contact-time limit "
+                f"t_c/{cfg.contact.dt_factor:g} = {limit:.3g} s; use substeps >= {need} or a smaller time.dt")
+        tau = dem.drag_relaxation_time(cfg)
+        if cfg.dt_dem > tau:
+            need = math.ceil(cfg.time.dt / tau)
+            raise ConfigError(
+                "coupling.substeps", cfg.coupling.substeps,
+                f"DEM step {cfg.dt_dem:.3g} s exceeds the Stokes drag relaxation time of the smallest "
+                f"particle {tau:.3g} s (explicit drag would be unstable); use substeps >= {need}")
+    dt_visc = fluid.viscous_time_step_limit(cfg)
+    if cfg.time.dt > dt_visc:
+        raise ConfigError("time.dt", cfg.time.dt,
+                          f"must be <= {dt_visc:.3g} s, the explicit viscous stability limit "
+                          f"eps_floor / (8/3 nu sum 1/dx_i^2) for this grid and viscosity")
+    u_ref = abs(cfg.domain.inlet_velocity)
+    dx_min = min(cfg.domain.spacing)
+    if u_ref * cfg.time.dt / dx_min > cfg.fluid.cfl_max:
+        raise ConfigError("time.dt", cfg.time.dt,
+                          f"inlet CFL {u_ref * cfg.time.dt / dx_min:.3g} exceeds fluid.cfl_max = "
+                          f"{cfg.fluid.cfl_max}; use time.dt <= {cfg.fluid.cfl_max * dx_min / u_ref:.3g} s")

@@ -1,0 +1,417 @@
+"""Soft-sphere DEM: contacts, plane walls, integrator, jax-md neighbour lists.
+
+Contact laws (force on particle i from j, n the unit normal from i to j,
+delta the overlap, v_n the approach speed, m* and R* the effective mass and
+radius):
+
+* ``linear`` (spring–dashpot, the PFC3D default):
+  F_n = -(k_n delta + g_n v_n) n, g_n = 2 sqrt(m* k_n) ln(1/e) / sqrt(pi^2 + ln^2 e)
+  (this gives the coefficient of restitution e exactly for a free pair);
+  tangential spring k_t = tangential_ratio * k_n with the same damping ratio.
+* ``hertz`` (Hertz–Mindlin, no-slip, the LIGGGHTS granular default):
+  F_n = 4/3 E* sqrt(R*) delta^3/2 + damping, S_n = 2 E* sqrt(R* delta),
+  S_t = 8 G* sqrt(R* delta), g = -2 sqrt(5/6) beta sqrt(S m*),
+  beta = ln e / sqrt(ln^2 e + pi^2).
+
+Tangential forces use an elastic spring history xi per contact, rotated
+into the current tangent plane every step and truncated at Coulomb's limit
+|F_t| <= mu |F_n|. Histories are stored per slot of jax-md's dense
+neighbour list and remapped to the new slots when the list is rebuilt, so a
+contact's history survives a rebuild.
+
+Integration is velocity Verlet (kick–drift–kick). Forces that are constant
+within a fluid step (gravity, the fluid pressure gradient) are added at both
+half kicks, so they act exactly; the contact and drag forces from the end of
+the previous substep start the next one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._pytree import pytree_dataclass
+from ._safe import safe_norm, safe_pow
+from .config import Config, ConfigError, particle_radii_bounds
+
+
+@pytree_dataclass
+class ParticleState:
+    """Per-particle arrays (SI). ``force`` is the contact + drag force at the current state."""
+
+    position: jax.Array  # (N, 3) m
+    velocity: jax.Array  # (N, 3) m/s
+    omega: jax.Array  # (N, 3) rad/s
+    force: jax.Array  # (N, 3) N, contact + drag (velocity-dependent part)
+    drag: jax.Array  # (N, 3) N, the drag part of ``force``
+    torque: jax.Array  # (N, 3) N m
+    history: jax.Array  # (N, K, 3) m, tangential spring per neighbour slot
+    wall_history: jax.Array  # (N, 6, 3) m, tangential spring per box face
+    radius: jax.Array  # (N,) m
+    mass: jax.Array  # (N,) kg
+
+
+# ---------------------------------------------------------------------------
+# material constants and time limits (host side)
+
+
+def linear_damping(m_eff, k, e):
+    """Viscous coefficient giving restitution e for the linear model (kg/s)."""
+    ln_e = math.log(e)
+    return 2.0 * math.sqrt(m_eff * k) * (-ln_e) / math.sqrt(math.pi**2 + ln_e**2)
+
+
+def effective_moduli(cfg: Config):
+    """E* and G* for two bodies of the same material (Pa)."""
+    E, nu = cfg.contact.youngs_modulus, cfg.contact.poisson
+    e_star = E / (2.0 * (1.0 - nu**2))
+    g_mod = E / (2.0 * (1.0 + nu))
+    g_star = g_mod / (2.0 * (2.0 - nu))
+    return e_star, g_star
+
+
+def _smallest_mass(cfg: Config):
+    r_min, _ = particle_radii_bounds(cfg)
+    return cfg.particles.rho * 4.0 / 3.0 * math.pi * r_min**3, r_min
+
+
+def contact_time(cfg: Config) -> float:
+    """Duration of the shortest particle–particle contact (s).
+
+    linear: t_c = pi / sqrt(k/m* - (g/2m*)^2) with m* = m_min/2;
+    hertz: t_c = 2.87 (m*^2 / (R* E*^2 v))^(1/5) at v = contact.impact_velocity.
+    """
+    m, r = _smallest_mass(cfg)
+    m_eff = 0.5 * m
+    if cfg.contact.model == "linear":
+        k = cfg.contact.stiffness
+        g = linear_damping(m_eff, k, cfg.contact.restitution)
+        return math.pi / math.sqrt(k / m_eff - (g / (2.0 * m_eff)) ** 2)
+    e_star, _ = effective_moduli(cfg)
+    r_eff = 0.5 * r
+    return 2.87 * (m_eff**2 / (r_eff * e_star**2 * cfg.contact.impact_velocity)) ** 0.2
+
+
+def drag_relaxation_time(cfg: Config) -> float:
+    """Stokes response time m / (6 pi mu r) of the smallest particle (s)."""
+    m, r = _smallest_mass(cfg)
+    return m / (6.0 * math.pi * cfg.fluid.mu * r)
+
+
+# ---------------------------------------------------------------------------
+# initial particles (host side, at the edge)
+
+
+def initial_particles(cfg: Config):
+    """Positions, velocities, radii as numpy arrays from the configuration."""
+    p = cfg.particles
+    if p.positions is not None:
+        pos = np.asarray(p.positions, float).reshape(-1, 3)
+        n = len(pos)
+        vel = np.zeros((n, 3)) if p.velocities is None else np.asarray(p.velocities, float).reshape(n, 3)
+        if p.radii is not None:
+            rad = np.asarray(p.radii, float)
+        elif p.radius_range is not None:
+            rad = np.random.default_rng(p.seed).uniform(*p.radius_range, size=n)
+        else:
+            rad = np.full(n, p.radius)
+        return pos, vel, rad
+    n = p.count
+    rng = np.random.default_rng(p.seed)
+    if p.radius_range is not None:
+        rad = rng.uniform(*p.radius_range, size=n)
+    else:
+        rad = np.full(n, p.radius)
+    r_max = float(rad.max()) if n else p.radius
+    size = np.asarray(cfg.domain.size, float)
+    lo, hi = (np.zeros(3), size) if p.region is None else (np.asarray(p.region[0]), np.asarray(p.region[1]))
+    # Sites of a cubic lattice with spacing 2 r_max (plus 1%) inside the region, kept off the walls.
+    gap = 2.02 * r_max
+    axes = []
+    for a in range(3):
+        a_lo = max(lo[a], r_max * 1.01) if not cfg.domain.periodic[a] else lo[a]
+        a_hi = min(hi[a], size[a] - r_max * 1.01) if not cfg.domain.periodic[a] else hi[a] - gap * 0.5
+        m = int(math.floor((a_hi - a_lo) / gap)) + 1 if a_hi >= a_lo else 0
+        axes.append(a_lo + gap * np.arange(max(m, 0)) + 0.5 * ((a_hi - a_lo) - gap * (max(m, 1) - 1)))
+    sites = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3) if all(len(x) for x in axes) else np.zeros((0, 3))
+    if len(sites) < n:
+        raise ConfigError("particles.count", n,
+                          f"at most {len(sites)} spheres of radius {r_max:g} m fit in particles.region "
+                          f"{tuple(map(tuple, (lo, hi)))} without overlap")
+    chosen = sites[rng.choice(len(sites), size=n, replace=False)] if n else sites[:0]
+    # Jitter inside each site's slack so the packing is not a perfect lattice.
+    slack = 0.5 * (gap - 2.0 * rad)[:, None] * 0.9
+    chosen = chosen + rng.uniform(-1.0, 1.0, size=(n, 3)) * slack
+    return chosen, np.zeros((n, 3)), rad
+
+
+# ---------------------------------------------------------------------------
+# space and neighbour lists
+
+
+def box_sides(cfg: Config, cutoff: float):
+    """jax-md periodic box: the true side on periodic axes, padded on bounded ones
+    so that no pair ever interacts across a wall through the wrap."""
+    return np.array([s if per else s + 2.0 * cutoff + 1e-9
+                     for s, per in zip(cfg.domain.size, cfg.domain.periodic)])
+
+
+def neighbour_settings(cfg: Config, radii):
+    r_max = float(np.max(radii))
+    r_min = float(np.min(radii))
+    skin = cfg.contact.skin if cfg.contact.skin is not None else 0.5 * r_min
+    return 2.0 * r_max, skin
+
+
+@functools.lru_cache(maxsize=32)
+def _neighbour_fn(sides: tuple, cutoff: float, skin: float, capacity_multiplier: float):
+    from jax_md import partition, space  # imported here: jax_md's import takes seconds
+
+    displacement, _ = space.periodic(jnp.asarray(sides))
+    return partition.neighbor_list(
+        displacement, jnp.asarray(sides), cutoff, dr_threshold=skin,
+        capacity_multiplier=capacity_multiplier, format=partition.Dense)
+
+
+def neighbour_fn(cfg: Config, radii, capacity_multiplier=1.5):
+    cutoff, skin = neighbour_settings(cfg, radii)
+    sides = tuple(float(s) for s in box_sides(cfg, cutoff + skin))
+    return _neighbour_fn(sides, cutoff, skin, capacity_multiplier)
+
+
+def allocate_neighbours(cfg: Config, position, radii, extra_capacity: int = 0):
+    """A jax-md dense neighbour list (outside jit); None for fewer than two particles."""
+    if position.shape[0] < 2:
+        return None
+    nf = neighbour_fn(cfg, radii)
+    return nf.allocate(position, extra_capacity=extra_capacity)
+
+
+def neighbour_capacity(nbrs) -> int:
+    return 0 if nbrs is None else int(nbrs.idx.shape[1])
+
+
+def remap_history(old_idx, new_idx, history, n):
+    """Carry each pair's tangential history from its old slot to its new one."""
+    match = (new_idx[:, :, None] == old_idx[:, None, :]) & (new_idx[:, :, None] < n)
+    return jnp.einsum("nkl,nlc->nkc", match.astype(history.dtype), history)
+
+
+# ---------------------------------------------------------------------------
+# forces
+
+
+@pytree_dataclass(meta=("model", "periodic", "size", "wall_axes_sides", "k_n", "k_t",
+                        "restitution", "friction", "wall_friction", "e_star", "g_star"))
+class ContactModel:
+    """Static contact constants (closed over by the step)."""
+
+    model: str
+    periodic: tuple
+    size: tuple
+    wall_axes_sides: tuple
+    k_n: float
+    k_t: float
+    restitution: float
+    friction: float
+    wall_friction: float
+    e_star: float
+    g_star: float
+
+
+def contact_model(cfg: Config) -> ContactModel:
+    c = cfg.contact
+    e_star, g_star = effective_moduli(cfg)
+    walls = tuple((a, s) for a in range(3) for s in range(2) if not cfg.domain.periodic[a])
+    return ContactModel(
+        model=c.model, periodic=tuple(cfg.domain.periodic), size=tuple(float(s) for s in cfg.domain.size),
+        wall_axes_sides=walls, k_n=float(c.stiffness), k_t=float(c.stiffness * c.tangential_ratio),
+        restitution=float(c.restitution), friction=float(c.friction), wall_friction=float(c.wall_friction),
+        e_star=e_star, g_star=g_star)
+
+
+def _beta(e):
+    ln_e = math.log(e)
+    return ln_e / math.sqrt(ln_e**2 + math.pi**2)
+
+
+def _pair_law(cm: ContactModel, overlap, v_n, v_t, xi, m_eff, r_eff, mu):
+    """Normal force magnitude (repulsive > 0, acts along -n), tangential force, new history."""
+    touching = overlap > 0
+    d = jnp.where(touching, overlap, 0.0)
+    if cm.model == "linear":
+        ln_e = math.log(cm.restitution)
+        ratio = -ln_e / math.sqrt(math.pi**2 + ln_e**2)
+        k_t = jnp.full_like(d, cm.k_t)
+        g_n = 2.0 * ratio * jnp.sqrt(m_eff * cm.k_n)
+        g_t = 2.0 * ratio * jnp.sqrt(m_eff * cm.k_t)
+        f_n = cm.k_n * d + g_n * v_n
+    else:
+        root = safe_pow(r_eff * d, 0.5)  # sqrt(R* delta)
+        s_n = 2.0 * cm.e_star * root
+        k_t = 8.0 * cm.g_star * root
+        c = -2.0 * math.sqrt(5.0 / 6.0) * _beta(cm.restitution)
+        g_n = c * safe_pow(s_n * m_eff, 0.5)
+        g_t = c * safe_pow(k_t * m_eff, 0.5)
+        f_n = (4.0 / 3.0) * cm.e_star * root * d + g_n * v_n
+    f_n = jnp.where(touching, f_n, 0.0)
+    f_t = -k_t[..., None] * xi - g_t[..., None] * v_t
+    ft_mag = safe_norm(f_t)
+    limit = mu * jnp.abs(f_n)
+    sliding = ft_mag > limit
+    f_t = f_t * jnp.where(sliding, limit / jnp.where(sliding, ft_mag, 1.0), 1.0)[..., None]
+    # While sliding, the spring holds what the Coulomb force allows (LIGGGHTS' rule).
+    k_safe = jnp.where(k_t > 0, k_t, 1.0)[..., None]
+    xi = jnp.where(sliding[..., None], -(f_t + g_t[..., None] * v_t) / k_safe, xi)
+    f_t = jnp.where(touching[..., None], f_t, 0.0)
+    xi = jnp.where(touching[..., None], xi, 0.0)
+    return f_n, f_t, xi
+
+
+def _tangent_update(xi, n, v_t, dt):
+    """Rotate the history into the current tangent plane (keeping its length) and add v_t dt."""
+    xi_len = safe_norm(xi, keepdims=True)
+    xi_proj = xi - jnp.sum(xi * n, axis=-1, keepdims=True) * n
+    proj_len = safe_norm(xi_proj, keepdims=True)
+    safe = proj_len > 0
+    xi_rot = jnp.where(safe, xi_proj * xi_len / jnp.where(safe, proj_len, 1.0), 0.0)
+    return xi_rot + v_t * dt
+
+
+def _min_image(dr, cm: ContactModel):
+    size = jnp.asarray(cm.size, dr.dtype)
+    per = jnp.asarray(cm.periodic)
+    return jnp.where(per, dr - size * jnp.round(dr / size), dr)
+
+
+def pair_forces(cm: ContactModel, ps: ParticleState, idx, v, omega, dt):
+    """Forces, torques and new histories from particle–particle contacts."""
+    n_part = ps.position.shape[0]
+    valid = idx < n_part
+    j = jnp.where(valid, idx, 0)
+    x_i = ps.position[:, None, :]
+    dr = _min_image(ps.position[j] - x_i, cm)  # from i to j
+    dist2 = jnp.sum(dr * dr, axis=-1)
+    pos = dist2 > 0
+    dist = jnp.where(pos, jnp.sqrt(jnp.where(pos, dist2, 1.0)), 1.0)
+    n = dr / dist[..., None]
+    r_i = ps.radius[:, None]
+    r_j = ps.radius[j]
+    overlap = jnp.where(valid & pos, r_i + r_j - dist, -1.0)
+    m_i = ps.mass[:, None]
+    m_j = ps.mass[j]
+    m_eff = m_i * m_j / (m_i + m_j)
+    r_eff = r_i * r_j / (r_i + r_j)
+    a_i = (r_i - 0.5 * jnp.maximum(overlap, 0.0))[..., None] * n
+    a_j = -(r_j - 0.5 * jnp.maximum(overlap, 0.0))[..., None] * n
+    v_rel = (v[:, None, :] + jnp.cross(omega[:, None, :], a_i)) - (v[j] + jnp.cross(omega[j], a_j))
+    v_n = jnp.sum(v_rel * n, axis=-1)
+    v_t = v_rel - v_n[..., None] * n
+    xi = _tangent_update(ps.history, n, v_t, dt)
+    f_n, f_t, xi = _pair_law(cm, overlap, v_n, v_t, xi, m_eff, r_eff, cm.friction)
+    f = -f_n[..., None] * n + f_t
+    force = jnp.sum(f, axis=1)
+    torque = jnp.sum(jnp.cross(a_i, f_t), axis=1)
+    return force, torque, xi
+
+
+def wall_forces(cm: ContactModel, ps: ParticleState, v, omega, dt):
+    """Forces from the plane walls of the bounded box faces (walls do not move)."""
+    force = jnp.zeros_like(v)
+    torque = jnp.zeros_like(v)
+    hist = ps.wall_history
+    for axis, side in cm.wall_axes_sides:
+        slot = 2 * axis + side
+        unit = jnp.zeros(3, v.dtype).at[axis].set(-1.0 if side == 0 else 1.0)  # from particle to wall
+        gap = ps.position[:, axis] if side == 0 else cm.size[axis] - ps.position[:, axis]
+        overlap = ps.radius - gap
+        n = jnp.broadcast_to(unit, v.shape)
+        a_i = (ps.radius - 0.5 * jnp.maximum(overlap, 0.0))[:, None] * n
+        v_rel = v + jnp.cross(omega, a_i)
+        v_n = jnp.sum(v_rel * n, axis=-1)
+        v_t = v_rel - v_n[:, None] * n
+        xi = _tangent_update(hist[:, slot], n, v_t, dt)
+        f_n, f_t, xi = _pair_law(cm, overlap, v_n, v_t, xi, ps.mass, ps.radius, cm.wall_friction)
+        f = -f_n[:, None] * n + f_t
+        force = force + f
+        torque = torque + jnp.cross(a_i, f_t)
+        hist = hist.at[:, slot].set(xi)
+    return force, torque, hist
+
+
+def wrap_positions(cm: ContactModel, x):
+    size = jnp.asarray(cm.size, x.dtype)
+    per = jnp.asarray(cm.periodic)
+    return jnp.where(per, jnp.mod(x, size), x)
+
+
+def contact_forces(cm: ContactModel, ps: ParticleState, nbrs, v, omega, dt):
+    """All contact forces on the particles; returns (force, torque, history, wall_history)."""
+    if nbrs is not None:
+        f_p, t_p, hist = pair_forces(cm, ps, nbrs.idx, v, omega, dt)
+    else:
+        f_p, t_p, hist = jnp.zeros_like(v), jnp.zeros_like(v), ps.history
+    f_w, t_w, whist = wall_forces(cm, ps, v, omega, dt)
+    return f_p + f_w, t_p + t_w, hist, whist
+
+
+def update_neighbours(nbrs, position, history):
+    """jax-md update (rebuilds only past the skin), with the histories remapped to new slots."""
+    if nbrs is None:
+        return nbrs, history
+    new = nbrs.update(position)
+    changed = jnp.any(new.idx != nbrs.idx)
+    history = jax.lax.cond(changed, lambda h: remap_history(nbrs.idx, new.idx, h, position.shape[0]),
+                           lambda h: h, history)
+    return new, history
+
+
+def substep(cm: ContactModel, ps: ParticleState, nbrs, dt, constant_force, drag_fn):
+    """One velocity-Verlet DEM step.
+
+    ``constant_force`` (N, 3): forces fixed within the fluid step (weight,
+    pressure gradient). ``drag_fn(v) -> (N, 3)``: drag at particle velocity v.
+    Returns the new state, neighbour list and the drag force at the end.
+    """
+    inertia = 0.4 * ps.mass * ps.radius**2
+    inv_m = (1.0 / ps.mass)[:, None]
+    inv_i = (1.0 / inertia)[:, None]
+    v_half = ps.velocity + 0.5 * dt * (ps.force + constant_force) * inv_m
+    w_half = ps.omega + 0.5 * dt * ps.torque * inv_i
+    x_new = wrap_positions(cm, ps.position + dt * v_half)
+    nbrs, history = update_neighbours(nbrs, x_new, ps.history)
+    moved = dataclasses.replace(ps, position=x_new, velocity=v_half, omega=w_half, history=history)
+    f_c, t_c, history, whist = contact_forces(cm, moved, nbrs, v_half, w_half, dt)
+    f_d = drag_fn(v_half)
+    force = f_c + f_d
+    v_new = v_half + 0.5 * dt * (force + constant_force) * inv_m
+    w_new = w_half + 0.5 * dt * t_c * inv_i
+    out = dataclasses.replace(ps, position=x_new, velocity=v_new, omega=w_new, force=force, drag=f_d,
+                              torque=t_c, history=history, wall_history=whist)
+    return out, nbrs, f_d
+
+
+def initial_state(cfg: Config, dtype, capacity: Optional[int] = None):
+    """Particle state and neighbour list (outside jit). ``capacity`` forces a larger list."""
+    pos, vel, rad = initial_particles(cfg)
+    n = len(pos)
+    position = jnp.asarray(pos, dtype)
+    radius = jnp.asarray(rad, dtype)
+    nbrs = None
+    if n >= 2:
+        nbrs = allocate_neighbours(cfg, position, rad)
+        if capacity is not None and capacity > neighbour_capacity(nbrs):
+            nbrs = allocate_neighbours(cfg, position, rad, extra_capacity=capacity - neighbour_capacity(nbrs))
+    k = neighbour_capacity(nbrs)
+    zeros = jnp.zeros((n, 3), dtype)
+    ps = ParticleState(
+        position=position, velocity=jnp.asarray(vel, dtype), omega=zeros, force=zeros, drag=zeros, torque=zeros,
+        history=jnp.zeros((n, k, 3), dtype), wall_history=jnp.zeros((n, 6, 3), dtype),
+        radius=radius, mass=jnp.asarray(cfg.particles.rho * 4.0 / 3.0 * np.pi * rad**3, dtype))
+    return ps, nbrs

@@ -1,0 +1,438 @@
+"""Volume-averaged Navier–Stokes (VANS, "model A") on a staggered grid.
+
+    d(eps u)/dt + div(eps u u) = -eps grad p / rho + div(eps tau) / rho + eps g + f_pf / rho
+    d(eps)/dt + div(eps u) = 0,        tau = mu (grad u + grad u^T - 2/3 div u I)
+
+Layout (the jax-cfd convention extended to explicit boundary faces): the
+pressure p and voidage eps live at cell centres, shape ``cells``; velocity
+component d lives on the faces normal to axis d. Along a periodic axis there
+are n faces, face i being the lower face of cell i; along a bounded axis
+there are n + 1, so both boundary faces are stored explicitly (wall and
+inlet faces are fixed values, outlet faces are solved for).
+
+Time stepping (explicit predictor, incremental projection):
+
+1. Q = eps^k u^k + dt [ -div(eps u u) + div(eps tau)/rho + eps g - eps grad p^k / rho + f_pf / rho ]
+2. solve div(eps^{k+1} grad phi) = ( div Q + (eps^{k+1} - eps^k) / dt ) / dt   (matrix-free CG)
+3. eps^{k+1} u^{k+1} = Q - dt eps^{k+1} grad phi,      p^{k+1} = p^k + rho phi
+
+so div(eps^{k+1} u^{k+1}) + (eps^{k+1} - eps^k)/dt = 0 to the CG tolerance.
+Every term is in flux form, so in a periodic box the fluid momentum changes
+only by the body force, the particle source and the pressure term, which
+:mod:`cfddem_jax.step` balances exactly with the particles.
+
+The geometry (cell centres, spacing) comes from ``jax_cfd.base.grids.Grid``;
+the operators are written here because jax-cfd has neither a
+variable-coefficient projection nor wall-bounded limiter advection
+(see docs/design.md).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Tuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from ._pytree import pytree_dataclass
+from .config import Config
+
+
+@pytree_dataclass
+class FluidState:
+    """u: 3 face arrays (m/s); p: cell pressure (Pa); eps: cell voidage (-)."""
+
+    u: Tuple[jax.Array, jax.Array, jax.Array]
+    p: jax.Array
+    eps: jax.Array
+
+
+@pytree_dataclass(meta=("shape", "spacing", "periodic", "kinds", "inlet_velocity", "outlet_pressure"))
+class Layout:
+    """Static description of the grid and boundaries (hashable, closed over by jit)."""
+
+    shape: Tuple[int, int, int]
+    spacing: Tuple[float, float, float]
+    periodic: Tuple[bool, bool, bool]
+    kinds: Tuple[Tuple[str, str], Tuple[str, str], Tuple[str, str]]
+    inlet_velocity: float
+    outlet_pressure: float
+
+    @property
+    def has_outlet(self) -> bool:
+        return any("outlet" in k for k in self.kinds)
+
+    def face_shape(self, d: int) -> Tuple[int, ...]:
+        s = list(self.shape)
+        if not self.periodic[d]:
+            s[d] += 1
+        return tuple(s)
+
+
+def layout(cfg: Config) -> Layout:
+    dom = cfg.domain
+    return Layout(
+        shape=tuple(dom.cells),
+        spacing=tuple(float(h) for h in dom.spacing),
+        periodic=dom.periodic,
+        kinds=tuple((dom.face(a, 0), dom.face(a, 1)) for a in range(3)),
+        inlet_velocity=float(dom.inlet_velocity),
+        outlet_pressure=float(dom.outlet_pressure),
+    )
+
+
+def jax_cfd_grid(cfg: Config):
+    """The jax-cfd ``Grid`` with the same cells and domain (geometry only)."""
+    from jax_cfd.base import grids
+
+    return grids.Grid(tuple(cfg.domain.cells), domain=tuple((0.0, float(s)) for s in cfg.domain.size))
+
+
+def cell_centres(cfg: Config, dtype=jnp.float32):
+    """Cell-centre coordinates, three arrays of shape ``cells`` (m)."""
+    return tuple(jnp.asarray(x, dtype) for x in jax_cfd_grid(cfg).mesh())
+
+
+# ---------------------------------------------------------------------------
+# host-side limits
+
+
+def viscous_time_step_limit(cfg: Config) -> float:
+    """Explicit stability limit of the eps-weighted viscous term (s).
+
+    Normal stresses carry 4/3 mu, and eps_edge/eps_face can reach 1/eps_floor,
+    hence dt <= eps_floor / (2 * 4/3 * nu * sum 1/dx_i^2).
+    """
+    nu = cfg.fluid.mu / cfg.fluid.rho
+    inv = sum(1.0 / h**2 for h in cfg.domain.spacing)
+    return cfg.coupling.eps_floor / (2.0 * (4.0 / 3.0) * nu * inv)
+
+
+# ---------------------------------------------------------------------------
+# staggered-grid primitives
+
+
+def _sl(a, start, stop, axis):
+    return lax.slice_in_dim(a, start, stop if stop is not None else a.shape[axis], axis=axis)
+
+
+def _lo(a, axis):
+    return _sl(a, 0, a.shape[axis] - 1, axis)
+
+
+def _hi(a, axis):
+    return _sl(a, 1, None, axis)
+
+
+def face_to_cell(f, d, periodic):
+    """Average a face field of axis d to cell centres."""
+    if periodic:
+        return 0.5 * (f + jnp.roll(f, -1, d))
+    return 0.5 * (_lo(f, d) + _hi(f, d))
+
+
+def _c2f_interior(a, d, periodic):
+    """Average a cell field to the interior faces of axis d."""
+    if periodic:
+        return 0.5 * (a + jnp.roll(a, 1, d))
+    return 0.5 * (_lo(a, d) + _hi(a, d))
+
+
+def cell_to_face(a, d, periodic):
+    """Average a cell field to all faces of axis d (zero-gradient at boundaries)."""
+    inner = _c2f_interior(a, d, periodic)
+    if periodic:
+        return inner
+    n = a.shape[d]
+    return jnp.concatenate([_sl(a, 0, 1, d), inner, _sl(a, n - 1, n, d)], axis=d)
+
+
+def _diff_c2f(a, d, periodic):
+    """a[i] - a[i-1] on the interior faces of axis d."""
+    if periodic:
+        return a - jnp.roll(a, 1, d)
+    return _hi(a, d) - _lo(a, d)
+
+
+def _diff_f2c(f, d, periodic):
+    """f[i+1] - f[i] at cell centres."""
+    if periodic:
+        return jnp.roll(f, -1, d) - f
+    return _hi(f, d) - _lo(f, d)
+
+
+def _pad(a, axis, lo_ghost, hi_ghost):
+    n = a.shape[axis]
+    return jnp.concatenate([lo_ghost(_sl(a, 0, 1, axis)), a, hi_ghost(_sl(a, n - 1, n, axis))], axis=axis)
+
+
+def _tangential_ghost(kind):
+    # Wall and inlet: tangential velocity is zero on the face; outlet: zero gradient.
+    return (lambda v: -v) if kind in ("wall", "inlet") else (lambda v: v)
+
+
+def _edge_pairs(a, j, lay: Layout, ghost):
+    """Values on both sides of each face of axis j for a field cell-centred along j."""
+    if lay.periodic[j]:
+        return jnp.roll(a, 1, j), a
+    lo_kind, hi_kind = lay.kinds[j]
+    g_lo, g_hi = ghost(lo_kind), ghost(hi_kind)
+    padded = _pad(a, j, g_lo, g_hi)
+    return _lo(padded, j), _hi(padded, j)
+
+
+def divergence(lay: Layout, f):
+    """div of a face vector field at cell centres (1/s for velocity)."""
+    return sum(_diff_f2c(f[d], d, lay.periodic[d]) / lay.spacing[d] for d in range(3))
+
+
+def interior_faces(f, d, lay: Layout):
+    """The faces of axis d that the momentum equation updates."""
+    return f if lay.periodic[d] else _sl(f, 1, f.shape[d] - 1, d)
+
+
+def _with_boundary_faces(inner, d, lay: Layout, lo_value, hi_value):
+    if lay.periodic[d]:
+        return inner
+    return jnp.concatenate([lo_value, inner, hi_value], axis=d)
+
+
+def gradient(lay: Layout, phi, boundary_value, fixed_faces="zero"):
+    """Face gradient of a cell field (units of phi per metre).
+
+    ``boundary_value``: the Dirichlet value on outlet faces. On wall and inlet
+    faces the gradient is 0 (``fixed_faces="zero"``, the projection's Neumann
+    condition) or copied from the neighbouring interior face
+    (``fixed_faces="extrapolate"``, what particles next to a wall feel).
+    """
+    out = []
+    for d in range(3):
+        h = lay.spacing[d]
+        inner = _diff_c2f(phi, d, lay.periodic[d]) / h
+        if lay.periodic[d]:
+            out.append(inner)
+            continue
+        n = phi.shape[d]
+        sides = []
+        for side, kind in enumerate(lay.kinds[d]):
+            if kind == "outlet":
+                cell = _sl(phi, 0, 1, d) if side == 0 else _sl(phi, n - 1, n, d)
+                g = (cell - boundary_value) / (0.5 * h) if side == 0 else (boundary_value - cell) / (0.5 * h)
+            elif fixed_faces == "extrapolate":
+                m = inner.shape[d]
+                g = _sl(inner, 0, 1, d) if side == 0 else _sl(inner, m - 1, m, d)
+            else:
+                g = jnp.zeros_like(_sl(phi, 0, 1, d))
+            sides.append(g)
+        out.append(jnp.concatenate([sides[0], inner, sides[1]], axis=d))
+    return tuple(out)
+
+
+def face_voidage(lay: Layout, eps):
+    return tuple(cell_to_face(eps, d, lay.periodic[d]) for d in range(3))
+
+
+# ---------------------------------------------------------------------------
+# momentum
+
+
+def momentum_tendency(lay: Layout, u, eps, eps_f, nu, scheme="upwind"):
+    """-div(eps u u) + div(eps tau)/rho on the interior faces of each axis (m/s^2)."""
+    div_u = divergence(lay, u)
+    out = []
+    for d in range(3):
+        per_d = lay.periodic[d]
+        h_d = lay.spacing[d]
+        U = u[d]
+        # flux of d-momentum through cell centres (direction d)
+        m_c = face_to_cell(eps_f[d] * U, d, per_d)
+        if scheme == "central":
+            adv = face_to_cell(U, d, per_d)
+        else:
+            lower = U if per_d else _lo(U, d)
+            upper = jnp.roll(U, -1, d) if per_d else _hi(U, d)
+            adv = jnp.where(m_c > 0, lower, upper)
+        dudd = _diff_f2c(U, d, per_d) / h_d
+        flux = m_c * adv - eps * nu * (2.0 * dudd - (2.0 / 3.0) * div_u)
+        tend = -_diff_c2f(flux, d, per_d) / h_d
+
+        U_in = interior_faces(U, d, lay)
+        e_d = _c2f_interior(eps, d, per_d)
+        for j in range(3):
+            if j == d:
+                continue
+            per_j = lay.periodic[j]
+            h_j = lay.spacing[j]
+            mass = _c2f_interior(eps_f[j] * u[j], d, per_d)
+            left, right = _edge_pairs(U_in, j, lay, _tangential_ghost)
+            central = 0.5 * (left + right)
+            if scheme == "central":
+                val = central
+            else:
+                val = jnp.where(mass > 0, left, right)
+                if not per_j:
+                    # On a boundary edge the value is the boundary value itself.
+                    n_e = val.shape[j]
+                    edge = jnp.arange(n_e).reshape([-1 if a == j else 1 for a in range(3)])
+                    val = jnp.where((edge == 0) | (edge == n_e - 1), central, val)
+            e_l, e_r = _edge_pairs(e_d, j, lay, lambda kind: (lambda v: v))
+            e_edge = 0.5 * (e_l + e_r)
+            shear = (right - left) / h_j + _diff_c2f(u[j], d, per_d) / h_d
+            flux_j = mass * val - e_edge * nu * shear
+            tend = tend - _diff_f2c(flux_j, j, per_j) / h_j
+        out.append(tend)
+    return tuple(out)
+
+
+# ---------------------------------------------------------------------------
+# projection
+
+
+def _poisson_operator(lay: Layout, eps_f):
+    def op(phi):
+        g = gradient(lay, phi, 0.0)
+        return divergence(lay, tuple(eps_f[d] * g[d] for d in range(3)))
+
+    return op
+
+
+def _poisson_diagonal(lay: Layout, eps_f):
+    """Diagonal of div(eps grad .) (negative), for the Jacobi preconditioner."""
+    diag = 0.0
+    for d in range(3):
+        h2 = lay.spacing[d] ** 2
+        w = eps_f[d] / h2
+        if not lay.periodic[d]:
+            n = lay.shape[d]
+            idx = jnp.arange(n + 1).reshape([-1 if a == d else 1 for a in range(3)])
+            lo_kind, hi_kind = lay.kinds[d]
+            # Wall/inlet faces carry no gradient; outlet faces sit half a cell from phi = 0.
+            lo_s = 2.0 if lo_kind == "outlet" else 0.0
+            hi_s = 2.0 if hi_kind == "outlet" else 0.0
+            w = w * jnp.where(idx == 0, lo_s, jnp.where(idx == n, hi_s, 1.0)).astype(w.dtype)
+        lower = w if lay.periodic[d] else _lo(w, d)
+        upper = jnp.roll(w, -1, d) if lay.periodic[d] else _hi(w, d)
+        diag = diag - (lower + upper)
+    return diag
+
+
+def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter):
+    """Solve div(eps_f grad phi) = rhs by Jacobi-preconditioned CG (phi = 0 on outlets)."""
+    if not lay.has_outlet:
+        rhs = rhs - jnp.mean(rhs)  # the all-Neumann problem is solvable for zero-mean rhs only
+    op = _poisson_operator(lay, eps_f)
+    inv_diag = 1.0 / _poisson_diagonal(lay, eps_f)
+    phi, _ = jax.scipy.sparse.linalg.cg(
+        lambda x: -op(x), -rhs, x0=jnp.zeros_like(rhs), tol=tol, maxiter=maxiter,
+        M=lambda r: inv_diag * r)
+    if not lay.has_outlet:
+        phi = phi - jnp.mean(phi)
+    return phi
+
+
+def _boundary_momentum(lay: Layout, d, inner, eps_f_new):
+    """Q on the boundary faces of axis d: walls 0, inlets eps U_in, outlets copied."""
+    if lay.periodic[d]:
+        return inner
+    n_in = inner.shape[d]
+    n_f = eps_f_new.shape[d]
+    vals = []
+    for side, kind in enumerate(lay.kinds[d]):
+        if kind == "wall":
+            v = jnp.zeros_like(_sl(inner, 0, 1, d))
+        elif kind == "inlet":
+            e = _sl(eps_f_new, 0, 1, d) if side == 0 else _sl(eps_f_new, n_f - 1, n_f, d)
+            v = e * (lay.inlet_velocity if side == 0 else -lay.inlet_velocity)
+        else:  # outlet
+            v = _sl(inner, 0, 1, d) if side == 0 else _sl(inner, n_in - 1, n_in, d)
+        vals.append(v)
+    return _with_boundary_faces(inner, d, lay, vals[0], vals[1])
+
+
+def advance(lay: Layout, state: FluidState, eps_new, force, dt, rho, mu, gravity,
+            scheme="upwind", cg_tol=1e-6, cg_maxiter=400):
+    """One fluid step.
+
+    ``force``: particle source f_pf on the faces (N/m^3), a 3-tuple of face
+    arrays. ``eps_new``: voidage at the end of the step. Returns the new state
+    and phi (the pressure increment over rho, m^2/s^2) for the particles'
+    pressure correction.
+    """
+    nu = mu / rho
+    eps_f = face_voidage(lay, state.eps)
+    eps_f_new = face_voidage(lay, eps_new)
+    tend = momentum_tendency(lay, state.u, state.eps, eps_f, nu, scheme)
+    grad_p = gradient(lay, state.p, lay.outlet_pressure)
+    q = []
+    for d in range(3):
+        e_in = interior_faces(eps_f[d], d, lay)
+        inner = (interior_faces(eps_f[d] * state.u[d], d, lay)
+                 + dt * (tend[d] + e_in * gravity[d]
+                         - e_in * interior_faces(grad_p[d], d, lay) / rho
+                         + interior_faces(force[d], d, lay) / rho))
+        q.append(_boundary_momentum(lay, d, inner, eps_f_new[d]))
+    rhs = (divergence(lay, q) + (eps_new - state.eps) / dt) / dt
+    phi = solve_pressure(lay, eps_f_new, rhs, cg_tol, cg_maxiter)
+    g_phi = gradient(lay, phi, 0.0)
+    u_new = tuple((q[d] - dt * eps_f_new[d] * g_phi[d]) / eps_f_new[d] for d in range(3))
+    return FluidState(u=u_new, p=state.p + rho * phi, eps=eps_new), phi
+
+
+def continuity_residual(lay: Layout, u_new, eps_old, eps_new, dt):
+    """div(eps^{k+1} u^{k+1}) + (eps^{k+1} - eps^k)/dt at cell centres (1/s)."""
+    eps_f = face_voidage(lay, eps_new)
+    return divergence(lay, tuple(eps_f[d] * u_new[d] for d in range(3))) + (eps_new - eps_old) / dt
+
+
+def cfl_number(lay: Layout, u, dt):
+    """dt * sum_d max|u_d| / dx_d."""
+    return dt * sum(jnp.max(jnp.abs(u[d])) / lay.spacing[d] for d in range(3))
+
+
+# ---------------------------------------------------------------------------
+# initial state
+
+
+def hydrostatic_pressure(cfg: Config, dtype):
+    """p = rho_f g . (x - x_ref): zero at the top of the box, or the outlet pressure on the outlet."""
+    lay = layout(cfg)
+    xs = cell_centres(cfg, dtype)
+    p = jnp.zeros(lay.shape, dtype)
+    for d in range(3):
+        g = cfg.gravity[d]
+        if g == 0.0:
+            continue
+        ref = cfg.domain.size[d] if g < 0 else 0.0
+        for side, kind in enumerate(lay.kinds[d]):
+            if kind == "outlet":
+                ref = 0.0 if side == 0 else cfg.domain.size[d]
+        p = p + cfg.fluid.rho * g * (xs[d] - ref)
+    if lay.has_outlet:
+        p = p + cfg.domain.outlet_pressure
+    return p
+
+
+def initial_velocity(cfg: Config, dtype):
+    """At rest, or plug flow at the inlet speed along the inlet's axis."""
+    lay = layout(cfg)
+    u = []
+    for d in range(3):
+        arr = jnp.zeros(lay.face_shape(d), dtype)
+        if "inlet" in lay.kinds[d]:
+            sign = 1.0 if lay.kinds[d][0] == "inlet" else -1.0
+            arr = arr + sign * lay.inlet_velocity
+        u.append(arr)
+    return tuple(u)
+
+
+def zero_faces(lay: Layout, dtype):
+    return tuple(jnp.zeros(lay.face_shape(d), dtype) for d in range(3))
+
+
+def fluid_momentum(lay: Layout, state: FluidState, rho):
+    """Total fluid momentum sum(rho eps u dV) per component (kg m/s)."""
+    dv = math.prod(lay.spacing)
+    eps_f = face_voidage(lay, state.eps)
+    return jnp.stack([jnp.sum(rho * eps_f[d] * state.u[d]) * dv for d in range(3)])
