@@ -166,9 +166,12 @@ class CouplingConfig:
     position, default) or ``centroid``. ``eps_floor``: lower clamp of the
     voidage; how often it fired is counted in the state diagnostics, and
     ``on_eps_floor`` says whether reaching it is a warning or an error.
+    ``fluid_forces = False`` gives a particles-only (pure DEM) run: no drag,
+    no pressure force, and the fluid is not advanced.
     """
 
     two_way: bool = True
+    fluid_forces: bool = True
     substeps: int = 50
     kernel: str = "trilinear"
     eps_floor: float = 0.3
@@ -445,6 +448,8 @@ def validate(cfg: Config) -> Config:
     k = cfg.coupling
     if not isinstance(k.two_way, bool):
         raise ConfigError("coupling.two_way", k.two_way, "must be true or false")
+    if not isinstance(k.fluid_forces, bool):
+        raise ConfigError("coupling.fluid_forces", k.fluid_forces, "must be true or false")
     if not isinstance(k.substeps, int) or isinstance(k.substeps, bool) or k.substeps < 1:
         raise ConfigError("coupling.substeps", k.substeps, "must be an integer >= 1")
     _choice("coupling.kernel", k.kernel, KERNELS)
@@ -479,7 +484,7 @@ def _check_time_steps(cfg: Config) -> None:
                 f"DEM step time.dt/substeps = {cfg.dt_dem:.3g} s exceeds the contact-time limit "
                 f"t_c/{cfg.contact.dt_factor:g} = {limit:.3g} s; use substeps >= {need} or a smaller time.dt")
         tau = dem.drag_relaxation_time(cfg)
-        if cfg.dt_dem > tau:
+        if cfg.coupling.fluid_forces and cfg.dt_dem > tau:
             need = math.ceil(cfg.time.dt / tau)
             raise ConfigError(
                 "coupling.substeps", cfg.coupling.substeps,

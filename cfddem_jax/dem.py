@@ -136,15 +136,19 @@ def initial_particles(cfg: Config):
     axes = []
     for a in range(3):
         a_lo = max(lo[a], r_max * 1.01) if not cfg.domain.periodic[a] else lo[a]
-        a_hi = min(hi[a], size[a] - r_max * 1.01) if not cfg.domain.periodic[a] else hi[a] - gap * 0.5
+        a_hi = min(hi[a], size[a] - r_max * 1.01) if not cfg.domain.periodic[a] else hi[a] - gap
         m = int(math.floor((a_hi - a_lo) / gap)) + 1 if a_hi >= a_lo else 0
         axes.append(a_lo + gap * np.arange(max(m, 0)) + 0.5 * ((a_hi - a_lo) - gap * (max(m, 1) - 1)))
-    sites = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3) if all(len(x) for x in axes) else np.zeros((0, 3))
-    if len(sites) < n:
+    counts = [len(x) for x in axes]
+    total = int(np.prod(counts)) if all(counts) else 0
+    if total < n:
         raise ConfigError("particles.count", n,
-                          f"at most {len(sites)} spheres of radius {r_max:g} m fit in particles.region "
+                          f"at most {total} spheres of radius {r_max:g} m fit in particles.region "
                           f"{tuple(map(tuple, (lo, hi)))} without overlap")
-    chosen = sites[rng.choice(len(sites), size=n, replace=False)] if n else sites[:0]
+    # Draw site numbers without building the whole lattice (it can be huge for small spheres).
+    flat = rng.choice(total, size=n, replace=False) if n else np.zeros(0, int)
+    ijk = np.stack(np.unravel_index(flat, counts), -1) if n else np.zeros((0, 3), int)
+    chosen = np.stack([axes[a][ijk[:, a]] for a in range(3)], -1) if n else np.zeros((0, 3))
     # Jitter inside each site's slack so the packing is not a perfect lattice.
     slack = 0.5 * (gap - 2.0 * rad)[:, None] * 0.9
     chosen = chosen + rng.uniform(-1.0, 1.0, size=(n, 3)) * slack
@@ -386,9 +390,13 @@ def substep(cm: ContactModel, ps: ParticleState, nbrs, dt, constant_force, drag_
     w_half = ps.omega + 0.5 * dt * ps.torque * inv_i
     x_new = wrap_positions(cm, ps.position + dt * v_half)
     nbrs, history = update_neighbours(nbrs, x_new, ps.history)
-    moved = dataclasses.replace(ps, position=x_new, velocity=v_half, omega=w_half, history=history)
-    f_c, t_c, history, whist = contact_forces(cm, moved, nbrs, v_half, w_half, dt)
-    f_d = drag_fn(v_half)
+    # Velocity-dependent forces (dashpots, friction, drag) see the end-of-step velocity
+    # predicted with the old forces; v_half alone would make the damping first-order in dt.
+    v_pred = v_half + 0.5 * dt * (ps.force + constant_force) * inv_m
+    w_pred = w_half + 0.5 * dt * ps.torque * inv_i
+    moved = dataclasses.replace(ps, position=x_new, velocity=v_pred, omega=w_pred, history=history)
+    f_c, t_c, history, whist = contact_forces(cm, moved, nbrs, v_pred, w_pred, dt)
+    f_d = drag_fn(v_pred)
     force = f_c + f_d
     v_new = v_half + 0.5 * dt * (force + constant_force) * inv_m
     w_new = w_half + 0.5 * dt * t_c * inv_i

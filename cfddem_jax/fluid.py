@@ -396,13 +396,15 @@ def cfl_number(lay: Layout, u, dt):
 
 
 def hydrostatic_pressure(cfg: Config, dtype):
-    """p = rho_f g . (x - x_ref): zero at the top of the box, or the outlet pressure on the outlet."""
+    """p = rho_f g . (x - x_ref) along bounded axes: zero at the top of the box, or the outlet
+    pressure on the outlet. Along a periodic axis gravity is left to drive the flow
+    (a periodic pressure cannot balance it)."""
     lay = layout(cfg)
     xs = cell_centres(cfg, dtype)
     p = jnp.zeros(lay.shape, dtype)
     for d in range(3):
         g = cfg.gravity[d]
-        if g == 0.0:
+        if g == 0.0 or lay.periodic[d]:
             continue
         ref = cfg.domain.size[d] if g < 0 else 0.0
         for side, kind in enumerate(lay.kinds[d]):

@@ -114,7 +114,8 @@ class _Static:
         self.mu = float(cfg.fluid.mu)
         self.gravity = tuple(float(g) for g in cfg.gravity)
         self.dv = float(cfg.domain.cell_volume)
-        self.two_way = bool(cfg.coupling.two_way)
+        self.fluid_forces = bool(cfg.coupling.fluid_forces)
+        self.two_way = bool(cfg.coupling.two_way) and self.fluid_forces
 
     def stencil(self, position):
         lay = self.lay
@@ -175,11 +176,16 @@ def _build_step(s: _Static):
         else:
             volume = _volume(ps.radius)
             st0 = s.stencil(ps.position)
-            u_p, eps_p, grad_p = s.samples(fl, st0)
-            constant = ps.mass[:, None] * jnp.asarray(g, dtype) - volume[:, None] * grad_p
+            constant = ps.mass[:, None] * jnp.asarray(g, dtype)
+            if s.fluid_forces:
+                u_p, eps_p, grad_p = s.samples(fl, st0)
+                constant = constant - volume[:, None] * grad_p
 
-            def drag_fn(v):
-                return s.law(u_p - v, eps_p, ps.radius, s.rho, s.mu, params)
+                def drag_fn(v):
+                    return s.law(u_p - v, eps_p, ps.radius, s.rho, s.mu, params)
+            else:
+                def drag_fn(v):
+                    return jnp.zeros_like(v)
 
             def body(carry, _):
                 p_state, nb, impulse, f_prev = carry
@@ -266,8 +272,10 @@ def init(cfg: Config, capacity: Optional[int] = None):
     fl = FluidState(u=fluid.initial_velocity(cfg, dtype), p=fluid.hydrostatic_pressure(cfg, dtype), eps=eps)
     params = exchange.params_from_config(cfg, dtype)
     if ps.position.shape[0]:
-        u_p, eps_p, _ = s.samples(fl, s.stencil(ps.position))
-        f_d = s.law(u_p - ps.velocity, eps_p, ps.radius, s.rho, s.mu, params)
+        f_d = jnp.zeros_like(ps.velocity)
+        if s.fluid_forces:
+            u_p, eps_p, _ = s.samples(fl, s.stencil(ps.position))
+            f_d = s.law(u_p - ps.velocity, eps_p, ps.radius, s.rho, s.mu, params)
         f_c, t_c, hist, whist = dem.contact_forces(s.cm, ps, nbrs, ps.velocity, ps.omega, 0.0)
         ps = dataclasses.replace(ps, force=f_c + f_d, drag=f_d, torque=t_c, history=hist, wall_history=whist)
     diag = Diagnostics(max_cfl=jnp.zeros((), dtype), eps_clamped=jnp.zeros((), jnp.int32),

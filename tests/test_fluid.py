@@ -1,0 +1,135 @@
+"""The VANS fluid against analytic flows, and the projection's constraint."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import cfddem_jax as cd
+from cfddem_jax import fluid
+from cfddem_jax.config import Config, CouplingConfig, DomainConfig, FluidConfig, ParticlesConfig, TimeConfig
+
+
+def fluid_only(size, cells, faces, mu=1.0, rho=1.0, gravity=(0.0, 0.0, 0.0), dt=1e-3, **kw):
+    dom = DomainConfig(size=size, cells=cells, **dict(zip(("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi"), faces)),
+                       **kw)
+    return cd.validate(Config(name="test", domain=dom, fluid=FluidConfig(rho=rho, mu=mu, cg_tol=1e-12, **{}),
+                              particles=ParticlesConfig(count=0, radius=0.001), gravity=gravity,
+                              coupling=CouplingConfig(eps_floor=0.9), time=TimeConfig(dt=dt, t_end=1.0),
+                              precision="float64"))
+
+
+def test_plane_poiseuille_parabola():
+    # Body-force-driven flow between walls at y = 0 and y = H (periodic in x and z):
+    # u(y) = g / (2 nu) y (H - y). After t = 1.2 H^2/nu the slowest transient has decayed by
+    # exp(-pi^2 * 1.2) ~ 7e-6. Tolerance 1% (L2): the O(dy^2) wall treatment on 16 cells.
+    H, nu, g = 1.0, 1.0, 1.0
+    cfg = fluid_only((1.0, H, 1.0), (2, 16, 2), ("periodic", "periodic", "wall", "wall", "periodic", "periodic"),
+                     mu=nu, gravity=(g, 0.0, 0.0), dt=1e-3)
+    state, params = cd.init(cfg)
+    final, _ = cd.rollout(cd.make_step(cfg), state, params, n_steps=1200, save_every=400)
+    y = (np.arange(16) + 0.5) / 16 * H
+    exact = g / (2 * nu) * y * (H - y)
+    u = np.asarray(final.fluid.u[0]).mean(axis=(0, 2))
+    err = np.linalg.norm(u - exact) / np.linalg.norm(exact)
+    assert err < 0.01
+
+
+def test_taylor_green_decay_rate():
+    # 2D Taylor–Green vortex, periodic: kinetic energy decays as exp(-4 nu k^2 t) exactly.
+    # 32 cells per wavelength: the discrete Laplacian's k_eff^2 = k^2 (1 - dx^2/12) is 0.3% low,
+    # well inside the 2% tolerance.
+    L, n, nu, U = 2 * math.pi, 32, 0.1, 1.0
+    cfg = fluid_only((L, L, L / 16), (n, n, 2), ("periodic",) * 6, mu=nu, dt=0.02)
+    cfg = dataclasses.replace(cfg, fluid=dataclasses.replace(cfg.fluid, advection="central"))
+    state, params = cd.init(cfg)
+    h = L / n
+    xf = np.arange(n) * h  # lower faces
+    xc = (np.arange(n) + 0.5) * h
+    ux = U * np.sin(xf)[:, None, None] * np.cos(xc)[None, :, None] * np.ones((1, 1, 2))
+    uy = -U * np.cos(xc)[:, None, None] * np.sin(xf)[None, :, None] * np.ones((1, 1, 2))
+    u = (jnp.asarray(ux), jnp.asarray(uy), jnp.zeros((n, n, 2)))
+    state = dataclasses.replace(state, fluid=dataclasses.replace(state.fluid, u=u))
+
+    def energy(s):
+        return sum(float(jnp.sum(c**2)) for c in s.fluid.u)
+
+    n_steps = 100
+    final, _ = cd.rollout(cd.make_step(cfg), state, params, n_steps=n_steps, save_every=n_steps)
+    t = n_steps * cfg.time.dt
+    rate = -math.log(energy(final) / energy(state)) / (4 * t)
+    assert rate == pytest.approx(nu * 1.0**2, rel=0.02)
+
+
+def _random_faces(lay, key, scale=1.0):
+    return tuple(scale * jax.random.normal(jax.random.fold_in(key, d), lay.face_shape(d)) for d in range(3))
+
+
+def test_projection_satisfies_eps_weighted_continuity():
+    # After one step with eps^k != eps^{k+1} (both non-uniform), the discrete
+    # div(eps u) + d(eps)/dt must vanish to the CG tolerance: below 1e-8 relative to U/dx.
+    # Walls, an inlet and an outlet are all present so every boundary face kind is exercised.
+    faces = ("wall", "wall", "periodic", "periodic", "inlet", "outlet")
+    cfg = fluid_only((1.0, 1.0, 2.0), (6, 5, 8), faces, mu=0.01, inlet_velocity=0.3)
+    lay = fluid.layout(cfg)
+    key = jax.random.PRNGKey(1)
+    xs = fluid.cell_centres(cfg, jnp.float64)
+    eps_old = 0.7 + 0.2 * jnp.sin(3 * xs[0]) * jnp.cos(2 * xs[2])
+    eps_new = eps_old + 0.05 * jnp.cos(4 * xs[1] + xs[2])
+    u = _random_faces(lay, key)
+    state = fluid.FluidState(u=u, p=jnp.zeros(lay.shape), eps=eps_old)
+    force = _random_faces(lay, jax.random.PRNGKey(2), 10.0)
+    dt = 1e-3
+    new, _ = fluid.advance(lay, state, eps_new, force, dt, 1000.0, 0.01, (0.0, 0.0, -9.81),
+                           cg_tol=1e-14, cg_maxiter=2000)
+    res = fluid.continuity_residual(lay, new.u, eps_old, eps_new, dt)
+    u_scale = max(float(jnp.abs(c).max()) for c in new.u)
+    assert float(jnp.abs(res).max()) * min(lay.spacing) / u_scale < 1e-8
+    # The boundary faces keep their conditions: walls closed, inlet at its speed.
+    assert float(jnp.abs(new.u[0][0]).max()) == 0.0 and float(jnp.abs(new.u[0][-1]).max()) == 0.0
+    np.testing.assert_allclose(np.asarray(new.u[2][:, :, 0]), 0.3, rtol=1e-12)
+
+
+def test_inlet_outlet_flux_is_conserved():
+    # Plug inflow at z = 0, pressure outlet at z = L, walls around: at steady state the volume
+    # flux through every z-face equals the inlet's, U * A (exact by construction, to CG tolerance).
+    U = 0.05
+    cfg = fluid_only((0.1, 0.1, 0.3), (4, 4, 12), ("wall", "wall", "wall", "wall", "inlet", "outlet"),
+                     mu=1e-3, rho=1000.0, gravity=(0.0, 0.0, -9.81), dt=5e-3, inlet_velocity=U)
+    state, params = cd.init(cfg)
+    final, _ = cd.rollout(cd.make_step(cfg), state, params, n_steps=40, save_every=40)
+    flux = np.asarray(final.fluid.u[2]).sum(axis=(0, 1)) * (0.1 / 4) ** 2
+    np.testing.assert_allclose(flux, U * 0.1 * 0.1, rtol=1e-8)
+    # Hydrostatic pressure is kept: p rises downward by rho g per metre (to the viscous part).
+    p = np.asarray(final.fluid.p).mean(axis=(0, 1))
+    assert np.diff(p).mean() / (0.3 / 12) == pytest.approx(-1000.0 * 9.81, rel=1e-3)
+
+
+def test_constant_eps_projection_matches_jax_cfd():
+    # With eps = 1 in a periodic box our CG projection must agree with jax-cfd's own
+    # (spectral, fast-diagonalization) projection of the same field: the one place where the
+    # two codes solve the same discrete problem. Our face i is jax-cfd's face i - 1.
+    from jax_cfd.base import boundaries, grids, pressure
+
+    n = (8, 6, 4)
+    cfg = fluid_only((1.0, 0.75, 0.5), n, ("periodic",) * 6)
+    lay = fluid.layout(cfg)
+    u = _random_faces(lay, jax.random.PRNGKey(4))
+    ones = jnp.ones(n)
+    q = u
+    rhs = fluid.divergence(lay, q)
+    phi = fluid.solve_pressure(lay, fluid.face_voidage(lay, ones), rhs, 1e-13, 1000)
+    g = fluid.gradient(lay, phi, 0.0)
+    ours = tuple(q[d] - g[d] for d in range(3))
+
+    grid = fluid.jax_cfd_grid(cfg)
+    bc = boundaries.periodic_boundary_conditions(3)
+    v = tuple(grids.GridVariable(grids.GridArray(jnp.roll(u[d], -1, d), grid.cell_faces[d], grid), bc)
+              for d in range(3))
+    theirs = pressure.projection(v, solve=pressure.solve_fast_diag)
+    for d in range(3):
+        np.testing.assert_allclose(np.asarray(jnp.roll(ours[d], -1, d)), np.asarray(theirs[d].array.data),
+                                   atol=1e-9)

@@ -1,0 +1,24 @@
+"""Small helpers shared by the tests (configs are built with the public API)."""
+
+import cfddem_jax as cd
+from cfddem_jax.config import Config, CouplingConfig, DomainConfig, TimeConfig
+
+
+def particles_only(positions, velocities=None, radius=0.01, size=(1.0, 1.0, 1.0), gravity=(0.0, 0.0, -9.81),
+                   dt=1e-3, substeps=10, **updates) -> Config:
+    """A pure-DEM configuration (no fluid forces) in float64."""
+    cfg = Config(name="test", domain=DomainConfig(size=size, cells=(2, 2, 2)),
+                 coupling=CouplingConfig(two_way=False, fluid_forces=False, substeps=substeps),
+                 time=TimeConfig(dt=dt, t_end=1.0), gravity=gravity, precision="float64")
+    base = {"particles.positions": tuple(map(tuple, positions)), "particles.radius": radius}
+    if velocities is not None:
+        base["particles.velocities"] = tuple(map(tuple, velocities))
+    base.update(updates)
+    return cd.with_updates(cfg, base)
+
+
+def run(cfg, n_steps, save_every=None, state=None, params=None):
+    if state is None:
+        state, params = cd.init(cfg)
+    step = cd.make_step(cfg)
+    return cd.rollout(step, state, params, n_steps=n_steps, save_every=save_every or n_steps)
