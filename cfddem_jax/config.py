@@ -280,7 +280,7 @@ def with_updates(cfg: Config, updates) -> Config:
 
     Values that are not strings are used as they are.
     """
-    items = updates.items() if isinstance(updates, dict) else updates
+    items = list(updates.items() if isinstance(updates, dict) else updates)
     sections = {}
     top = {}
     for key, raw in items:
@@ -298,6 +298,10 @@ def with_updates(cfg: Config, updates) -> Config:
                               + ", ".join(k for k in keys(cfg) if k.startswith(sec + ".")))
         current = getattr(sub, name)
         value = _parse_value(key, raw, current) if isinstance(raw, str) else raw
+        if sec == "particles" and name == "count" and cfg.particles.positions is not None \
+                and "particles.positions" not in dict(items):
+            raise ConfigError(key, raw, "this configuration places its particles explicitly "
+                              "(particles.positions); set those instead")
         if sec == "particles" and name == "radius" and cfg.particles.radius_range is not None:
             # An explicit radius means equal spheres.
             sub = dataclasses.replace(sub, radius_range=None)
@@ -387,9 +391,8 @@ def validate(cfg: Config) -> Config:
         raise ConfigError("fluid.cg_maxiter", f.cg_maxiter, "must be an integer >= 1")
 
     p = cfg.particles
-    if p.positions is None:
-        if not isinstance(p.count, int) or isinstance(p.count, bool) or p.count < 0:
-            raise ConfigError("particles.count", p.count, "must be an integer >= 0")
+    if not isinstance(p.count, int) or isinstance(p.count, bool) or p.count < 0:
+        raise ConfigError("particles.count", p.count, "must be an integer >= 0")
     if p.radius_range is not None:
         if not (isinstance(p.radius_range, tuple) and len(p.radius_range) == 2):
             raise ConfigError("particles.radius_range", p.radius_range, "must be (r_min, r_max) in m")

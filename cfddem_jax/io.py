@@ -57,7 +57,9 @@ class Writer:
         if not os.path.isdir(parent):
             raise OutputError(f"output directory {parent} does not exist")
         self.frames = 0
-        self._file = h5py.File(self._write_path, "w", libver="latest")
+        # The default (earliest) file format: no "open for write" flag that would make a killed
+        # run's file unreadable without h5clear.
+        self._file = h5py.File(self._write_path, "w")
         f = self._file
         f.attrs["case"] = cfg.name
         f.attrs["config"] = config_json(cfg)

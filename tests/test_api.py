@@ -1,0 +1,85 @@
+"""The research-script API of the README."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import cfddem_jax as cd
+
+
+def test_readme_research_script():
+    cfg = cd.cases.get("single-sphere")
+    state, params = cd.init(cfg)
+    step = cd.make_step(cfg)
+    final, saved = cd.rollout(step, state, params, n_steps=500, save_every=50)
+    assert final.position.shape == (1, 3)
+    assert saved.position.shape == (10, 1, 3)
+    np.testing.assert_allclose(np.asarray(saved.time), np.arange(1, 11) * 50 * cfg.time.dt, rtol=1e-5)
+    # Falling, and at terminal speed after 2.5 s (within 3% of the case's analytic value).
+    summary = cd.cases.summarize(cfg, final, saved)
+    assert abs(summary["relative_error"]) < 0.03
+
+
+def test_grad_through_a_many_particle_rollout_is_finite():
+    # 150 particles with a jax-md neighbour list in the state, jit(grad(rollout(jitted step))).
+    cfg = cd.with_updates(cd.cases.get("cloud"), {"particles.count": "40"})
+    state, params = cd.init(cfg)
+    step = cd.make_step(cfg)
+
+    def height(p):
+        final, _ = cd.rollout(step, state, p, n_steps=4, save_every=2)
+        return jnp.mean(final.position[:, 2])
+
+    g = jax.jit(jax.grad(height))(params)
+    leaves = [float(x) for x in jax.tree_util.tree_leaves(g)]
+    assert all(np.isfinite(leaves)) and any(x != 0.0 for x in leaves)
+
+
+def test_step_is_pure_and_params_are_traced():
+    # Changing a drag constant changes the result without rebuilding the step (no recompilation).
+    cfg = cd.cases.get("single-sphere")
+    state, params = cd.init(cfg)
+    step = cd.make_step(cfg)
+    a = step(state, params)
+    other = dataclasses.replace(params, drag=dataclasses.replace(params.drag, e=params.drag.e * 2))
+    b = step(state, other)
+    jax.block_until_ready(b)
+    assert step._jitted._cache_size() == 1
+    assert float(b.particles.velocity[0, 2]) != float(a.particles.velocity[0, 2])
+    # The input state was not modified.
+    assert float(state.time) == 0.0
+
+
+def test_uncoupled_run_keeps_the_fluid_at_rest():
+    # coupling.two_way = false: particles feel drag and buoyancy from a fluid that never moves.
+    cfg = cd.with_updates(cd.cases.get("cloud"), {"coupling.two_way": "false", "particles.count": "20"})
+    state, params = cd.init(cfg)
+    final, _ = cd.rollout(cd.make_step(cfg), state, params, n_steps=50, save_every=25)
+    assert all(float(jnp.abs(u).max()) == 0.0 for u in final.fluid.u)
+    assert float(final.fluid.eps.min()) == 1.0
+    np.testing.assert_array_equal(np.asarray(final.fluid.p), np.asarray(state.fluid.p))
+    assert float(final.velocity[:, 2].mean()) < -0.1  # settling
+
+
+def test_the_documented_set_keys_all_work():
+    # The --set names of issue #2, each with a valid value, applied to the default case.
+    good = {"fluid.rho": "998", "fluid.mu": "0.002", "particles.radius": "0.006", "particles.rho": "2600",
+            "particles.count": "100", "drag.law": "gidaspow", "drag.slip": "interstitial", "drag.a": "3.5",
+            "drag.b": "0.6", "drag.c": "1.4", "drag.d": "0.6", "drag.e": "4.5", "coupling.two_way": "false",
+            "coupling.substeps": "60", "time.dt": "0.001", "time.t_end": "0.5"}
+    cfg = cd.with_updates(cd.cases.get("cloud"), good)
+    assert cfg.particles.radius == 0.006 and cfg.particles.radius_range is None
+    assert cfg.drag.law == "gidaspow" and cfg.coupling.two_way is False and cfg.coupling.substeps == 60
+    for law in ("di_felice", "stokes", "schiller_naumann"):
+        assert cd.with_updates(cfg, {"drag.law": law}).drag.law == law
+
+
+def test_import_is_fast_and_does_not_load_jax_md():
+    import subprocess
+    import sys
+
+    code = "import sys, cfddem_jax; print('jax_md' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip() == "False"

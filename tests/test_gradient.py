@@ -1,0 +1,63 @@
+"""Gradients of a coupled rollout with respect to the drag constants (float64)."""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import cfddem_jax as cd
+from cfddem_jax.config import (Config, ContactConfig, CouplingConfig, DomainConfig, FluidConfig, ParticlesConfig,
+                               TimeConfig)
+
+N_STEPS, SUBSTEPS = 10, 20  # 200 DEM substeps over 0.05 s
+
+
+def _config(velocity):
+    # A 5 mm sphere in 1.5 cm cells: eps ~ 0.92 around it, so eps^-chi (and with it the
+    # constant a) matters, and the fluid is two-way coupled.
+    return cd.validate(Config(
+        name="test",
+        domain=DomainConfig(size=(0.045, 0.045, 0.09), cells=(3, 3, 6)),
+        fluid=FluidConfig(rho=1000.0, mu=0.01, cg_tol=1e-13, cg_maxiter=2000),
+        particles=ParticlesConfig(positions=((0.0225, 0.0225, 0.06),), velocities=(velocity,), radius=0.005,
+                                  rho=2500.0),
+        contact=ContactConfig(stiffness=100.0),
+        coupling=CouplingConfig(substeps=SUBSTEPS),
+        time=TimeConfig(dt=5e-3, t_end=1.0), precision="float64"))
+
+
+@functools.lru_cache(maxsize=1)
+def _functions():
+    """loss(params, state) -> final mean height, jitted, and its gradient (compiled once)."""
+    step = cd.make_step(_config((0.0, 0.0, 0.0)))
+
+    def loss(params, state):
+        final, _ = cd.rollout(step, state, params, n_steps=N_STEPS, save_every=2)
+        return jnp.mean(final.position[:, 2])
+
+    return jax.jit(loss), jax.jit(jax.grad(loss))
+
+
+@pytest.mark.parametrize("velocity", [(0.0, 0.0, 0.0), (0.01, 0.0, -0.05)], ids=["zero-slip", "moving"])
+def test_grad_wrt_a_matches_central_difference(velocity):
+    state, params = cd.init(_config(velocity))
+    value, grad_fn = _functions()
+    grad = grad_fn(params, state)
+    h = 1e-4
+    shifted = [dataclasses.replace(params, drag=dataclasses.replace(params.drag, a=params.drag.a + s))
+               for s in (h, -h)]
+    fd = (float(value(shifted[0], state)) - float(value(shifted[1], state))) / (2 * h)
+    assert abs(fd) > 1e-6  # the height really depends on a
+    assert float(grad.drag.a) == pytest.approx(fd, rel=1e-4)
+
+
+def test_all_drag_constant_gradients_finite_at_zero_slip():
+    state, params = cd.init(_config((0.0, 0.0, 0.0)))
+    grad = _functions()[1](params, state)
+    leaves = jax.tree_util.tree_leaves(grad)
+    assert len(leaves) == 5
+    assert all(np.isfinite(float(x)) for x in leaves)
+    assert float(grad.drag.e) != 0.0  # C_D's Stokes-regime constant acts from the first substep
