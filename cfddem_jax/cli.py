@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 
@@ -33,6 +34,10 @@ def _parser():
     return p
 
 
+class _UsageError(Exception):
+    """A malformed argument (reported like a configuration error)."""
+
+
 def _fail(message: str, code: int = 2):
     print(f"cfddem: error: {message}", file=sys.stderr)
     return code
@@ -50,10 +55,6 @@ def _updates(args):
     if args.out is not None:
         updates.append(("output.path", args.out))
     return updates
-
-
-class _UsageError(Exception):
-    pass
 
 
 def cmd_cases(args) -> int:
@@ -80,8 +81,6 @@ def cmd_run(args) -> int:
         cfg = with_updates(cases.get(args.case or cases.DEFAULT), _updates(args))
     except (ConfigError, _UsageError) as err:
         return _fail(str(err))
-    import os
-
     if os.path.exists(cfg.output.path) and not args.force:
         return _fail(f"output file {cfg.output.path} already exists; pass --force to replace it "
                      f"or --out to write elsewhere")

@@ -57,6 +57,11 @@ class ParticleState:
     mass: jax.Array  # (N,) kg
 
 
+def sphere_volume(radius):
+    """4/3 pi r^3 (m^3); works on floats and arrays."""
+    return (4.0 / 3.0) * math.pi * radius**3
+
+
 # ---------------------------------------------------------------------------
 # material constants and time limits (host side)
 
@@ -78,7 +83,7 @@ def effective_moduli(cfg: Config):
 
 def _smallest_mass(cfg: Config):
     r_min, _ = particle_radii_bounds(cfg)
-    return cfg.particles.rho * 4.0 / 3.0 * math.pi * r_min**3, r_min
+    return cfg.particles.rho * sphere_volume(r_min), r_min
 
 
 def contact_time(cfg: Config) -> float:
@@ -211,8 +216,7 @@ def remap_history(old_idx, new_idx, history, n):
 # forces
 
 
-@pytree_dataclass(meta=("model", "periodic", "size", "wall_axes_sides", "k_n", "k_t",
-                        "restitution", "friction", "wall_friction", "e_star", "g_star"))
+@dataclasses.dataclass(frozen=True)
 class ContactModel:
     """Static contact constants (closed over by the step)."""
 
@@ -421,5 +425,5 @@ def initial_state(cfg: Config, dtype, capacity: Optional[int] = None):
     ps = ParticleState(
         position=position, velocity=jnp.asarray(vel, dtype), omega=zeros, force=zeros, drag=zeros, torque=zeros,
         history=jnp.zeros((n, k, 3), dtype), wall_history=jnp.zeros((n, 6, 3), dtype),
-        radius=radius, mass=jnp.asarray(cfg.particles.rho * 4.0 / 3.0 * np.pi * rad**3, dtype))
+        radius=radius, mass=jnp.asarray(cfg.particles.rho * sphere_volume(rad), dtype))
     return ps, nbrs

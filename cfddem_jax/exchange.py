@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from ._pytree import pytree_dataclass
 from ._safe import safe_norm, safe_pow
 from .config import Config
+from .dem import sphere_volume
 
 
 @pytree_dataclass
@@ -183,7 +184,7 @@ def gidaspow(slip, eps, radius, rho, mu, params):
     """
     d = 2.0 * radius
     speed = safe_norm(slip)
-    volume = (4.0 / 3.0) * math.pi * radius**3
+    volume = sphere_volume(radius)
     beta_ergun = 150.0 * (1.0 - eps) * mu / (eps * d**2) + 1.75 * rho * speed / d
     cd_speed = _schiller_naumann_cd_speed(eps * speed, radius, rho, mu) / eps  # C_D(eps Re) |u - v|
     beta_wen_yu = 0.75 * cd_speed * eps * rho / d * eps ** (-2.65)
@@ -192,19 +193,17 @@ def gidaspow(slip, eps, radius, rho, mu, params):
 
 
 DRAG_LAWS: Dict[str, Callable] = {
-    "di_felice": None,  # resolved with the slip convention below
+    "di_felice_superficial": _di_felice("superficial"),
+    "di_felice_interstitial": _di_felice("interstitial"),
     "stokes": stokes,
     "schiller_naumann": schiller_naumann,
     "gidaspow": gidaspow,
 }
-_DI_FELICE = {"superficial": _di_felice("superficial"), "interstitial": _di_felice("interstitial")}
 
 
 def drag_law(name: str, slip_convention: str = "superficial") -> Callable:
-    """The registered drag law ``name`` (``di_felice`` takes the slip convention)."""
-    if name == "di_felice":
-        return _DI_FELICE[slip_convention]
-    return DRAG_LAWS[name]
+    """The registered law ``name``; ``di_felice`` comes in the two slip conventions."""
+    return DRAG_LAWS[f"di_felice_{slip_convention}" if name == "di_felice" else name]
 
 
 def drag_coefficient(cfg: Config, speed: float, params: Params | None = None) -> float:

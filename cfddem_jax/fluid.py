@@ -29,6 +29,7 @@ variable-coefficient projection nor wall-bounded limiter advection
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Tuple
 
@@ -49,7 +50,7 @@ class FluidState:
     eps: jax.Array
 
 
-@pytree_dataclass(meta=("shape", "spacing", "periodic", "kinds", "inlet_velocity", "outlet_pressure"))
+@dataclasses.dataclass(frozen=True)
 class Layout:
     """Static description of the grid and boundaries (hashable, closed over by jit)."""
 

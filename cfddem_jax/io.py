@@ -114,10 +114,12 @@ class Writer:
         self._file = None
         if complete and self._write_path != self.path:
             os.replace(self._write_path, self.path)  # an incomplete forced run leaves the old file alone
+            self._write_path = self.path
 
     @property
     def written_path(self) -> str:
-        return self._write_path if self._file is not None else self.path
+        """Where the frames are: PATH, or PATH.partial for a forced run that did not complete."""
+        return self._write_path
 
     def __enter__(self):
         return self

@@ -23,7 +23,6 @@ by :func:`rollout` and the command line.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Optional
 
 import jax
@@ -141,10 +140,6 @@ class _Static:
         return eps, clamped.astype(jnp.int32)
 
 
-def _volume(radius):
-    return (4.0 / 3.0) * math.pi * radius**3
-
-
 def _escaped(cm: dem.ContactModel, ps: ParticleState):
     out = jnp.zeros((), bool)
     for axis, side in cm.wall_axes_sides:
@@ -174,7 +169,7 @@ def _build_step(s: _Static):
                                       s.cfg.fluid.cg_tol, s.cfg.fluid.cg_maxiter)
             clamped = jnp.zeros((), jnp.int32)
         else:
-            volume = _volume(ps.radius)
+            volume = dem.sphere_volume(ps.radius)
             st0 = s.stencil(ps.position)
             constant = ps.mass[:, None] * jnp.asarray(g, dtype)
             if s.fluid_forces:
@@ -261,23 +256,36 @@ def make_step(cfg: Config) -> Step:
 # initial state
 
 
+def _initial_forces(s: _Static, ps: ParticleState, nbrs, fl: FluidState, params: Params) -> ParticleState:
+    """Contact and drag forces at t = 0, which start the first Verlet half kick."""
+    f_d = jnp.zeros_like(ps.velocity)
+    if s.fluid_forces:
+        u_p, eps_p, _ = s.samples(fl, s.stencil(ps.position))
+        f_d = s.law(u_p - ps.velocity, eps_p, ps.radius, s.rho, s.mu, params)
+    f_c, t_c, hist, whist = dem.contact_forces(s.cm, ps, nbrs, ps.velocity, ps.omega, 0.0)
+    return dataclasses.replace(ps, force=f_c + f_d, drag=f_d, torque=t_c, history=hist, wall_history=whist)
+
+
 def init(cfg: Config, capacity: Optional[int] = None):
     """Initial ``(state, params)`` for a validated configuration (runs outside jit)."""
     validate(cfg)
     dtype = dtype_of(cfg)
     s = _Static(cfg)
     ps, nbrs = dem.initial_state(cfg, dtype, capacity)
-    volume = _volume(ps.radius)
-    eps, _ = s.voidage(ps.position, volume) if ps.position.shape[0] else (jnp.ones(s.lay.shape, dtype), 0)
-    fl = FluidState(u=fluid.initial_velocity(cfg, dtype), p=fluid.hydrostatic_pressure(cfg, dtype), eps=eps)
     params = exchange.params_from_config(cfg, dtype)
-    if ps.position.shape[0]:
-        f_d = jnp.zeros_like(ps.velocity)
-        if s.fluid_forces:
-            u_p, eps_p, _ = s.samples(fl, s.stencil(ps.position))
-            f_d = s.law(u_p - ps.velocity, eps_p, ps.radius, s.rho, s.mu, params)
-        f_c, t_c, hist, whist = dem.contact_forces(s.cm, ps, nbrs, ps.velocity, ps.omega, 0.0)
-        ps = dataclasses.replace(ps, force=f_c + f_d, drag=f_d, torque=t_c, history=hist, wall_history=whist)
+
+    @jax.jit  # one compilation instead of many small eager ones
+    def fields_and_forces(ps, nbrs, params):
+        if ps.position.shape[0]:
+            eps, _ = s.voidage(ps.position, dem.sphere_volume(ps.radius))
+        else:
+            eps = jnp.ones(s.lay.shape, dtype)
+        fl = FluidState(u=fluid.initial_velocity(cfg, dtype), p=fluid.hydrostatic_pressure(cfg, dtype), eps=eps)
+        if ps.position.shape[0]:
+            ps = _initial_forces(s, ps, nbrs, fl, params)
+        return fl, ps
+
+    fl, ps = fields_and_forces(ps, nbrs, params)
     diag = Diagnostics(max_cfl=jnp.zeros((), dtype), eps_clamped=jnp.zeros((), jnp.int32),
                        nonfinite=jnp.zeros((), bool), escaped=jnp.zeros((), bool), overflow=jnp.zeros((), bool))
     state = State(fluid=fl, particles=ps, neighbors=nbrs, time=jnp.zeros((), dtype), diagnostics=diag)
@@ -312,10 +320,9 @@ def _grow_neighbours(step: Step, state: State) -> State:
     nbrs = state.neighbors
     ps = state.particles
     cfg = step.cfg
-    old_k = dem.neighbour_capacity(nbrs)
-    new = dem.allocate_neighbours(cfg, ps.position, np.asarray(ps.radius))
-    extra = max(0, max(int(1.5 * old_k) + 1, dem.neighbour_capacity(new) * 2) - dem.neighbour_capacity(new))
-    new = dem.allocate_neighbours(cfg, ps.position, np.asarray(ps.radius), extra_capacity=extra)
+    # Room for the old capacity (at least 8 slots) on top of what the current packing needs.
+    new = dem.allocate_neighbours(cfg, ps.position, np.asarray(ps.radius),
+                                  extra_capacity=max(8, dem.neighbour_capacity(nbrs)))
     history = dem.remap_history(nbrs.idx, new.idx, ps.history, ps.position.shape[0])
     return dataclasses.replace(state, neighbors=new, particles=dataclasses.replace(ps, history=history))
 

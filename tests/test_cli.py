@@ -27,8 +27,8 @@ def test_cases_lists_one_line_each(capsys):
     code, out, _ = run_cli(["cases"], capsys)
     assert code == 0
     lines = out.strip().splitlines()
-    assert any(l.startswith("cloud ") and "(default)" in l for l in lines)
-    assert any(l.startswith("single-sphere ") for l in lines)
+    assert any(line.startswith("cloud ") and "(default)" in line for line in lines)
+    assert any(line.startswith("single-sphere ") for line in lines)
 
 
 def test_run_json_summary_and_hdf5(tmp_path, capsys):

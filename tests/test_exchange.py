@@ -144,6 +144,9 @@ def test_drag_gradients_are_finite_at_zero_slip(law, slip_kind, eps):
 # momentum exchange in a periodic box
 
 
+PERIODIC = {f: "periodic" for f in ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi")}
+
+
 def _periodic_suspension(kernel, law="di_felice"):
     rng = np.random.default_rng(7)
     n = 24
@@ -151,8 +154,7 @@ def _periodic_suspension(kernel, law="di_felice"):
     vel = rng.uniform(-0.2, 0.2, size=(n, 3))
     cfg = Config(
         name="test",
-        domain=DomainConfig(size=(0.2, 0.2, 0.2), cells=(5, 5, 5), **{f: "periodic" for f in
-                                                                      ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi")}),
+        domain=DomainConfig(size=(0.2, 0.2, 0.2), cells=(5, 5, 5), **PERIODIC),
         fluid=FluidConfig(rho=1000.0, mu=0.01, cg_tol=1e-13, cg_maxiter=2000),
         particles=ParticlesConfig(positions=tuple(map(tuple, pos)), velocities=tuple(map(tuple, vel)),
                                   radius=0.01, rho=2500.0),

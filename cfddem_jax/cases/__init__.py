@@ -6,7 +6,6 @@ from the final state and the saved frames.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Callable, Dict
 
