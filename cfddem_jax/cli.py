@@ -1,4 +1,4 @@
-"""The ``cfddem`` command: ``cases``, ``run``, ``info``.
+"""The ``cfddem`` command: ``cases``, ``run``, ``info``, ``plot``, ``reference``.
 
 Errors in what the user asked for print one line on stderr
 (``cfddem: error: KEY = VALUE: allowed range``) and exit with status 2; a
@@ -20,17 +20,27 @@ def _parser():
     p = argparse.ArgumentParser(prog="cfddem", description="Differentiable CFD-DEM in JAX.")
     sub = p.add_subparsers(dest="command")
     sub.add_parser("cases", help="list the built-in cases")
-    run = sub.add_parser("run", help="run a case and write HDF5 output")
+    run = sub.add_parser("run", help="run a case and write HDF5 output (with an XDMF sidecar)")
     run.add_argument("case", nargs="?", default=None, help="built-in case (default: cloud)")
     run.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config value, e.g. --set fluid.mu=0.01 (repeatable)")
     run.add_argument("--out", default=None, help="output file (default: cfddem-out.h5)")
     run.add_argument("--t-end", type=float, default=None, help="end time in seconds")
+    run.add_argument("--restart", default=None, metavar="FILE.h5",
+                     help="continue the run stored in FILE.h5 from its last frame (the file grows)")
     run.add_argument("--json", action="store_true", help="print the summary as JSON on the last stdout line")
     run.add_argument("--force", action="store_true", help="replace an existing output file")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     info = sub.add_parser("info", help="describe an output file")
     info.add_argument("file")
+    plot = sub.add_parser("plot", help="side view of the particles over the fluid (PNG), or a movie")
+    plot.add_argument("file")
+    plot.add_argument("--time", type=float, default=None, help="time of the frame (default: last)")
+    plot.add_argument("--out", default=None, help="PNG path (default: FILE with .png)")
+    plot.add_argument("--color", default="radius", help="particle colour: radius | speed")
+    plot.add_argument("--background", default="eps", help="fluid field behind: eps | speed")
+    plot.add_argument("--movie", default=None, metavar="OUT.gif|OUT.mp4", help="write every frame as a movie")
+    sub.add_parser("reference", help="print the configuration reference (Markdown)")
     return p
 
 
@@ -72,40 +82,60 @@ def _chunks(n_steps: int, save_every: int):
     return [save_every] * full + ([rest] if rest else [])
 
 
-def cmd_run(args) -> int:
+def _prepare(args):
+    """(cfg, state, params, writer, n_steps) for a new run or a restart; raises on bad input."""
     from . import cases
     from .config import ConfigError, with_updates
-    from .io import OutputError, Writer
+    from .io import OutputError, Writer, read_config, restore_state
+    from .step import init
 
-    try:
+    if args.restart is None:
         cfg = with_updates(cases.get(args.case or cases.DEFAULT), _updates(args))
-    except (ConfigError, _UsageError) as err:
+        if os.path.exists(cfg.output.path) and not args.force:
+            raise OutputError(f"output file {cfg.output.path} already exists; pass --force to replace it "
+                              f"or --out to write elsewhere")
+        state, params = init(cfg)
+        writer = Writer(cfg.output.path, cfg, state, force=args.force)
+        writer.append(state)
+        return cfg, state, params, writer, cfg.n_steps
+    if args.sets or args.out or args.case or args.force:
+        raise _UsageError("--restart continues a file as it was written: only --t-end, --json and --quiet "
+                          "may be given with it")
+    cfg = read_config(args.restart)
+    if args.t_end is not None:
+        cfg = with_updates(cfg, {"time.t_end": args.t_end})
+    cfg = with_updates(cfg, {"output.path": args.restart})
+    state, params = restore_state(args.restart, cfg)
+    remaining = int(round((cfg.time.t_end - float(state.time)) / cfg.time.dt))
+    if remaining < 1:
+        raise ConfigError("time.t_end", cfg.time.t_end,
+                          f"must be later than the file's last frame at t = {float(state.time):.6g} s; "
+                          f"pass --t-end")
+    writer = Writer(args.restart, cfg, state, append=True)
+    writer.update_config(cfg)
+    return cfg, state, params, writer, remaining
+
+
+def cmd_run(args) -> int:
+    from . import cases
+    from .config import ConfigError
+    from .io import OutputError
+
+    wall0 = time.perf_counter()
+    try:
+        cfg, state, params, writer, n_steps = _prepare(args)
+    except (ConfigError, OutputError, _UsageError) as err:
         return _fail(str(err))
-    if os.path.exists(cfg.output.path) and not args.force:
-        return _fail(f"output file {cfg.output.path} already exists; pass --force to replace it "
-                     f"or --out to write elsewhere")
 
     import jax
     from tqdm import tqdm
 
-    from .step import SimulationError, advance_chunk, check, frame_of, init, make_step
+    from .step import SimulationError, advance_chunk, check, frame_of, make_step
 
-    wall0 = time.perf_counter()
-    try:
-        state, params = init(cfg)
-    except ConfigError as err:
-        return _fail(str(err))
     step = make_step(cfg)
-    n_steps = cfg.n_steps
-    try:
-        writer = Writer(cfg.output.path, cfg, state, force=args.force)
-    except OutputError as err:
-        return _fail(str(err))
     frames = [frame_of(state)]
-    writer.append(state)
     bar = tqdm(total=n_steps, unit="step", file=sys.stderr, disable=args.quiet,
                desc=f"{cfg.name}", dynamic_ncols=True)
-    complete = False
     try:
         for n in _chunks(n_steps, cfg.save_every):
             state = advance_chunk(step, state, params, n)
@@ -114,7 +144,6 @@ def cmd_run(args) -> int:
             frames.append(frame_of(state))
             bar.update(n)
             bar.set_postfix_str(f"t={float(state.time):.3f} s", refresh=False)
-        complete = True
     except SimulationError as err:
         bar.close()
         writer.close(complete=False)
@@ -125,9 +154,8 @@ def cmd_run(args) -> int:
         writer.close(complete=False)
         print(f"cfddem: interrupted; {writer.frames} frames kept in {writer.written_path}", file=sys.stderr)
         return 130
-    finally:
-        bar.close()
-    writer.close(complete=complete)
+    bar.close()
+    writer.close(complete=True)
     wall = time.perf_counter() - wall0
 
     stacked = jax.tree_util.tree_map(lambda *xs: jax.numpy.stack(xs), *frames)
@@ -139,7 +167,7 @@ def cmd_run(args) -> int:
         print(f"cfddem: warning: voidage clamped at coupling.eps_floor = {cfg.coupling.eps_floor} in "
               f"{summary['eps_floor_hits']} cell-steps", file=sys.stderr)
     print(f"wrote {writer.frames} frames ({float(state.time):.4g} s simulated, {wall:.1f} s wall) "
-          f"to {cfg.output.path}")
+          f"to {cfg.output.path} (ParaView: {os.path.splitext(cfg.output.path)[0]}.xdmf)")
     if args.json:
         print(json.dumps(_jsonable(summary)))
     else:
@@ -167,12 +195,44 @@ def cmd_info(args) -> int:
     cfg = json.loads(attrs["config"])
     t = data["time"]
     print(f"file: {args.file}")
-    print(f"case: {attrs.get('case')}  cfddem {attrs.get('cfddem_version')}  format {attrs.get('format_version')}")
-    print(f"particles: {len(data['radius'])}  cells: {tuple(cfg['domain']['cells'])}")
+    print(f"case: {attrs.get('case')}  written by cfddem {attrs.get('cfddem_version')} "
+          f"(format {attrs.get('format_version')}, {attrs.get('created')})")
+    print(f"particles: {len(data['radius'])}  radius {data['radius'].min():.4g}..{data['radius'].max():.4g} m"
+          if len(data["radius"]) else "particles: 0")
+    dom = cfg["domain"]
+    print(f"domain: {tuple(dom['size'])} m on {tuple(dom['cells'])} cells, faces "
+          + " ".join(f"{k}={dom[k]}" for k in ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi")))
+    print(f"fluid: rho {cfg['fluid']['rho']} kg/m^3, mu {cfg['fluid']['mu']} Pa s;  drag: {cfg['drag']['law']} "
+          f"({cfg['drag']['slip']});  coupling: two_way={cfg['coupling']['two_way']}, "
+          f"substeps={cfg['coupling']['substeps']}")
     if len(t):
-        print(f"frames: {len(t)}  time: {t[0]:.4g} .. {t[-1]:.4g} s")
+        print(f"frames: {len(t)}  time: {t[0]:.4g} .. {t[-1]:.4g} s  (dt {cfg['time']['dt']} s)")
     else:
         print("frames: 0")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from . import plot
+    from .io import OutputError
+
+    try:
+        if args.movie:
+            out = args.movie
+            plot.movie(args.file, out, color=args.color, background=args.background)
+        else:
+            out = args.out or os.path.splitext(args.file)[0] + ".png"
+            plot.side_view(args.file, time=args.time, color=args.color, background=args.background, out=out)
+    except (OutputError, ValueError) as err:
+        return _fail(str(err))
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_reference(args) -> int:
+    from .config import reference_markdown
+
+    sys.stdout.write(reference_markdown())
     return 0
 
 
@@ -182,7 +242,8 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    handler = {"cases": cmd_cases, "run": cmd_run, "info": cmd_info}[args.command]
+    handler = {"cases": cmd_cases, "run": cmd_run, "info": cmd_info, "plot": cmd_plot,
+               "reference": cmd_reference}[args.command]
     return handler(args)
 
 

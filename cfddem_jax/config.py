@@ -504,3 +504,56 @@ def _check_time_steps(cfg: Config) -> None:
         raise ConfigError("time.dt", cfg.time.dt,
                           f"inlet CFL {u_ref * cfg.time.dt / dx_min:.3g} exceeds fluid.cfl_max = "
                           f"{cfg.fluid.cfl_max}; use time.dt <= {cfg.fluid.cfl_max * dx_min / u_ref:.3g} s")
+
+
+# ---------------------------------------------------------------------------
+# round trip and reference
+
+
+def _tuples(value):
+    if isinstance(value, list):
+        return tuple(_tuples(v) for v in value)
+    return value
+
+
+def from_dict(data: dict) -> Config:
+    """Rebuild a :class:`Config` from ``dataclasses.asdict`` output (e.g. the JSON in a result file)."""
+    kwargs = {}
+    for f in dataclasses.fields(Config):
+        if f.name not in data:
+            continue
+        value = data[f.name]
+        default = getattr(Config(), f.name)
+        if dataclasses.is_dataclass(default):
+            known = {g.name for g in dataclasses.fields(default)}
+            value = type(default)(**{k: _tuples(v) for k, v in value.items() if k in known})
+        else:
+            value = _tuples(value)
+        kwargs[f.name] = value
+    return validate(Config(**kwargs))
+
+
+def reference_markdown() -> str:
+    """The configuration reference (docs/config-reference.md), generated from these dataclasses."""
+    import inspect
+
+    lines = ["# Configuration reference", "",
+             "Generated from `cfddem_jax/config.py` by `cfddem reference > docs/config-reference.md`;",
+             "a test fails when this file and the dataclasses disagree. Every key can be set with",
+             "`cfddem run --set KEY=VALUE` or `cfddem_jax.with_updates(cfg, {KEY: VALUE})`. SI units.", ""]
+    cfg = Config()
+    top = [f for f in dataclasses.fields(cfg) if not dataclasses.is_dataclass(getattr(cfg, f.name))]
+    lines += ["## Top level", "", "| key | default |", "| --- | --- |"]
+    lines += [f"| `{f.name}` | `{getattr(cfg, f.name)!r}` |" for f in top]
+    for f in dataclasses.fields(cfg):
+        section = getattr(cfg, f.name)
+        if not dataclasses.is_dataclass(section):
+            continue
+        doc = inspect.cleandoc(type(section).__doc__ or "")
+        lines += ["", f"## `{f.name}`", "", doc, "", "| key | default |", "| --- | --- |"]
+        lines += [f"| `{f.name}.{g.name}` | `{getattr(section, g.name)!r}` |" for g in dataclasses.fields(section)]
+    lines += ["", "Allowed values: boundary faces " + ", ".join(FACE_KINDS) + "; drag laws " + ", ".join(DRAG_LAWS)
+              + "; slip conventions " + ", ".join(SLIP_CONVENTIONS) + "; contact models " + ", ".join(CONTACT_MODELS)
+              + "; kernels " + ", ".join(KERNELS) + "; advection " + ", ".join(ADVECTION_SCHEMES)
+              + "; precision " + ", ".join(PRECISIONS) + ".", ""]
+    return "\n".join(lines)

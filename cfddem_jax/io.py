@@ -1,21 +1,31 @@
-"""HDF5 output (h5py).
+"""HDF5 output (h5py), its XDMF sidecar for ParaView, checkpoint and restart.
 
-Layout of a run's file::
+Layout of a run's file ``RUN.h5``::
 
-    /time                 (frames,)            s
-    /particles/position   (frames, N, 3)       m
-    /particles/velocity   (frames, N, 3)       m/s
-    /particles/radius     (N,)                 m
-    /fluid/u_x, u_y, u_z  (frames, face shape) m/s   staggered, see cfddem_jax.fluid
-    /fluid/p              (frames, nx, ny, nz) Pa
-    /fluid/eps            (frames, nx, ny, nz) -
+    /time                   (frames,)                s
+    /particles/position     (frames, N, 3)           m
+    /particles/velocity     (frames, N, 3)           m/s
+    /particles/radius       (N,)                     m
+    /particles/size_class   (N,)                     0..3: four equal-width radius bins
+    /fluid/u_x, u_y, u_z    (frames, face shape)     m/s, staggered (see cfddem_jax.fluid)
+    /fluid/p, /fluid/eps    (frames, nx, ny, nz)     Pa, -
+    /display/u              (frames, nz, ny, nx, 3)  m/s, cell-centred, z-y-x order for XDMF
+    /display/p, /display/eps (frames, nz, ny, nx)
+    /checkpoint/...         the full state after the last frame (for --restart)
     attributes: case, config (JSON), cfddem_version, format_version, created
 
-Frames are appended and flushed one by one, ``/time`` last, so the length
-of ``/time`` is the number of complete frames even in a file whose run was
+``RUN.xdmf`` beside it describes every frame as a spatial collection of two
+grids, ``particles`` (poly-vertices with radius, velocity and size_class) and
+``fluid`` (a 3DCoRectMesh with cell data u, p, eps), in one temporal
+collection: ParaView opens it as one time series. It is rewritten after each
+frame, so it only ever names complete frames.
+
+Frames are appended and flushed one by one, ``/time`` last, so the length of
+``/time`` is the number of complete frames even in a file whose run was
 killed. A file that exists is never overwritten unless ``force`` is given;
-then the new run writes beside it (``PATH.partial``) and replaces it only
-when it closes, so a failed forced run leaves the old file intact.
+then the new run writes beside it (``PATH.partial``) and replaces it only when
+it closes, so a failed forced run leaves the old file intact. A restart
+(``append=True``) grows the file it continues.
 """
 
 from __future__ import annotations
@@ -24,38 +34,83 @@ import dataclasses
 import datetime
 import json
 import os
+import xml.etree.ElementTree as ET
 
 import h5py
+import jax
 import numpy as np
 
 FORMAT_VERSION = 1
+SERIES = ("particles/position", "particles/velocity", "fluid/u_x", "fluid/u_y", "fluid/u_z", "fluid/p",
+          "fluid/eps", "display/u", "display/p", "display/eps")
 
 
 class OutputError(RuntimeError):
-    """An output path that cannot be used (exists without --force, not writable)."""
+    """An output path that cannot be used (exists without --force, not a result file, ...)."""
 
 
 def config_json(cfg) -> str:
     return json.dumps(dataclasses.asdict(cfg), sort_keys=True)
 
 
-class Writer:
-    """Append frames of a run to an HDF5 file."""
+def size_classes(radius) -> np.ndarray:
+    """Four equal-width radius bins between the smallest and largest radius (all 0 if equal)."""
+    r = np.asarray(radius, float)
+    if r.size == 0 or np.ptp(r) == 0:
+        return np.zeros(r.shape, np.int32)
+    edges = np.linspace(r.min(), r.max(), 5)[1:-1]
+    return np.digitize(r, edges).astype(np.int32)
 
-    def __init__(self, path: str, cfg, state, force: bool = False):
+
+def _display_fields(state, periodic):
+    """Cell-centred u (z, y, x, 3), p and eps (z, y, x) of a state, for viewers."""
+    from .fluid import face_to_cell
+
+    u = np.stack([np.asarray(face_to_cell(state.fluid.u[d], d, periodic[d])) for d in range(3)], axis=-1)
+    return {"display/u": u.transpose(2, 1, 0, 3), "display/p": np.asarray(state.fluid.p).T,
+            "display/eps": np.asarray(state.fluid.eps).T}
+
+
+def _frame_values(state, periodic):
+    values = {
+        "particles/position": np.asarray(state.particles.position),
+        "particles/velocity": np.asarray(state.particles.velocity),
+        "fluid/u_x": np.asarray(state.fluid.u[0]),
+        "fluid/u_y": np.asarray(state.fluid.u[1]),
+        "fluid/u_z": np.asarray(state.fluid.u[2]),
+        "fluid/p": np.asarray(state.fluid.p),
+        "fluid/eps": np.asarray(state.fluid.eps),
+    }
+    values.update(_display_fields(state, periodic))
+    return values
+
+
+class Writer:
+    """Append frames of a run to an HDF5 file (and keep its XDMF sidecar current)."""
+
+    def __init__(self, path: str, cfg, state, force: bool = False, append: bool = False):
         from . import __version__
 
         self.path = os.fspath(path)
+        self.cfg = cfg
+        self._periodic = cfg.domain.periodic
         exists = os.path.exists(self.path)
+        if append:
+            self._write_path = self.path
+            self._file = _open(self.path, "a")
+            self._series = {name: self._file[name] for name in SERIES}
+            self._time = self._file["time"]
+            self.frames = int(self._time.shape[0])
+            return
         if exists and not force:
             raise OutputError(f"output file {self.path} already exists; pass --force to replace it "
                               f"or --out to write elsewhere")
         if exists and os.path.isdir(self.path):
             raise OutputError(f"output path {self.path} is a directory")
-        self._write_path = self.path + ".partial" if exists else self.path
         parent = os.path.dirname(os.path.abspath(self.path))
         if not os.path.isdir(parent):
             raise OutputError(f"output directory {parent} does not exist")
+        self._write_path = self.path + ".partial" if exists else self.path
         self.frames = 0
         # The default (earliest) file format: no "open for write" flag that would make a killed
         # run's file unreadable without h5clear.
@@ -66,46 +121,39 @@ class Writer:
         f.attrs["cfddem_version"] = __version__
         f.attrs["format_version"] = FORMAT_VERSION
         f.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat()
-        ps = state.particles
-        n = int(ps.position.shape[0])
         dtype = np.asarray(state.fluid.p).dtype
-
-        def series(name, shape):
-            return f.create_dataset(name, shape=(0,) + tuple(shape), maxshape=(None,) + tuple(shape),
-                                    dtype=dtype, chunks=(1,) + tuple(max(1, s) for s in shape))
-
-        self._series = {
-            "particles/position": series("particles/position", (n, 3)),
-            "particles/velocity": series("particles/velocity", (n, 3)),
-            "fluid/u_x": series("fluid/u_x", state.fluid.u[0].shape),
-            "fluid/u_y": series("fluid/u_y", state.fluid.u[1].shape),
-            "fluid/u_z": series("fluid/u_z", state.fluid.u[2].shape),
-            "fluid/p": series("fluid/p", state.fluid.p.shape),
-            "fluid/eps": series("fluid/eps", state.fluid.eps.shape),
-        }
-        f.create_dataset("particles/radius", data=np.asarray(ps.radius))
+        self._series = {}
+        for name, value in _frame_values(state, self._periodic).items():
+            shape = value.shape
+            self._series[name] = f.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
+                                                  chunks=(1,) + tuple(max(1, s) for s in shape))
+        f.create_dataset("particles/radius", data=np.asarray(state.particles.radius))
+        f.create_dataset("particles/size_class", data=size_classes(state.particles.radius))
         self._time = f.create_dataset("time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(256,))
         f.flush()
 
     def append(self, state) -> None:
-        values = {
-            "particles/position": state.particles.position,
-            "particles/velocity": state.particles.velocity,
-            "fluid/u_x": state.fluid.u[0],
-            "fluid/u_y": state.fluid.u[1],
-            "fluid/u_z": state.fluid.u[2],
-            "fluid/p": state.fluid.p,
-            "fluid/eps": state.fluid.eps,
-        }
+        values = _frame_values(state, self._periodic)
         k = self.frames
         for name, ds in self._series.items():
             ds.resize(k + 1, axis=0)
-            ds[k] = np.asarray(values[name])
+            ds[k] = values[name]
+        _write_checkpoint(self._file, state)
         self._file.flush()
         self._time.resize(k + 1, axis=0)
         self._time[k] = float(state.time)
         self._file.flush()
         self.frames = k + 1
+        # The sidecar follows the file being written (PATH.partial.xdmf during a forced rerun).
+        write_xdmf(self._file, self._sidecar(self._write_path), h5_name=os.path.basename(self._write_path))
+
+    def _sidecar(self, h5_path):
+        return _xdmf_path(h5_path) if h5_path == self.path else h5_path + ".xdmf"
+
+    def update_config(self, cfg) -> None:
+        """Record the configuration a restart continues with (its t_end may differ)."""
+        self.cfg = cfg
+        self._file.attrs["config"] = config_json(cfg)
 
     def close(self, complete: bool = True) -> None:
         if self._file is None:
@@ -114,7 +162,12 @@ class Writer:
         self._file = None
         if complete and self._write_path != self.path:
             os.replace(self._write_path, self.path)  # an incomplete forced run leaves the old file alone
+            partial_sidecar = self._sidecar(self._write_path)
             self._write_path = self.path
+            with h5py.File(self.path, "r") as f:
+                write_xdmf(f, self._sidecar(self.path), h5_name=os.path.basename(self.path))
+            if os.path.exists(partial_sidecar):
+                os.remove(partial_sidecar)
 
     @property
     def written_path(self) -> str:
@@ -128,21 +181,157 @@ class Writer:
         self.close(complete=exc_type is None)
 
 
-def read(path: str) -> dict:
-    """The complete frames of a file as numpy arrays, plus its attributes."""
+def _xdmf_path(h5_path: str) -> str:
+    root, _ = os.path.splitext(h5_path)
+    return root + ".xdmf"
+
+
+def _open(path: str, mode: str = "r") -> h5py.File:
     if not os.path.exists(path):
         raise OutputError(f"no such file: {path}")
     try:
-        f = h5py.File(path, "r")
+        f = h5py.File(path, mode)
     except OSError as err:
         raise OutputError(f"{path} is not a readable HDF5 file ({err})") from None
-    with f:
-        if "time" not in f or "format_version" not in f.attrs:
-            raise OutputError(f"{path} is not a cfddem output file")
+    if "time" not in f or "format_version" not in f.attrs:
+        f.close()
+        raise OutputError(f"{path} is not a cfddem output file")
+    if int(f.attrs["format_version"]) != FORMAT_VERSION:
+        version = int(f.attrs["format_version"])
+        f.close()
+        raise OutputError(f"{path} has output format {version}; this cfddem reads format {FORMAT_VERSION}")
+    return f
+
+
+def read(path: str) -> dict:
+    """The complete frames of a file as numpy arrays, plus its attributes."""
+    with _open(path) as f:
         n = f["time"].shape[0]
-        out = {"time": f["time"][:n], "attrs": dict(f.attrs), "radius": f["particles/radius"][:]}
-        for group in ("particles", "fluid"):
-            for name, ds in f[group].items():
-                if name != "radius":
-                    out[f"{group}/{name}"] = ds[:n]
+        out = {"time": f["time"][:n], "attrs": dict(f.attrs), "radius": f["particles/radius"][:],
+               "size_class": f["particles/size_class"][:]}
+        for name in SERIES:
+            out[name] = f[name][:n]
     return out
+
+
+# ---------------------------------------------------------------------------
+# XDMF
+
+
+def _item(parent, text, dims, fmt="XML", number="Float", precision=None):
+    el = ET.SubElement(parent, "DataItem", Dimensions=" ".join(map(str, dims)), Format=fmt, NumberType=number)
+    if precision is not None:
+        el.set("Precision", str(precision))
+    el.text = text
+    return el
+
+
+def _slab(parent, h5_name, dataset, k, frames, shape, precision):
+    """DataItem for frame k of a (frames,) + shape dataset."""
+    rank = 1 + len(shape)
+    slab = ET.SubElement(parent, "DataItem", ItemType="HyperSlab", Dimensions=" ".join(map(str, shape)),
+                         Type="HyperSlab")
+    start = [k] + [0] * len(shape)
+    stride = [1] * rank
+    count = [1] + list(shape)
+    _item(slab, " ".join(map(str, start + stride + count)), (3, rank), number="Int")
+    _item(slab, f"{h5_name}:/{dataset}", (frames,) + tuple(shape), fmt="HDF", precision=precision)
+
+
+def write_xdmf(f: h5py.File, xdmf_path: str, h5_name: str) -> None:
+    """Describe the complete frames of an open result file in an XDMF 2 file."""
+    frames = int(f["time"].shape[0])
+    cfg = json.loads(f.attrs["config"])
+    nx, ny, nz = cfg["domain"]["cells"]
+    dx, dy, dz = (s / n for s, n in zip(cfg["domain"]["size"], cfg["domain"]["cells"]))
+    n = int(f["particles/radius"].shape[0])
+    prec = f["fluid/p"].dtype.itemsize
+    root = ET.Element("Xdmf", Version="2.0")
+    domain = ET.SubElement(root, "Domain")
+    series = ET.SubElement(domain, "Grid", Name="run", GridType="Collection", CollectionType="Temporal")
+    for k, t in enumerate(f["time"][:frames]):
+        frame = ET.SubElement(series, "Grid", Name=f"frame_{k}", GridType="Collection", CollectionType="Spatial")
+        ET.SubElement(frame, "Time", Value=repr(float(t)))
+        part = ET.SubElement(frame, "Grid", Name="particles", GridType="Uniform")
+        ET.SubElement(part, "Topology", TopologyType="Polyvertex", NumberOfElements=str(n), NodesPerElement="1")
+        geo = ET.SubElement(part, "Geometry", GeometryType="XYZ")
+        _slab(geo, h5_name, "particles/position", k, frames, (n, 3), prec)
+        vel = ET.SubElement(part, "Attribute", Name="velocity", AttributeType="Vector", Center="Node")
+        _slab(vel, h5_name, "particles/velocity", k, frames, (n, 3), prec)
+        for name, number in (("radius", "Float"), ("size_class", "Int")):
+            att = ET.SubElement(part, "Attribute", Name=name, AttributeType="Scalar", Center="Node")
+            _item(att, f"{h5_name}:/particles/{name}", (n,), fmt="HDF", number=number,
+                  precision=f[f"particles/{name}"].dtype.itemsize)
+        grid = ET.SubElement(frame, "Grid", Name="fluid", GridType="Uniform")
+        # 3DCoRectMesh lists dimensions, origin and spacing slowest axis first: z, y, x.
+        ET.SubElement(grid, "Topology", TopologyType="3DCoRectMesh", Dimensions=f"{nz + 1} {ny + 1} {nx + 1}")
+        geo = ET.SubElement(grid, "Geometry", GeometryType="ORIGIN_DXDYDZ")
+        _item(geo, "0 0 0", (3,))
+        _item(geo, f"{dz!r} {dy!r} {dx!r}", (3,))
+        for name, kind, shape in (("u", "Vector", (nz, ny, nx, 3)), ("p", "Scalar", (nz, ny, nx)),
+                                  ("eps", "Scalar", (nz, ny, nx))):
+            att = ET.SubElement(grid, "Attribute", Name=name, AttributeType=kind, Center="Cell")
+            _slab(att, h5_name, f"display/{name}", k, frames, shape, prec)
+    ET.indent(root)
+    tmp = xdmf_path + ".tmp"
+    with open(tmp, "w") as out:
+        out.write('<?xml version="1.0" ?>\n<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n')
+        out.write(ET.tostring(root, encoding="unicode"))
+        out.write("\n")
+    os.replace(tmp, xdmf_path)  # never a half-written sidecar
+
+
+# ---------------------------------------------------------------------------
+# checkpoint and restart
+
+
+def _leaf_names(state):
+    paths, _ = jax.tree_util.tree_flatten_with_path(state)
+    return [jax.tree_util.keystr(p).replace("/", "_") or "root" for p, _ in paths]
+
+
+def _write_checkpoint(f: h5py.File, state) -> None:
+    if "checkpoint" in f:
+        del f["checkpoint"]
+    g = f.create_group("checkpoint")
+    for name, leaf in zip(_leaf_names(state), jax.tree_util.tree_leaves(state)):
+        g.create_dataset(name, data=np.asarray(leaf))
+    nbrs = state.neighbors
+    if nbrs is not None:
+        g.attrs["max_occupancy"] = int(nbrs.max_occupancy)
+        g.attrs["cell_list_capacity"] = -1 if nbrs.cell_list_capacity is None else int(nbrs.cell_list_capacity)
+
+
+def read_config(path: str):
+    """The configuration a result file was written with."""
+    from .config import from_dict
+
+    with _open(path) as f:
+        return from_dict(json.loads(f.attrs["config"]))
+
+
+def restore_state(path: str, cfg):
+    """``(state, params)`` exactly as they were after the file's last frame."""
+    import jax.numpy as jnp
+
+    from .step import init
+
+    with _open(path) as f:
+        if "checkpoint" not in f:
+            raise OutputError(f"{path} holds no checkpoint to restart from")
+        g = f["checkpoint"]
+        template, params = init(cfg)
+        names = _leaf_names(template)
+        missing = [n for n in names if n not in g]
+        if missing:
+            raise OutputError(f"{path}: checkpoint lacks {missing[0]} (written by another version?)")
+        leaves = [jnp.asarray(g[n][()]) for n in names]
+        attrs = dict(g.attrs)
+    treedef = jax.tree_util.tree_structure(template)
+    state = jax.tree_util.tree_unflatten(treedef, leaves)
+    if state.neighbors is not None:
+        cap = int(attrs["cell_list_capacity"])
+        nbrs = dataclasses.replace(state.neighbors, max_occupancy=int(attrs["max_occupancy"]),
+                                   cell_list_capacity=None if cap < 0 else cap)
+        state = dataclasses.replace(state, neighbors=nbrs)
+    return state, params
