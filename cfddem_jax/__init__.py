@@ -12,9 +12,9 @@ A research script needs three things::
 from . import cases
 from .config import Config, ConfigError, validate, with_updates
 from .exchange import DragParams, Params
-from .step import Frame, SimulationError, State, init, make_step, rollout
+from .step import Frame, SimulationError, State, check, init, make_step, rollout
 
 __version__ = "0.1.0"
 
 __all__ = ["cases", "Config", "ConfigError", "validate", "with_updates", "DragParams", "Params",
-           "Frame", "SimulationError", "State", "init", "make_step", "rollout", "__version__"]
+           "Frame", "SimulationError", "State", "check", "init", "make_step", "rollout", "__version__"]

@@ -92,7 +92,8 @@ class FluidConfig:
 
 @dataclass(frozen=True)
 class ParticlesConfig:
-    """Spheres: either ``count`` placed at random in ``region`` without overlap,
+    """Spheres: either ``count`` put on random sites of a jittered cubic lattice (spacing
+    2.02 r_max) in ``region``, without overlap,
     or explicit ``positions`` (and optionally ``velocities``/``radii``).
 
     ``radius`` (m) gives equal spheres; ``radius_range`` (m, m) a uniform

@@ -206,6 +206,9 @@ def _open(path: str, mode: str = "r") -> h5py.File:
 def read(path: str) -> dict:
     """The complete frames of a file as numpy arrays, plus its attributes."""
     with _open(path) as f:
+        missing = [name for name in SERIES + ("particles/radius", "particles/size_class") if name not in f]
+        if missing:
+            raise OutputError(f"{path} lacks the dataset /{missing[0]}; it is not a complete cfddem output file")
         n = f["time"].shape[0]
         out = {"time": f["time"][:n], "attrs": dict(f.attrs), "radius": f["particles/radius"][:],
                "size_class": f["particles/size_class"][:]}

@@ -56,7 +56,8 @@ class State:
     fluid: FluidState
     particles: ParticleState
     neighbors: object  # jax_md.partition.NeighborList or None
-    time: jax.Array
+    time: jax.Array  # s, = steps * dt (no round-off drift from summing dt)
+    steps: jax.Array  # fluid steps taken
     diagnostics: Diagnostics
 
     @property
@@ -214,7 +215,9 @@ def _build_step(s: _Static):
             nonfinite=d.nonfinite | _nonfinite(ps.position, ps.velocity, fl_new.p, *fl_new.u),
             escaped=d.escaped | _escaped(s.cm, ps),
             overflow=overflow)
-        return State(fluid=fl_new, particles=ps, neighbors=nbrs, time=state.time + s.dt, diagnostics=diag)
+        steps = state.steps + 1
+        return State(fluid=fl_new, particles=ps, neighbors=nbrs, time=(steps * s.dt).astype(dtype), steps=steps,
+                     diagnostics=diag)
 
     return step
 
@@ -288,7 +291,8 @@ def init(cfg: Config, capacity: Optional[int] = None):
     fl, ps = fields_and_forces(ps, nbrs, params)
     diag = Diagnostics(max_cfl=jnp.zeros((), dtype), eps_clamped=jnp.zeros((), jnp.int32),
                        nonfinite=jnp.zeros((), bool), escaped=jnp.zeros((), bool), overflow=jnp.zeros((), bool))
-    state = State(fluid=fl, particles=ps, neighbors=nbrs, time=jnp.zeros((), dtype), diagnostics=diag)
+    state = State(fluid=fl, particles=ps, neighbors=nbrs, time=jnp.zeros((), dtype), steps=jnp.zeros((), jnp.int32),
+                  diagnostics=diag)
     return state, params
 
 

@@ -1,0 +1,260 @@
+"""Side-view figures and movies of a run's HDF5 output.
+
+The figure is the particle distribution in a side view, in the style of the
+reference paper's Fig. 10: the box seen along +y (x horizontal, z vertical,
+y projected away), every particle drawn as a circle of its true radius in
+data units (nearer particles, smaller y, drawn on top), coloured by radius
+(mm) or speed |v| (m/s), over a fluid field averaged over y: the voidage
+eps (-) or the fluid speed |u| (m/s, face velocities averaged to cell
+centres, then the magnitude averaged over y).
+
+matplotlib is imported inside the functions, so ``import cfddem_jax`` stays
+fast; figures are built with ``matplotlib.figure.Figure`` (Agg rendering),
+so no display is needed and pyplot's state is left alone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from .io import OutputError, read
+
+COLORS = ("radius", "speed")
+BACKGROUNDS = ("eps", "speed")
+DPI = 120
+
+_COLOR_LABEL = {"radius": "particle radius (mm)", "speed": "particle speed |v| (m/s)"}
+_BACKGROUND_LABEL = {"eps": "voidage eps (-), mean over y", "speed": "fluid speed |u| (m/s), mean over y"}
+_BACKGROUND_CMAP = {"eps": "Greys_r", "speed": "Blues"}
+
+
+def _check(name, value, allowed):
+    if value not in allowed:
+        raise ValueError(f"{name} = {value!r}: allowed values are " + ", ".join(repr(a) for a in allowed))
+
+
+def _load(path):
+    data = read(os.fspath(path))
+    if len(data["time"]) == 0:
+        raise OutputError(f"{path} has no complete frames to plot")
+    cfg = json.loads(data["attrs"]["config"])
+    data["size"] = tuple(float(s) for s in cfg["domain"]["size"])
+    data["cells"] = tuple(int(n) for n in cfg["domain"]["cells"])
+    data["name"] = cfg.get("name", data["attrs"].get("case", "?"))
+    return data
+
+
+def _frame_index(times, time):
+    if time is None:
+        return len(times) - 1
+    time = float(time)
+    if not np.isfinite(time):
+        raise ValueError(f"time = {time!r}: expected a finite time in s")
+    return int(np.argmin(np.abs(np.asarray(times, np.float64) - time)))
+
+
+def _background(data, k, background):
+    """The background field of frame k averaged over y, shape (nx, nz)."""
+    if background == "eps":
+        return np.asarray(data["fluid/eps"][k], np.float64).mean(axis=1)
+    # The file's cell-centred copy of u, stored z, y, x for viewers.
+    speed = np.linalg.norm(np.asarray(data["display/u"][k], np.float64), axis=-1).T
+    return speed.mean(axis=1)
+
+
+def _particle_values(data, k, color):
+    if color == "radius":
+        return np.asarray(data["radius"], np.float64) * 1e3
+    return np.linalg.norm(np.asarray(data["particles/velocity"][k], np.float64), axis=-1)
+
+
+def _limits(values, min_span=0.0):
+    """(vmin, vmax) of the finite values, at least min_span wide (10 % of the value if constant)."""
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return 0.0, 1.0
+    lo, hi = float(v.min()), float(v.max())
+    scale = max(abs(lo), abs(hi))
+    want = min_span
+    if want <= 0 and hi - lo <= 1e-9 * scale:
+        want = 0.1 * scale if scale > 0 else 1.0
+    if hi - lo < want:
+        mid = 0.5 * (lo + hi)
+        lo, hi = mid - 0.5 * want, mid + 0.5 * want
+    return lo, hi
+
+
+def _shift(lo, hi, floor, ceil):
+    """Move [lo, hi] inside [floor, ceil] where the data allow it (speeds >= 0, eps <= 1)."""
+    if lo < floor:
+        lo, hi = floor, hi + (floor - lo)
+    if hi > ceil:
+        lo, hi = lo - (hi - ceil), ceil
+    return lo, hi
+
+
+def _background_limits(fields, background):
+    fields = np.asarray(fields, np.float64)
+    if background == "eps":  # at least 0.01 wide, topped at 1 (or the largest value, if above)
+        finite = fields[np.isfinite(fields)]
+        top = max(1.0, float(finite.max())) if finite.size else 1.0
+        return _shift(*_limits(fields, min_span=0.01), -np.inf, top)
+    return _shift(*_limits(fields), 0.0, np.inf)
+
+
+def _particle_limits(values):
+    return _shift(*_limits(values), 0.0, np.inf)
+
+
+def _colorbar(fig, mappable, ax, label):
+    from matplotlib.ticker import ScalarFormatter
+
+    bar = fig.colorbar(mappable, ax=ax, label=label, shrink=0.85, pad=0.03, aspect=30)
+    bar.formatter = ScalarFormatter(useOffset=False)
+    bar.update_ticks()
+    return bar
+
+
+def _title(data, k):
+    """Case name and time, with enough decimals (at least 3) to tell the frames apart."""
+    t = np.asarray(data["time"], np.float64)
+    steps = np.diff(t)
+    steps = steps[steps > 0]
+    decimals = 3 if steps.size == 0 else int(np.clip(np.ceil(-np.log10(steps.min())), 3, 9))
+    return f"{data['name']}: t = {t[k]:.{decimals}f} s"
+
+
+def _draw(ax, data, k, color, background, limits=None):
+    """Draw frame k into ax; returns (image, particle collection) for later updates."""
+    from matplotlib.collections import EllipseCollection
+
+    lx, _, lz = data["size"]
+    field = _background(data, k, background)
+    blo, bhi = limits["background"] if limits else _background_limits(field, background)
+    image = ax.imshow(field.T, origin="lower", extent=(0.0, lx, 0.0, lz), cmap=_BACKGROUND_CMAP[background],
+                      vmin=blo, vmax=bhi, interpolation="nearest", aspect="equal")
+    _colorbar(ax.figure, image, ax, _BACKGROUND_LABEL[background])
+
+    pos = np.asarray(data["particles/position"][k], np.float64)
+    order = np.argsort(-pos[:, 1], kind="stable")
+    values = _particle_values(data, k, color)
+    plo, phi = limits["particles"] if limits else _particle_limits(values)
+    diam = 2.0 * np.asarray(data["radius"], np.float64)[order]
+    particles = EllipseCollection(diam, diam, np.zeros_like(diam), units="xy", offsets=pos[order][:, [0, 2]],
+                                  offset_transform=ax.transData, cmap="viridis", edgecolors="black",
+                                  linewidths=0.3)
+    particles.set_array(values[order])
+    particles.set_clim(plo, phi)
+    ax.add_collection(particles)
+    _colorbar(ax.figure, particles, ax, _COLOR_LABEL[color])
+
+    ax.set_xlim(0.0, lx)
+    ax.set_ylim(0.0, lz)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_title(_title(data, k))
+    return image, particles
+
+
+def _figure(data):
+    from matplotlib.figure import Figure
+
+    lx, _, lz = data["size"]
+    if lz >= lx:  # size of the box in inches, plus room for the title, labels and two colorbars
+        h = 5.5
+        w = max(1.5, h * lx / lz)
+    else:
+        w = 8.0
+        h = max(1.5, w * lz / lx)
+    return Figure(figsize=(w + 3.0, h + 1.2), dpi=DPI, layout="constrained")
+
+
+def side_view(path, time=None, color="radius", background="eps", out=None, ax=None):
+    """Side view (x right, z up, seen along +y) of one frame of an output file.
+
+    path: the HDF5 file written by ``cfddem run``.
+    time: s; the frame whose time is closest is drawn, so a time before the
+        first frame gives the first frame and one after the last gives the
+        last; None (default) gives the last frame.
+    color: ``"radius"`` (particle radius, mm) or ``"speed"`` (|v|, m/s).
+    background: ``"eps"`` (voidage, -) or ``"speed"`` (fluid |u|, m/s),
+        averaged over y.
+    out: if given, the figure is saved there as a PNG (120 dpi) and the path
+        is returned; otherwise the matplotlib Figure is returned.
+    ax: an existing matplotlib Axes to draw into (its figure is returned or
+        saved); by default a new Figure is made.
+
+    Axes are in m with equal aspect. Raises ValueError for an unknown color
+    or background, cfddem_jax.io.OutputError for an unusable file.
+    """
+    _check("color", color, COLORS)
+    _check("background", background, BACKGROUNDS)
+    data = _load(path)
+    k = _frame_index(data["time"], time)
+    if ax is None:
+        fig = _figure(data)
+        ax = fig.add_subplot()
+    else:
+        fig = ax.figure
+    _draw(ax, data, k, color, background)
+    if out is None:
+        return fig
+    out = os.fspath(out)
+    fig.savefig(out, dpi=DPI, format="png")
+    return out
+
+
+def movie(path, out, color="radius", background="eps", fps=10):
+    """Every frame of an output file as a side-view movie (see side_view).
+
+    out: ``.gif`` (written with pillow) or ``.mp4`` (needs ffmpeg on the PATH);
+        another suffix, or .mp4 without ffmpeg, raises ValueError.
+    fps: frames per second of the movie (one file frame per movie frame).
+    Colour scales are fixed over the whole movie (min..max over all frames).
+    Returns out.
+    """
+    from matplotlib import animation
+
+    _check("color", color, COLORS)
+    _check("background", background, BACKGROUNDS)
+    if not fps > 0:
+        raise ValueError(f"fps = {fps!r}: expected a positive number of frames per second")
+    out = os.fspath(out)
+    suffix = os.path.splitext(out)[1].lower()
+    if suffix == ".gif":
+        writer = animation.PillowWriter(fps=fps)
+    elif suffix == ".mp4":
+        if not animation.writers.is_available("ffmpeg"):
+            raise ValueError(f"out = {out!r}: writing '.mp4' needs ffmpeg, which was not found; use '.gif'")
+        writer = animation.FFMpegWriter(fps=fps)
+    else:
+        raise ValueError(f"out = {out!r}: cannot write {suffix or 'files without a suffix'!r} movies; "
+                         f"use '.gif' (or '.mp4' with ffmpeg)")
+
+    data = _load(path)
+    frames = range(len(data["time"]))
+    limits = {"background": _background_limits(np.stack([_background(data, k, background) for k in frames]),
+                                               background),
+              "particles": _particle_limits(np.stack([_particle_values(data, k, color) for k in frames]))}
+    fig = _figure(data)
+    ax = fig.add_subplot()
+    image, particles = _draw(ax, data, 0, color, background, limits)
+    diam = 2.0 * np.asarray(data["radius"], np.float64)
+    with writer.saving(fig, out, dpi=DPI):
+        for k in frames:
+            if k:
+                pos = np.asarray(data["particles/position"][k], np.float64)
+                order = np.argsort(-pos[:, 1], kind="stable")
+                image.set_data(_background(data, k, background).T)
+                particles.set_widths(diam[order])
+                particles.set_heights(diam[order])
+                particles.set_offsets(pos[order][:, [0, 2]])
+                particles.set_array(_particle_values(data, k, color)[order])
+                ax.set_title(_title(data, k))
+            writer.grab_frame()
+    return out

@@ -1,0 +1,162 @@
+"""cfddem_jax.plot: side-view PNGs and movies of a real (short) result file."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cfddem_jax import cli, io, plot
+
+RADIUS = 0.008  # m: the single-sphere case with a sphere large enough to check in pixels
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    path = tmp_path_factory.mktemp("plot") / "sphere.h5"
+    code = cli.main(["run", "single-sphere", "--out", str(path), "--quiet", "--t-end", "0.04",
+                     "--set", f"particles.radius={RADIUS}"])
+    assert code == 0
+    data = io.read(str(path))
+    assert len(data["time"]) == 3  # frames at 0, 0.02, 0.04 s
+    return path, data
+
+
+def _rgba(fig):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba()).astype(float) / 255.0
+
+
+def _pixel(rgba, ax, x, z):
+    """The RGBA colour (0..1) of the rendered pixel at data point (x, z)."""
+    px, py = ax.transData.transform((x, z))
+    return rgba[int(np.rint(rgba.shape[0] - py)), int(np.rint(px))]
+
+
+def _main_axes(fig):
+    return next(a for a in fig.axes if a.get_xlabel() == "x (m)")
+
+
+def test_png_is_a_real_image(result, tmp_path):
+    from matplotlib.image import imread
+
+    path, _ = result
+    out = tmp_path / "side.png"
+    assert plot.side_view(path, out=out) == str(out)
+    with open(out, "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    img = imread(out)
+    assert img.ndim == 3 and img.shape[2] in (3, 4)
+    assert img.shape[0] > 200 and img.shape[1] > 200
+
+
+def test_title_labels_extent_and_colorbars(result):
+    path, data = result
+    fig = plot.side_view(path)
+    ax = _main_axes(fig)
+    assert ax.get_title() == "single-sphere: t = 0.040 s"  # last frame by default
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("x (m)", "z (m)")
+    assert ax.get_aspect() == 1.0
+    (image,) = ax.get_images()
+    assert image.get_extent() == pytest.approx([0.0, 0.08, 0.0, 0.32])
+    np.testing.assert_allclose(image.get_array(), data["fluid/eps"][-1].mean(axis=1).T)  # (nz, nx)
+    labels = {a.get_ylabel() for a in fig.axes if a is not ax}
+    assert labels == {"particle radius (mm)", "voidage eps (-), mean over y"}
+
+
+def test_particle_drawn_at_its_place_with_its_radius(result):
+    path, data = result
+    fig = plot.side_view(path)
+    ax = _main_axes(fig)
+    (particles,) = ax.collections
+    x, _, z = data["particles/position"][-1, 0]
+    np.testing.assert_allclose(particles.get_offsets(), [[x, z]])
+    rgba = _rgba(fig)
+    face = particles.to_rgba(particles.get_array())[0]
+    for dx, dz in [(0, 0), (0.7, 0), (-0.7, 0), (0, 0.7), (0, -0.7)]:
+        np.testing.assert_allclose(_pixel(rgba, ax, x + dx * RADIUS, z + dz * RADIUS), face, atol=0.02)
+    for dx, dz in [(1.5, 0), (-1.5, 0), (0, -1.5)]:
+        assert np.abs(_pixel(rgba, ax, x + dx * RADIUS, z + dz * RADIUS) - face).max() > 0.2
+
+
+def test_color_and_background_speed(result, tmp_path):
+    path, data = result
+    fig = plot.side_view(path, color="speed", background="speed")
+    ax = _main_axes(fig)
+    (particles,) = ax.collections
+    np.testing.assert_allclose(particles.get_array(), np.linalg.norm(data["particles/velocity"][-1], axis=-1))
+    assert particles.get_array()[0] > 0.01  # the sphere is falling
+    speed = ax.get_images()[0].get_array()
+    assert speed.shape == (8, 2) and np.all(speed >= 0)
+    labels = {a.get_ylabel() for a in fig.axes if a is not ax}
+    assert labels == {"particle speed |v| (m/s)", "fluid speed |u| (m/s), mean over y"}
+    assert plot.side_view(path, color="speed", out=tmp_path / "speed.png") == str(tmp_path / "speed.png")
+
+
+@pytest.mark.parametrize("time,frame", [(None, 2), (1e3, 2), (-5.0, 0), (0.021, 1)])
+def test_nearest_frame(result, time, frame):
+    path, data = result
+    ax = _main_axes(plot.side_view(path, time=time))
+    x, _, z = data["particles/position"][frame, 0]
+    np.testing.assert_allclose(ax.collections[0].get_offsets(), [[x, z]])
+    assert ax.get_title() == f"single-sphere: t = {data['time'][frame]:.3f} s"
+
+
+def test_draws_into_a_given_axes(result):
+    from matplotlib.figure import Figure
+
+    path, _ = result
+    fig = Figure()
+    ax = fig.add_subplot()
+    assert plot.side_view(path, ax=ax) is fig
+    assert ax.get_title().startswith("single-sphere")
+
+
+@pytest.mark.parametrize("kwargs, name", [({"color": "mass"}, "color"), ({"background": "p"}, "background")])
+def test_bad_choice_names_the_argument(result, kwargs, name):
+    path, _ = result
+    with pytest.raises(ValueError, match=name) as err:
+        plot.side_view(path, **kwargs)
+    for allowed in (plot.COLORS if name == "color" else plot.BACKGROUNDS):
+        assert repr(allowed) in str(err.value)
+    with pytest.raises(ValueError, match=name):
+        plot.movie(path, "unused.gif", **kwargs)
+
+
+def test_gif_has_every_frame(result, tmp_path):
+    from PIL import Image
+
+    path, data = result
+    out = tmp_path / "movie.gif"
+    assert plot.movie(path, out, color="speed", fps=5) == str(out)
+    with Image.open(out) as gif:
+        assert gif.format == "GIF"
+        assert gif.n_frames == len(data["time"])
+
+
+def test_movie_formats_it_cannot_write(result, tmp_path, monkeypatch):
+    from matplotlib import animation
+
+    path, _ = result
+    with pytest.raises(ValueError, match=r"'\.avi'"):
+        plot.movie(path, tmp_path / "movie.avi")
+    monkeypatch.setattr(animation.writers, "is_available", lambda name: False)
+    with pytest.raises(ValueError, match=r"'\.mp4'.*ffmpeg"):
+        plot.movie(path, tmp_path / "movie.mp4")
+    assert not (tmp_path / "movie.mp4").exists()
+
+
+def test_not_a_result_file(tmp_path):
+    with pytest.raises(io.OutputError):
+        plot.side_view(tmp_path / "missing.h5")
+
+
+def test_import_does_not_load_matplotlib():
+    code = "import sys, cfddem_jax, cfddem_jax.plot; print(json.dumps('matplotlib' in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", "import json; " + code], capture_output=True, text=True,
+                         check=True).stdout
+    assert json.loads(out) is False

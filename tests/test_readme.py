@@ -1,0 +1,18 @@
+"""The README's research-script example runs as written."""
+
+import os
+import re
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_readme_python_example_runs(capsys):
+    with open(os.path.join(ROOT, "README.md")) as f:
+        blocks = re.findall(r"```python\n(.*?)```", f.read(), flags=re.S)
+    assert blocks, "README has no python example"
+    namespace = {}
+    exec(compile(blocks[0], "README.md", "exec"), namespace)
+    final, saved = namespace["final"], namespace["saved"]
+    assert final.position.shape == (1, 3) and saved.position.shape == (10, 1, 3)
+    out = capsys.readouterr().out
+    assert out.strip()  # it printed the positions and the gradient
