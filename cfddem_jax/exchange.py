@@ -206,29 +206,42 @@ def drag_law(name: str, slip_convention: str = "superficial") -> Callable:
     return DRAG_LAWS[f"di_felice_{slip_convention}" if name == "di_felice" else name]
 
 
+def _drag_along_slip(cfg: Config, slip: float, eps: float, params: Params | None) -> float:
+    """Magnitude of the configured law's drag for a slip ``slip`` (m/s) along z at voidage ``eps`` (N)."""
+    dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    params = params or params_from_config(cfg, dtype)
+    law = drag_law(cfg.drag.law, cfg.drag.slip)
+    f = law(jnp.array([[0.0, 0.0, slip]], dtype), jnp.array([eps], dtype), jnp.array([cfg.particles.radius], dtype),
+            cfg.fluid.rho, cfg.fluid.mu, params)
+    return float(f[0, 2])
+
+
 def drag_coefficient(cfg: Config, speed: float, params: Params | None = None) -> float:
     """C_D of a single sphere (eps = 1) at ``speed`` (m/s) for the configured law (host side)."""
     r = float(cfg.particles.radius)
-    params = params or params_from_config(cfg, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
-    law = drag_law(cfg.drag.law, cfg.drag.slip)
-    f = law(jnp.array([[0.0, 0.0, speed]]), jnp.array([1.0]), jnp.array([r]),
-            cfg.fluid.rho, cfg.fluid.mu, params)
-    return float(f[0, 2]) / (0.5 * cfg.fluid.rho * math.pi * r**2 * speed**2)
+    return _drag_along_slip(cfg, speed, 1.0, params) / (0.5 * cfg.fluid.rho * math.pi * r**2 * speed**2)
 
 
-def terminal_velocity(cfg: Config, params: Params | None = None, iterations: int = 200) -> float:
-    """Single-sphere terminal speed v_t = sqrt(4 g D (rho_p - rho_f) / (3 rho_f C_D(Re))) (m/s).
+def settling_velocity(cfg: Config, eps: float = 1.0, params: Params | None = None, iterations: int = 200) -> float:
+    """Steady settling speed u (m/s) of a uniform suspension at voidage ``eps`` in a closed vessel.
 
-    Solved by bisection on the force balance with the configured law's C_D.
+    With no net volume flux the fluid rises at (1 - eps) u / eps, so the slip is u / eps, and
+    the pressure gradient carries the mixture's weight, so drag balances eps V g (rho_p - rho_f):
+
+        F_drag(slip = u / eps, eps) = eps V g (rho_p - rho_f).
+
+    At eps = 1 this is the single-sphere terminal velocity,
+    v_t = sqrt(4 g D (rho_p - rho_f) / (3 rho_f C_D(Re))). Solved by bisection with the
+    configured law (and convention), so it is the prediction of the model, whatever the closure.
     """
     g = math.sqrt(sum(x * x for x in cfg.gravity))
-    d = 2.0 * cfg.particles.radius
-    rho_f, rho_p = cfg.fluid.rho, cfg.particles.rho
+    r = cfg.particles.radius
+    weight = eps * sphere_volume(r) * g * abs(cfg.particles.rho - cfg.fluid.rho)
 
-    def residual(v):
-        return v - math.sqrt(4.0 * g * d * abs(rho_p - rho_f) / (3.0 * rho_f * drag_coefficient(cfg, v, params)))
+    def residual(u):
+        return _drag_along_slip(cfg, u / eps, eps, params) - weight
 
-    lo, hi = 1e-12, 1.0
+    lo, hi = 0.0, 1.0
     while residual(hi) < 0:
         hi *= 2.0
     for _ in range(iterations):
@@ -237,6 +250,11 @@ def terminal_velocity(cfg: Config, params: Params | None = None, iterations: int
             lo = mid
         else:
             hi = mid
-        if hi - lo < 1e-13 * hi:
+        if hi - lo < 1e-12 * hi:
             break
     return 0.5 * (lo + hi)
+
+
+def terminal_velocity(cfg: Config, params: Params | None = None) -> float:
+    """Single-sphere terminal speed (m/s) with the configured drag law: ``settling_velocity`` at eps = 1."""
+    return settling_velocity(cfg, 1.0, params)

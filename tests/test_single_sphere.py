@@ -36,3 +36,20 @@ def test_terminal_velocity_within_three_percent(mu, t_end, re_target):
     assert summary["reynolds"] == pytest.approx(re_target, rel=0.3)
     assert not summary["reached_floor"]
     assert final.position.dtype == np.float32
+
+
+def test_hindered_settling_case_reports_its_keys():
+    # Reduced size; the validation against the model's force balance belongs to the validation
+    # issue. Here: the summary exists and is physical (hindered, so slower than one sphere).
+    cfg = cd.with_updates(cd.cases.get("hindered-settling"), {
+        "domain.size": (0.5, 0.5, 1.0), "domain.cells": (5, 5, 10), "particles.count": 400, "time.t_end": 0.6})
+    state, params = cd.init(cfg)
+    final, frames = cd.rollout(cd.make_step(cfg), state, params, n_steps=cfg.n_steps, save_every=cfg.save_every)
+    s = cd.cases.summarize(cfg, final, frames)
+    u0 = analytic_terminal_velocity(0.03, 2500.0, 1000.0, 1.0)
+    assert s["terminal_velocity_single"] == pytest.approx(u0, rel=1e-6)
+    assert s["reynolds"] == pytest.approx(2 * 1000.0 * 0.03 * u0 / 1.0, rel=1e-6)
+    assert s["measurement_frames"] >= 3
+    assert 0.5 < s["voidage"] < 1.0
+    assert 0.0 < s["settling_velocity"] < u0
+    assert 0.0 < s["force_balance_settling_velocity"] < u0

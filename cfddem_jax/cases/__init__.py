@@ -153,3 +153,78 @@ def _single_sphere_summary(cfg: Config, final, frames) -> dict:
 
 register(Case("single-sphere", "one glass sphere (r = 1 mm) released from rest in still fluid, Re about 10",
               _single_sphere, _single_sphere_summary))
+
+
+# ---------------------------------------------------------------------------
+# hindered settling (the reference paper's case 4)
+
+
+def _hindered_settling() -> Config:
+    # 1 x 1 x 2 m closed box, mu = 1 Pa s, rho_p = 2500, r = 3 cm (u_t0 = 0.83 m/s, Re = 50 with the
+    # Di Felice C_D). Cells of 10 cm (3.3 r) keep the kernel's voidage smooth at the particle scale.
+    return Config(
+        name="hindered-settling",
+        domain=DomainConfig(size=(1.0, 1.0, 2.0), cells=(10, 10, 20)),
+        fluid=FluidConfig(rho=1000.0, mu=1.0),
+        particles=ParticlesConfig(count=3000, radius=0.03, rho=2500.0, seed=2),
+        contact=ContactConfig(model="linear", stiffness=1.0e5, restitution=0.3, friction=0.3),
+        coupling=CouplingConfig(two_way=True, substeps=60),
+        time=TimeConfig(dt=1.0e-2, t_end=1.0),
+        output=OutputConfig(interval=0.05),
+    )
+
+
+def hindered_settling_measurement(cfg: Config, frames) -> dict:
+    """Mean settling speed of the suspension's uniform zone, between the bed and the top front.
+
+    Particles start spread over the box up to a height H0 (the highest centre in the frames).
+    In each frame the top front z_top is the suspension's 95th height percentile, and the
+    uniform zone is 0.3 H0 < z < z_top - 0.1 H0 (the bed grows from the floor far more slowly
+    than the front descends). Frames count once the acceleration is over
+    (t >= 2.5 u_t0 / g', g' = g (1 - rho_f / rho_p)) and while the zone is at least 0.1 H0
+    thick. The voidage is the fluid's eps averaged over the zone's cells in the same frames.
+    """
+    from ..exchange import terminal_velocity
+
+    z = np.asarray(frames.position)[:, :, 2]
+    vz = np.asarray(frames.velocity)[:, :, 2]
+    t = np.asarray(frames.time)
+    eps = np.asarray(frames.eps)
+    h0 = float(z.max())  # the initial top (frames from rollout start after the first chunk)
+    u0 = terminal_velocity(cfg)
+    g = abs(cfg.gravity[2]) * (1.0 - cfg.fluid.rho / cfg.particles.rho)
+    lower = 0.3 * h0
+    upper = np.percentile(z, 95, axis=1) - 0.1 * h0
+    use = (t >= 2.5 * u0 / g) & (upper - lower >= 0.1 * h0)
+    nz = cfg.domain.cells[2]
+    zc = (np.arange(nz) + 0.5) * cfg.domain.size[2] / nz
+    speeds, voids = [], []
+    for k in np.nonzero(use)[0]:
+        zone = (z[k] > lower) & (z[k] < upper[k])
+        cells = (zc > lower) & (zc < upper[k])
+        if zone.any() and cells.any():
+            speeds.append(-vz[k][zone].mean())
+            voids.append(eps[k][:, :, cells].mean())
+    if not speeds:
+        return {"settling_velocity": float("nan"), "voidage": float("nan"), "measurement_frames": 0}
+    return {"settling_velocity": float(np.mean(speeds)), "voidage": float(np.mean(voids)),
+            "measurement_frames": len(speeds),
+            "measurement_window": [float(t[use][0]), float(t[use][-1])]}
+
+
+def _hindered_settling_summary(cfg: Config, final, frames) -> dict:
+    from ..exchange import settling_velocity, terminal_velocity
+
+    out = hindered_settling_measurement(cfg, frames)
+    u0 = terminal_velocity(cfg)
+    out["terminal_velocity_single"] = u0
+    out["reynolds"] = 2.0 * cfg.fluid.rho * cfg.particles.radius * u0 / cfg.fluid.mu
+    if np.isfinite(out["voidage"]):
+        # What the model itself predicts for a uniform suspension at the measured voidage.
+        out["force_balance_settling_velocity"] = settling_velocity(cfg, out["voidage"])
+    return out
+
+
+register(Case("hindered-settling", "spheres (r = 3 cm) settling in a 1 x 1 x 2 m box of viscous fluid (mu = 1 Pa s), "
+              "Re about 50; --set particles.count=N sets the voidage", _hindered_settling,
+              _hindered_settling_summary))
