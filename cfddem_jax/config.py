@@ -479,21 +479,17 @@ def _check_time_steps(cfg: Config) -> None:
 
     n = particle_count(cfg)
     if n > 0:
-        t_c = dem.contact_time(cfg)
-        limit = t_c / cfg.contact.dt_factor
-        if cfg.dt_dem > limit * (1 + 1e-12):
-            need = math.ceil(cfg.time.dt / limit)
-            raise ConfigError(
-                "coupling.substeps", cfg.coupling.substeps,
-                f"DEM step time.dt/substeps = {cfg.dt_dem:.3g} s exceeds the contact-time limit "
-                f"t_c/{cfg.contact.dt_factor:g} = {limit:.3g} s; use substeps >= {need} or a smaller time.dt")
-        tau = dem.drag_relaxation_time(cfg)
-        if cfg.coupling.fluid_forces and cfg.dt_dem > tau:
-            need = math.ceil(cfg.time.dt / tau)
-            raise ConfigError(
-                "coupling.substeps", cfg.coupling.substeps,
-                f"DEM step {cfg.dt_dem:.3g} s exceeds the Stokes drag relaxation time of the smallest "
-                f"particle {tau:.3g} s (explicit drag would be unstable); use substeps >= {need}")
+        limits = [(dem.contact_time(cfg) / cfg.contact.dt_factor,
+                   f"the contact-time limit t_c/{cfg.contact.dt_factor:g}")]
+        if cfg.coupling.fluid_forces:
+            limits.append((dem.drag_relaxation_time(cfg), "the Stokes drag relaxation time of the smallest "
+                           "particle (explicit drag would be unstable)"))
+        for limit, what in limits:
+            if cfg.dt_dem > limit * (1 + 1e-12):
+                raise ConfigError(
+                    "coupling.substeps", cfg.coupling.substeps,
+                    f"DEM step time.dt/substeps = {cfg.dt_dem:.3g} s exceeds {what} = {limit:.3g} s; "
+                    f"use substeps >= {math.ceil(cfg.time.dt / limit)} or a smaller time.dt")
     dt_visc = fluid.viscous_time_step_limit(cfg)
     if cfg.time.dt > dt_visc:
         raise ConfigError("time.dt", cfg.time.dt,

@@ -294,11 +294,17 @@ def _leaf_names(state):
 
 
 def _write_checkpoint(f: h5py.File, state) -> None:
-    if "checkpoint" in f:
-        del f["checkpoint"]
-    g = f.create_group("checkpoint")
+    # Overwritten in place: HDF5 does not reclaim the space of deleted datasets, so they are
+    # only recreated when a shape changes (a regrown neighbour list).
+    g = f.require_group("checkpoint")
     for name, leaf in zip(_leaf_names(state), jax.tree_util.tree_leaves(state)):
-        g.create_dataset(name, data=np.asarray(leaf))
+        value = np.asarray(leaf)
+        if name in g and (g[name].shape != value.shape or g[name].dtype != value.dtype):
+            del g[name]
+        if name in g:
+            g[name][...] = value
+        else:
+            g.create_dataset(name, data=value)
     nbrs = state.neighbors
     if nbrs is not None:
         g.attrs["max_occupancy"] = int(nbrs.max_occupancy)

@@ -132,12 +132,9 @@ class _Static:
         return (exchange.interpolate(st, self.cell_vector(fl.u)), exchange.interpolate(st, fl.eps),
                 exchange.interpolate(st, self.cell_vector(grad_p)))
 
-    def voidage(self, position, volume):
-        lay = self.lay
-        if not self.two_way:
-            return jnp.ones(lay.shape, position.dtype), jnp.zeros((), jnp.int32)
-        eps, clamped = exchange.voidage(self.stencil(position), volume, lay.shape, self.dv,
-                                        self.cfg.coupling.eps_floor)
+    def voidage(self, st, volume):
+        """Clamped voidage of particles with kernel ``st`` and the number of clamped cells."""
+        eps, clamped = exchange.voidage(st, volume, self.lay.shape, self.dv, self.cfg.coupling.eps_floor)
         return eps, clamped.astype(jnp.int32)
 
 
@@ -193,18 +190,20 @@ def _build_step(s: _Static):
             init = (ps, nbrs, jnp.zeros_like(ps.velocity), ps.drag)
             (ps, nbrs, impulse, _), _ = lax.scan(body, init, None, length=s.n_sub)
 
-            eps_new, clamped = s.voidage(ps.position, volume)
             if s.two_way:
+                st1 = s.stencil(ps.position)
+                eps_new, clamped = s.voidage(st1, volume)
                 f_cell = -exchange.deposit(st0, impulse, lay.shape) / (s.dt * s.dv)
                 force = tuple(fluid.cell_to_face(f_cell[..., d], d, lay.periodic[d]) for d in range(3))
                 fl_new, phi = fluid.advance(lay, fl, eps_new, force, s.dt, s.rho, s.mu, g,
                                             s.cfg.fluid.advection, s.cfg.fluid.cg_tol, s.cfg.fluid.cg_maxiter)
                 g_phi = fluid.gradient(lay, phi, 0.0, fixed_faces="extrapolate")
-                kick = exchange.interpolate(s.stencil(ps.position), s.cell_vector(g_phi))
+                kick = exchange.interpolate(st1, s.cell_vector(g_phi))
                 dv = -s.dt * s.rho * volume[:, None] * kick / ps.mass[:, None]
                 ps = dataclasses.replace(ps, velocity=ps.velocity + dv)
             else:
-                fl_new = fl
+                fl_new = fl  # at rest, eps = 1, hydrostatic: the uncoupled fluid never changes
+                clamped = jnp.zeros((), jnp.int32)
         d = state.diagnostics
         overflow = d.overflow
         if nbrs is not None:
@@ -279,8 +278,8 @@ def init(cfg: Config, capacity: Optional[int] = None):
 
     @jax.jit  # one compilation instead of many small eager ones
     def fields_and_forces(ps, nbrs, params):
-        if ps.position.shape[0]:
-            eps, _ = s.voidage(ps.position, dem.sphere_volume(ps.radius))
+        if ps.position.shape[0] and s.two_way:
+            eps, _ = s.voidage(s.stencil(ps.position), dem.sphere_volume(ps.radius))
         else:
             eps = jnp.ones(s.lay.shape, dtype)
         fl = FluidState(u=fluid.initial_velocity(cfg, dtype), p=fluid.hydrostatic_pressure(cfg, dtype), eps=eps)
