@@ -90,7 +90,9 @@ def _prepare(args):
     from .step import init
 
     if args.restart is None:
-        cfg = with_updates(cases.get(args.case or cases.DEFAULT), _updates(args))
+        name = args.case or cases.DEFAULT
+        params, updates = cases.split_parameters(name, _updates(args))
+        cfg = with_updates(cases.get(name, params), updates)
         if os.path.exists(cfg.output.path) and not args.force:
             raise OutputError(f"output file {cfg.output.path} already exists; pass --force to replace it "
                               f"or --out to write elsewhere")

@@ -28,6 +28,7 @@ CONTACT_MODELS = ("linear", "hertz")
 KERNELS = ("trilinear", "centroid")
 ADVECTION_SCHEMES = ("upwind", "central")
 PRECISIONS = ("float32", "float64")
+BCC_MAX_SOLID_FRACTION = 0.68  # sqrt(3) pi / 8 = 0.6802 when neighbours touch
 
 
 class ConfigError(ValueError):
@@ -48,6 +49,8 @@ class DomainConfig:
     DEM plane wall), ``inlet`` (fluid enters normal to the face at
     ``inlet_velocity``, m/s; a DEM wall) or ``outlet`` (pressure
     ``outlet_pressure`` in Pa, zero-gradient velocity; a DEM wall).
+    ``pressure_difference`` (Pa) imposes a mean pressure drop over the box's length along a
+    periodic z axis, driving flow towards +z (a body force dp/L on fluid and particles).
     """
 
     size: Tuple[float, float, float] = (0.4, 0.4, 0.8)
@@ -60,6 +63,7 @@ class DomainConfig:
     z_hi: str = "wall"
     inlet_velocity: float = 0.0
     outlet_pressure: float = 0.0
+    pressure_difference: float = 0.0
 
     def face(self, axis: int, side: int) -> str:
         return getattr(self, FACE_NAMES[2 * axis + side])
@@ -98,6 +102,10 @@ class ParticlesConfig:
 
     ``radius`` (m) gives equal spheres; ``radius_range`` (m, m) a uniform
     distribution of radii instead. ``rho`` is the solid density (kg/m^3).
+    ``packing = "bcc"`` instead fills ``region`` with a body-centred cubic lattice of equal
+    spheres at ``solid_fraction`` (at most 0.68; ``count`` is then ignored), its first site at
+    the region's lower corner. ``fixed`` holds every particle in place (a fixed bed): no DEM
+    motion, the fluid still feels their drag.
     """
 
     count: int = 200
@@ -109,6 +117,9 @@ class ParticlesConfig:
     velocities: Optional[Tuple[Tuple[float, float, float], ...]] = None
     radii: Optional[Tuple[float, ...]] = None
     seed: int = 0
+    packing: str = "random"
+    solid_fraction: float = 0.5
+    fixed: bool = False
 
 
 @dataclass(frozen=True)
@@ -381,6 +392,11 @@ def validate(cfg: Config) -> Config:
                           "an inlet needs an outlet face somewhere to let the fluid out")
     _in_range("domain.inlet_velocity", d.inlet_velocity, -1e3, 1e3)
     _in_range("domain.outlet_pressure", d.outlet_pressure, -1e12, 1e12)
+    _in_range("domain.pressure_difference", d.pressure_difference, -1e12, 1e12)
+    if d.pressure_difference != 0.0 and not d.periodic[2]:
+        raise ConfigError("domain.pressure_difference", d.pressure_difference,
+                          "needs periodic z faces (domain.z_lo = domain.z_hi = periodic); use an inlet and an "
+                          "outlet otherwise")
 
     f = cfg.fluid
     _positive("fluid.rho", f.rho, "kg/m^3")
@@ -420,6 +436,11 @@ def validate(cfg: Config) -> Config:
                 if not (0.0 <= x[axis] <= d.size[axis]):
                     raise ConfigError("particles.positions", f"particle {i} at {tuple(x)}",
                                       f"must lie inside the domain [0, {d.size[axis]}] along axis {'xyz'[axis]}")
+    _choice("particles.packing", p.packing, ("random", "bcc"))
+    if p.packing == "bcc":
+        _in_range("particles.solid_fraction", p.solid_fraction, 0.0, BCC_MAX_SOLID_FRACTION, lo_open=True)
+    if not isinstance(p.fixed, bool):
+        raise ConfigError("particles.fixed", p.fixed, "must be true or false")
     if p.region is not None:
         lo, hi = p.region
         for axis in range(3):
@@ -477,8 +498,8 @@ def _check_time_steps(cfg: Config) -> None:
     """Stability limits known before the run starts (the run checks CFL too)."""
     from . import dem, fluid  # formulas live there
 
-    n = particle_count(cfg)
-    if n > 0:
+    n = particle_count(cfg) if cfg.particles.packing == "random" else 1
+    if n > 0 and not cfg.particles.fixed:  # a fixed bed has no contacts to resolve
         limits = [(dem.contact_time(cfg) / cfg.contact.dt_factor,
                    f"the contact-time limit t_c/{cfg.contact.dt_factor:g}")]
         if cfg.coupling.fluid_forces:

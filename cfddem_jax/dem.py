@@ -127,6 +127,9 @@ def initial_particles(cfg: Config):
         else:
             rad = np.full(n, p.radius)
         return pos, vel, rad
+    if p.packing == "bcc":
+        pos = bcc_sites(cfg)
+        return pos, np.zeros_like(pos), np.full(len(pos), p.radius)
     n = p.count
     rng = np.random.default_rng(p.seed)
     if p.radius_range is not None:
@@ -158,6 +161,27 @@ def initial_particles(cfg: Config):
     slack = 0.5 * (gap - 2.0 * rad)[:, None] * 0.9
     chosen = chosen + rng.uniform(-1.0, 1.0, size=(n, 3)) * slack
     return chosen, np.zeros((n, 3)), rad
+
+
+def bcc_lattice_constant(radius: float, solid_fraction: float) -> float:
+    """Cube side a of a body-centred cubic lattice (2 spheres per a^3) at ``solid_fraction`` (m)."""
+    return (2.0 * sphere_volume(radius) / solid_fraction) ** (1.0 / 3.0)
+
+
+def bcc_sites(cfg: Config):
+    """Centres of a BCC lattice filling ``particles.region`` (whole box if None), numpy (N, 3).
+
+    Corner sites at lo + a (i + 1/4), body centres shifted by a/2, so a region that is a whole
+    number of lattice cells holds exactly 2 spheres per a^3 and repeats across periodic faces.
+    """
+    p = cfg.particles
+    a = bcc_lattice_constant(p.radius, p.solid_fraction)
+    lo, hi = (np.zeros(3), np.asarray(cfg.domain.size, float)) if p.region is None else \
+        (np.asarray(p.region[0], float), np.asarray(p.region[1], float))
+    m = np.floor((hi - lo) / a + 1e-9).astype(int)
+    grid = np.stack(np.meshgrid(*(np.arange(k) for k in m), indexing="ij"), -1).reshape(-1, 3)
+    corners = lo + a * (grid + 0.25)
+    return np.concatenate([corners, corners + 0.5 * a])
 
 
 # ---------------------------------------------------------------------------
@@ -416,7 +440,7 @@ def initial_state(cfg: Config, dtype, capacity: Optional[int] = None):
     position = jnp.asarray(pos, dtype)
     radius = jnp.asarray(rad, dtype)
     nbrs = None
-    if n >= 2:
+    if n >= 2 and not cfg.particles.fixed:  # a fixed bed needs no contact search
         nbrs = allocate_neighbours(cfg, position, rad)
         if capacity is not None and capacity > neighbour_capacity(nbrs):
             nbrs = allocate_neighbours(cfg, position, rad, extra_capacity=capacity - neighbour_capacity(nbrs))

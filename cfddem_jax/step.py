@@ -115,6 +115,11 @@ class _Static:
         self.gravity = tuple(float(g) for g in cfg.gravity)
         self.dv = float(cfg.domain.cell_volume)
         self.fluid_forces = bool(cfg.coupling.fluid_forces)
+        self.fixed = bool(cfg.particles.fixed)
+        # An imposed mean pressure drop along periodic z acts like extra gravity on the fluid
+        # (eps dp/L / rho_f) and as -V grad p_mean = V dp/L on the particles.
+        self.drive = float(cfg.domain.pressure_difference) / float(cfg.domain.size[2])
+        self.fluid_gravity = self.gravity[:2] + (self.gravity[2] + self.drive / self.rho,)
         self.two_way = bool(cfg.coupling.two_way) and self.fluid_forces
 
     def stencil(self, position):
@@ -127,9 +132,16 @@ class _Static:
         return jnp.stack([fluid.face_to_cell(faces[d], d, lay.periodic[d]) for d in range(3)], axis=-1)
 
     def samples(self, fl: FluidState, st):
-        """Fluid velocity, voidage and pressure gradient at the particles."""
+        """Fluid velocity, voidage and pressure gradient at the particles.
+
+        The cell velocity is the cell average of the superficial velocity eps u (continuous
+        across a jump in eps) divided by the cell's eps: averaging u itself would give the first
+        cells of a bed the mean of the clear-fluid and in-bed speeds.
+        """
         grad_p = fluid.gradient(self.lay, fl.p, self.lay.outlet_pressure, fixed_faces="extrapolate")
-        return (exchange.interpolate(st, self.cell_vector(fl.u)), exchange.interpolate(st, fl.eps),
+        eps_f = fluid.face_voidage(self.lay, fl.eps)
+        u_cell = self.cell_vector(tuple(eps_f[d] * fl.u[d] for d in range(3))) / fl.eps[..., None]
+        return (exchange.interpolate(st, u_cell), exchange.interpolate(st, fl.eps),
                 exchange.interpolate(st, self.cell_vector(grad_p)))
 
     def voidage(self, st, volume):
@@ -156,6 +168,7 @@ def _nonfinite(*arrays):
 def _build_step(s: _Static):
     lay = s.lay
     g = s.gravity
+    g_fluid = s.fluid_gravity
 
     def step(state: State, params: Params) -> State:
         fl, ps, nbrs = state.fluid, state.particles, state.neighbors
@@ -163,13 +176,13 @@ def _build_step(s: _Static):
         dtype = fl.p.dtype
         if n == 0:
             zero = fluid.zero_faces(lay, dtype)
-            fl_new, _ = fluid.advance(lay, fl, fl.eps, zero, s.dt, s.rho, s.mu, g, s.cfg.fluid.advection,
+            fl_new, _ = fluid.advance(lay, fl, fl.eps, zero, s.dt, s.rho, s.mu, g_fluid, s.cfg.fluid.advection,
                                       s.cfg.fluid.cg_tol, s.cfg.fluid.cg_maxiter)
             clamped = jnp.zeros((), jnp.int32)
         else:
             volume = dem.sphere_volume(ps.radius)
             st0 = s.stencil(ps.position)
-            constant = ps.mass[:, None] * jnp.asarray(g, dtype)
+            constant = ps.mass[:, None] * jnp.asarray(g, dtype) + volume[:, None] * jnp.asarray((0, 0, s.drive), dtype)
             if s.fluid_forces:
                 u_p, eps_p, grad_p = s.samples(fl, st0)
                 constant = constant - volume[:, None] * grad_p
@@ -187,20 +200,27 @@ def _build_step(s: _Static):
                 impulse = impulse + 0.5 * s.dt_dem * (f_prev + f_d)
                 return (p_state, nb, impulse, f_d), None
 
-            init = (ps, nbrs, jnp.zeros_like(ps.velocity), ps.drag)
-            (ps, nbrs, impulse, _), _ = lax.scan(body, init, None, length=s.n_sub)
+            if s.fixed:
+                # A fixed bed: no motion, the fluid feels the drag of particles at rest.
+                f_d = drag_fn(jnp.zeros_like(ps.velocity))
+                impulse = s.dt * f_d
+                ps = dataclasses.replace(ps, drag=f_d, force=f_d)
+            else:
+                init = (ps, nbrs, jnp.zeros_like(ps.velocity), ps.drag)
+                (ps, nbrs, impulse, _), _ = lax.scan(body, init, None, length=s.n_sub)
 
             if s.two_way:
-                st1 = s.stencil(ps.position)
+                st1 = st0 if s.fixed else s.stencil(ps.position)
                 eps_new, clamped = s.voidage(st1, volume)
                 f_cell = -exchange.deposit(st0, impulse, lay.shape) / (s.dt * s.dv)
                 force = tuple(fluid.cell_to_face(f_cell[..., d], d, lay.periodic[d]) for d in range(3))
-                fl_new, phi = fluid.advance(lay, fl, eps_new, force, s.dt, s.rho, s.mu, g,
+                fl_new, phi = fluid.advance(lay, fl, eps_new, force, s.dt, s.rho, s.mu, g_fluid,
                                             s.cfg.fluid.advection, s.cfg.fluid.cg_tol, s.cfg.fluid.cg_maxiter)
-                g_phi = fluid.gradient(lay, phi, 0.0, fixed_faces="extrapolate")
-                kick = exchange.interpolate(st1, s.cell_vector(g_phi))
-                dv = -s.dt * s.rho * volume[:, None] * kick / ps.mass[:, None]
-                ps = dataclasses.replace(ps, velocity=ps.velocity + dv)
+                if not s.fixed:
+                    g_phi = fluid.gradient(lay, phi, 0.0, fixed_faces="extrapolate")
+                    kick = exchange.interpolate(st1, s.cell_vector(g_phi))
+                    dv = -s.dt * s.rho * volume[:, None] * kick / ps.mass[:, None]
+                    ps = dataclasses.replace(ps, velocity=ps.velocity + dv)
             else:
                 fl_new = fl  # at rest, eps = 1, hydrostatic: the uncoupled fluid never changes
                 clamped = jnp.zeros((), jnp.int32)

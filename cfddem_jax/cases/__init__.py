@@ -17,10 +17,15 @@ from ..config import (Config, ContactConfig, CouplingConfig, DomainConfig, DragC
 
 @dataclass(frozen=True)
 class Case:
+    """A built-in case. ``parameters`` (defaults) are the case's own knobs, set as
+    ``NAMESPACE.KEY`` (e.g. ``packed_bed.voidage``) and passed to ``build``."""
+
     name: str
     description: str
-    build: Callable[[], Config]
+    build: Callable[..., Config]
     summary: Callable
+    namespace: str = ""
+    parameters: tuple = ()
 
 
 _CASES: Dict[str, Case] = {}
@@ -48,9 +53,37 @@ def _case(name: str) -> Case:
     return _CASES[name]
 
 
-def get(name: str = DEFAULT) -> Config:
-    """The validated configuration of a built-in case."""
-    return validate(_case(name).build())
+def get(name: str = DEFAULT, params: dict | None = None) -> Config:
+    """The validated configuration of a built-in case; ``params`` sets the case's own parameters."""
+    case = _case(name)
+    values = dict(case.parameters)
+    for key, value in (params or {}).items():
+        if key not in values:
+            from ..config import ConfigError
+
+            known = ", ".join(f"{case.namespace}.{k}" for k in values) or "none"
+            raise ConfigError(f"{case.namespace or name}.{key}", value, f"unknown case parameter; known: {known}")
+        values[key] = value
+    return validate(case.build(**values))
+
+
+def split_parameters(name: str, updates):
+    """Split ``[(key, value)]`` into the case's own parameters (by its namespace) and config keys."""
+    from ..config import ConfigError, _parse_value
+
+    case = _case(name)
+    defaults = dict(case.parameters)
+    params, rest = {}, []
+    for key, value in updates:
+        prefix, _, field = key.partition(".")
+        if case.namespace and prefix == case.namespace:
+            if field not in defaults:
+                raise ConfigError(key, value, "unknown case parameter; known: "
+                                  + ", ".join(f"{case.namespace}.{k}" for k in defaults))
+            params[field] = _parse_value(key, value, defaults[field]) if isinstance(value, str) else value
+        else:
+            rest.append((key, value))
+    return params, rest
 
 
 def summarize(cfg: Config, final, frames) -> dict:
@@ -228,3 +261,138 @@ def _hindered_settling_summary(cfg: Config, final, frames) -> dict:
 register(Case("hindered-settling", "spheres (r = 3 cm) settling in a 1 x 1 x 2 m box of viscous fluid (mu = 1 Pa s), "
               "Re about 50; --set particles.count=N sets the voidage", _hindered_settling,
               _hindered_settling_summary))
+
+
+# ---------------------------------------------------------------------------
+# packed beds (the reference paper's cases 2 and 3)
+
+BED_DIAMETER = 2.5e-3  # m
+CELL_LATTICE_UNITS = 3  # BCC cube sides per cell: an aligned lattice gives each cell the same voidage
+
+
+def ergun_pressure_gradient(u, eps, d, rho, mu):
+    """Ergun (1952): -dp/dz = 150 mu (1-eps)^2 U / (eps^3 d^2) + 1.75 rho (1-eps) U^2 / (eps^3 d) (Pa/m)."""
+    return 150.0 * mu * (1 - eps) ** 2 * u / (eps**3 * d**2) + 1.75 * rho * (1 - eps) * u * abs(u) / (eps**3 * d)
+
+
+def kozeny_carman_pressure_gradient(u, eps, d, mu, k=5.0):
+    """Kozeny–Carman: -dp/dz = k S_v^2 mu U (1-eps)^2 / eps^3 with S_v = 6/d (Pa/m)."""
+    return k * (6.0 / d) ** 2 * mu * u * (1 - eps) ** 2 / eps**3
+
+
+def _bed_geometry(voidage, target_xy, target_z):
+    """Lattice constant, cell size and whole-cell counts close to the target lengths."""
+    from ..dem import bcc_lattice_constant
+
+    a = bcc_lattice_constant(BED_DIAMETER / 2, 1.0 - voidage)
+    cell = CELL_LATTICE_UNITS * a
+    return a, cell, max(2, round(target_xy / cell)), max(2, round(target_z / cell))
+
+
+def _check_voidage(voidage, lo=0.32, hi=0.9):
+    from ..config import ConfigError
+
+    if not isinstance(voidage, (int, float)) or not lo <= voidage <= hi:
+        raise ConfigError("packed_bed.voidage", voidage, f"must be in [{lo}, {hi}]")
+
+
+def _packed_bed(pressure_difference=1.5, voidage=0.524) -> Config:
+    # A 0.05 x 0.05 x 0.1 m bed of d = 2.5 mm spheres (solid fraction 0.476), periodic on all
+    # faces so the bed has no ends: the pressure difference is imposed over its length.
+    _check_voidage(voidage)
+    _, cell, nxy, nz = _bed_geometry(voidage, 0.05, 0.1)
+    faces = {f: "periodic" for f in ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi")}
+    return Config(
+        name="packed-bed",
+        domain=DomainConfig(size=(nxy * cell, nxy * cell, nz * cell), cells=(nxy, nxy, nz),
+                            pressure_difference=float(pressure_difference), **faces),
+        fluid=FluidConfig(rho=1000.0, mu=1.0e-3),
+        particles=ParticlesConfig(radius=BED_DIAMETER / 2, rho=2500.0, packing="bcc", solid_fraction=1.0 - voidage,
+                                  fixed=True),
+        drag=DragConfig(law="gidaspow"),
+        coupling=CouplingConfig(substeps=1, eps_floor=0.2),
+        time=TimeConfig(dt=1.0e-3, t_end=0.5),
+        output=OutputConfig(interval=0.05),
+        gravity=(0.0, 0.0, 0.0),
+    )
+
+
+def _bed_summary(cfg: Config, final, bed_cells, pressure_drop) -> dict:
+    """Ergun and Kozeny–Carman beside the measured flow through the cells ``bed_cells`` (z slice)."""
+    from ..fluid import face_voidage, layout
+
+    lay = layout(cfg)
+    eps = np.asarray(final.fluid.eps)
+    eps_f = face_voidage(lay, final.fluid.eps)
+    superficial = float(np.mean(np.asarray(eps_f[2]) * np.asarray(final.fluid.u[2])))
+    voidage = float(eps[:, :, bed_cells].mean())
+    length = (bed_cells.stop - bed_cells.start) * cfg.domain.spacing[2]
+    d, rho, mu = 2.0 * cfg.particles.radius, cfg.fluid.rho, cfg.fluid.mu
+    ergun = ergun_pressure_gradient(superficial, voidage, d, rho, mu) * length
+    return {
+        "pressure_drop": float(pressure_drop),
+        "bed_length": length,
+        "superficial_velocity": superficial,
+        "voidage": voidage,
+        "reynolds": rho * superficial * d / mu,
+        "ergun_pressure_drop": ergun,
+        "kozeny_carman_pressure_drop": kozeny_carman_pressure_gradient(superficial, voidage, d, mu) * length,
+        "ratio_to_ergun": float(pressure_drop) / ergun if ergun else float("nan"),
+        "particles_in_bed": int(final.particles.position.shape[0]),
+    }
+
+
+def _packed_bed_summary(cfg: Config, final, frames) -> dict:
+    nz = cfg.domain.cells[2]
+    return _bed_summary(cfg, final, slice(0, nz), cfg.domain.pressure_difference)
+
+
+register(Case("packed-bed", "fixed bed of 2.5 mm spheres (solid fraction 0.476), periodic, imposed pressure "
+              "difference (packed_bed.pressure_difference, Pa); flow against Ergun and Kozeny-Carman",
+              _packed_bed, _packed_bed_summary, namespace="packed_bed",
+              parameters=(("pressure_difference", 1.5), ("voidage", 0.524))))
+
+
+def _packed_bed_inlet(voidage=0.524, velocity=0.01) -> Config:
+    # The same bed, 0.1 m long, between 0.05 m entry and exit lengths of clear fluid; velocity
+    # inlet at the bottom, pressure outlet at the top, periodic sides. Bed faces on cell faces and
+    # the centroid kernel: the voidage steps from 1 to the bed's at the bed's ends.
+    _check_voidage(voidage, 0.35, 0.6)
+    a, cell, nxy, nz_bed = _bed_geometry(voidage, 0.05, 0.1)
+    n_entry = max(2, round(0.05 / cell))
+    nz = nz_bed + 2 * n_entry
+    z0, z1 = n_entry * cell, (n_entry + nz_bed) * cell
+    faces = {"x_lo": "periodic", "x_hi": "periodic", "y_lo": "periodic", "y_hi": "periodic",
+             "z_lo": "inlet", "z_hi": "outlet"}
+    return Config(
+        name="packed-bed-inlet",
+        domain=DomainConfig(size=(nxy * cell, nxy * cell, nz * cell), cells=(nxy, nxy, nz),
+                            inlet_velocity=float(velocity), **faces),
+        fluid=FluidConfig(rho=1000.0, mu=1.0e-3),
+        particles=ParticlesConfig(radius=BED_DIAMETER / 2, rho=2500.0, packing="bcc", solid_fraction=1.0 - voidage,
+                                  fixed=True, region=((0.0, 0.0, z0), (nxy * cell, nxy * cell, z1 + 1e-9))),
+        drag=DragConfig(law="gidaspow"),
+        coupling=CouplingConfig(substeps=1, kernel="centroid", eps_floor=0.2),
+        time=TimeConfig(dt=1.0e-3, t_end=0.5),
+        output=OutputConfig(interval=0.05),
+        gravity=(0.0, 0.0, 0.0),
+    )
+
+
+def _packed_bed_inlet_summary(cfg: Config, final, frames) -> dict:
+    nz = cfg.domain.cells[2]
+    eps_z = np.asarray(final.fluid.eps).mean(axis=(0, 1))
+    bed = np.nonzero(eps_z < 0.999)[0]
+    below, above = int(bed[0]) - 1, int(bed[-1]) + 1
+    p_z = np.asarray(final.fluid.p).mean(axis=(0, 1))
+    # Between the clear-fluid cells next to the bed: the bed's drop plus half a cell of clear
+    # fluid on each side, whose viscous drop is negligible.
+    out = _bed_summary(cfg, final, slice(int(bed[0]), int(bed[-1]) + 1), p_z[below] - p_z[above])
+    out["entry_length"] = below * cfg.domain.spacing[2] + 0.5 * cfg.domain.spacing[2]
+    out["exit_length"] = (nz - above) * cfg.domain.spacing[2] - 0.5 * cfg.domain.spacing[2]
+    return out
+
+
+register(Case("packed-bed-inlet", "the packed bed between entry and exit lengths, velocity inlet 0.01 m/s, "
+              "pressure outlet; packed_bed.voidage in [0.35, 0.6]", _packed_bed_inlet, _packed_bed_inlet_summary,
+              namespace="packed_bed", parameters=(("voidage", 0.524), ("velocity", 0.01))))

@@ -1,0 +1,82 @@
+"""Validation cases 2 and 3 at test size: flow through a fixed bed against Ergun (1952)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+import cfddem_jax as cd
+from cfddem_jax import cli
+from cfddem_jax.config import ConfigError
+
+D, RHO = 2.5e-3, 1000.0
+
+
+def ergun_drop(u, eps, length, mu):
+    # Ergun (1952), Chem. Eng. Prog. 48, 89: dp/L = 150 mu (1-e)^2 U/(e^3 d^2) + 1.75 rho (1-e) U^2/(e^3 d)
+    return length * (150 * mu * (1 - eps) ** 2 * u / (eps**3 * D**2) + 1.75 * RHO * (1 - eps) * u**2 / (eps**3 * D))
+
+
+def run_case(name, params=None, updates=None):
+    cfg = cd.with_updates(cd.cases.get(name, params), updates or {})
+    state, params_ = cd.init(cfg)
+    final, frames = cd.rollout(cd.make_step(cfg), state, params_, n_steps=cfg.n_steps, save_every=cfg.save_every)
+    return cfg, final, cd.cases.summarize(cfg, final, frames)
+
+
+@pytest.mark.parametrize("dp,mu,tol", [(1.5, 1e-3, 0.05), (40.0, 1e-3, 0.10)], ids=["Re~1", "Re~20"])
+def test_periodic_bed_follows_ergun_with_gidaspow(dp, mu, tol):
+    # Gidaspow's Ergun branch in model A reproduces Ergun exactly in a uniform bed; tolerances of
+    # issue #3 (5% for Re < 10, 10% up to Re = 100).
+    cfg, final, s = run_case("packed-bed", {"pressure_difference": dp}, {"fluid.mu": mu})
+    assert s["voidage"] == pytest.approx(0.524, abs=1e-4)
+    expected = ergun_drop(s["superficial_velocity"], s["voidage"], s["bed_length"], mu)
+    assert s["pressure_drop"] == pytest.approx(dp)
+    assert s["pressure_drop"] == pytest.approx(expected, rel=tol)
+    assert s["ergun_pressure_drop"] == pytest.approx(expected, rel=1e-9)
+    assert (s["reynolds"] < 10) == (dp < 10)
+    np.testing.assert_array_equal(np.asarray(final.velocity), 0.0)  # a fixed bed
+
+
+def test_bcc_bed_has_the_solid_fraction_asked_for():
+    cfg = cd.cases.get("packed-bed")
+    state, _ = cd.init(cfg)
+    n = state.position.shape[0]
+    solid = n * 4 / 3 * math.pi * (D / 2) ** 3 / math.prod(cfg.domain.size)
+    assert solid == pytest.approx(0.476, rel=1e-9)
+    eps = np.asarray(state.fluid.eps)
+    assert eps.max() - eps.min() < 1e-5  # the aligned lattice gives every cell the same voidage
+
+
+@pytest.mark.parametrize("voidage", [0.4, 0.55])
+def test_bed_with_inlet_follows_ergun(voidage):
+    # Inlet U = 0.01 m/s (Re = 25): within 10% of Ergun across the bed (issue #3's band for Re < 100).
+    # Measured ~3-4% low: at the bed's ends the face between a clear and a bed cell carries the
+    # mean voidage, which underweights the end cells' pressure gradient (see docs/design.md).
+    cfg, _, s = run_case("packed-bed-inlet", {"voidage": voidage})
+    assert s["voidage"] == pytest.approx(voidage, abs=1e-4)
+    assert s["superficial_velocity"] == pytest.approx(0.01, rel=1e-3)
+    expected = ergun_drop(0.01, voidage, s["bed_length"], cfg.fluid.mu)
+    assert s["pressure_drop"] == pytest.approx(expected, rel=0.10)
+    assert s["entry_length"] > 0.03 and s["exit_length"] > 0.03
+
+
+def test_case_parameters_on_the_command_line(tmp_path, capsys):
+    out = tmp_path / "bed.h5"
+    code = cli.main(["run", "packed-bed", "--out", str(out), "--quiet", "--json", "--t-end", "0.05",
+                     "--set", "packed_bed.pressure_difference=3", "--set", "fluid.mu=0.002"])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert code == 0
+    assert summary["pressure_drop"] == 3.0
+    for key in ("bed_length", "superficial_velocity", "voidage", "reynolds", "ergun_pressure_drop",
+                "kozeny_carman_pressure_drop"):
+        assert isinstance(summary[key], float)
+    code = cli.main(["run", "packed-bed", "--out", str(tmp_path / "x.h5"), "--set", "packed_bed.porosity=0.4"])
+    err = capsys.readouterr().err
+    assert code == 2 and "packed_bed.porosity" in err and "packed_bed.voidage" in err
+
+
+def test_inlet_bed_voidage_range_is_checked():
+    with pytest.raises(ConfigError, match=r"^packed_bed\.voidage .*\[0\.35, 0\.6\]"):
+        cd.cases.get("packed-bed-inlet", {"voidage": 0.7})
