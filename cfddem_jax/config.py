@@ -102,6 +102,8 @@ class ParticlesConfig:
 
     ``radius`` (m) gives equal spheres; ``radius_range`` (m, m) a uniform
     distribution of radii instead. ``rho`` is the solid density (kg/m^3).
+    ``packing = "rsa"`` places them by random sequential addition, largest first (denser
+    than the lattice sites, up to a solid fraction of about 0.35 for wide size ranges).
     ``packing = "bcc"`` instead fills ``region`` with a body-centred cubic lattice of equal
     spheres at ``solid_fraction`` (at most 0.68; ``count`` is then ignored), its first site at
     the region's lower corner. ``fixed`` holds every particle in place (a fixed bed): no DEM
@@ -436,7 +438,7 @@ def validate(cfg: Config) -> Config:
                 if not (0.0 <= x[axis] <= d.size[axis]):
                     raise ConfigError("particles.positions", f"particle {i} at {tuple(x)}",
                                       f"must lie inside the domain [0, {d.size[axis]}] along axis {'xyz'[axis]}")
-    _choice("particles.packing", p.packing, ("random", "bcc"))
+    _choice("particles.packing", p.packing, ("random", "rsa", "bcc"))
     if p.packing == "bcc":
         _in_range("particles.solid_fraction", p.solid_fraction, 0.0, BCC_MAX_SOLID_FRACTION, lo_open=True)
     if not isinstance(p.fixed, bool):

@@ -130,6 +130,8 @@ def initial_particles(cfg: Config):
     if p.packing == "bcc":
         pos = bcc_sites(cfg)
         return pos, np.zeros_like(pos), np.full(len(pos), p.radius)
+    if p.packing == "rsa":
+        return _sequential_addition(cfg)
     n = p.count
     rng = np.random.default_rng(p.seed)
     if p.radius_range is not None:
@@ -161,6 +163,33 @@ def initial_particles(cfg: Config):
     slack = 0.5 * (gap - 2.0 * rad)[:, None] * 0.9
     chosen = chosen + rng.uniform(-1.0, 1.0, size=(n, 3)) * slack
     return chosen, np.zeros((n, 3)), rad
+
+
+def _sequential_addition(cfg: Config, tries: int = 2000):
+    """Random sequential addition, largest sphere first, inside ``particles.region`` (numpy)."""
+    p = cfg.particles
+    rng = np.random.default_rng(p.seed)
+    n = p.count
+    rad = rng.uniform(*p.radius_range, size=n) if p.radius_range is not None else np.full(n, p.radius)
+    rad = np.sort(rad)[::-1]
+    size = np.asarray(cfg.domain.size, float)
+    lo, hi = (np.zeros(3), size) if p.region is None else (np.asarray(p.region[0]), np.asarray(p.region[1]))
+    pos = np.zeros((n, 3))
+    for i, r in enumerate(rad):
+        # Keep the centre inside the region and clear of bounded walls.
+        a = np.where(cfg.domain.periodic, lo, np.maximum(lo, r))
+        b = np.where(cfg.domain.periodic, hi, np.minimum(hi, size - r))
+        for _ in range(tries):
+            x = rng.uniform(a, b)
+            d = pos[:i] - x
+            d = np.where(cfg.domain.periodic, d - size * np.round(d / size), d)
+            if i == 0 or np.all(np.sum(d * d, axis=1) >= (rad[:i] + r) ** 2):
+                pos[i] = x
+                break
+        else:
+            raise ConfigError("particles.count", n, f"random sequential addition placed only {i} spheres in "
+                              f"particles.region after {tries} tries for the next; use fewer or a larger region")
+    return pos, np.zeros((n, 3)), rad
 
 
 def bcc_lattice_constant(radius: float, solid_fraction: float) -> float:

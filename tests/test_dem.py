@@ -135,3 +135,21 @@ def test_neighbour_overflow_is_reallocated_not_dropped():
     assert grown.neighbors.idx.shape[1] > k0
     assert not bool(grown.diagnostics.overflow)
     np.testing.assert_allclose(np.asarray(grown.position), np.asarray(roomy.position), atol=1e-12)
+
+
+def test_random_sequential_addition_packs_without_overlap():
+    # 300 spheres, r uniform in 5-25 mm, in a 0.3 m cube: no two overlap, all centres in the region.
+    from cfddem_jax.config import Config, DomainConfig, ParticlesConfig
+
+    region = ((0.1, 0.1, 0.5), (0.4, 0.4, 0.8))
+    cfg = cd.validate(Config(domain=DomainConfig(size=(0.5, 0.5, 1.0), cells=(5, 5, 10)),
+                             particles=ParticlesConfig(count=300, radius_range=(0.005, 0.025), packing="rsa",
+                                                       region=region)))
+    pos, vel, rad = dem.initial_particles(cfg)
+    assert len(pos) == 300 and np.all(vel == 0)
+    assert rad.min() >= 0.005 and rad.max() <= 0.025
+    assert np.all(pos >= np.array(region[0]) - 1e-12) and np.all(pos <= np.array(region[1]) + 1e-12)
+    dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    gap = dist - (rad[:, None] + rad[None])
+    np.fill_diagonal(gap, 1.0)
+    assert gap.min() >= -1e-12
