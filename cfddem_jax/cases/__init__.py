@@ -296,25 +296,30 @@ def _check_voidage(voidage, lo=0.32, hi=0.9):
         raise ConfigError("packed_bed.voidage", voidage, f"must be in [{lo}, {hi}]")
 
 
+def _fixed_bed(name, voidage, domain, region=None, kernel="trilinear") -> Config:
+    """A fixed BCC bed of 2.5 mm spheres in water with Gidaspow drag, no gravity (flow is driven)."""
+    return Config(
+        name=name, domain=domain,
+        fluid=FluidConfig(rho=1000.0, mu=1.0e-3),
+        particles=ParticlesConfig(radius=BED_DIAMETER / 2, rho=2500.0, packing="bcc", solid_fraction=1.0 - voidage,
+                                  fixed=True, region=region),
+        drag=DragConfig(law="gidaspow"),
+        coupling=CouplingConfig(substeps=1, kernel=kernel, eps_floor=0.2),
+        time=TimeConfig(dt=1.0e-3, t_end=0.5),
+        output=OutputConfig(interval=0.05),
+        gravity=(0.0, 0.0, 0.0),
+    )
+
+
 def _packed_bed(pressure_difference=1.5, voidage=0.524) -> Config:
     # A 0.05 x 0.05 x 0.1 m bed of d = 2.5 mm spheres (solid fraction 0.476), periodic on all
     # faces so the bed has no ends: the pressure difference is imposed over its length.
     _check_voidage(voidage)
     _, cell, nxy, nz = _bed_geometry(voidage, 0.05, 0.1)
     faces = {f: "periodic" for f in ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi")}
-    return Config(
-        name="packed-bed",
-        domain=DomainConfig(size=(nxy * cell, nxy * cell, nz * cell), cells=(nxy, nxy, nz),
-                            pressure_difference=float(pressure_difference), **faces),
-        fluid=FluidConfig(rho=1000.0, mu=1.0e-3),
-        particles=ParticlesConfig(radius=BED_DIAMETER / 2, rho=2500.0, packing="bcc", solid_fraction=1.0 - voidage,
-                                  fixed=True),
-        drag=DragConfig(law="gidaspow"),
-        coupling=CouplingConfig(substeps=1, eps_floor=0.2),
-        time=TimeConfig(dt=1.0e-3, t_end=0.5),
-        output=OutputConfig(interval=0.05),
-        gravity=(0.0, 0.0, 0.0),
-    )
+    domain = DomainConfig(size=(nxy * cell, nxy * cell, nz * cell), cells=(nxy, nxy, nz),
+                          pressure_difference=float(pressure_difference), **faces)
+    return _fixed_bed("packed-bed", voidage, domain)
 
 
 def _bed_summary(cfg: Config, final, bed_cells, pressure_drop) -> dict:
@@ -358,25 +363,16 @@ def _packed_bed_inlet(voidage=0.524, velocity=0.01) -> Config:
     # inlet at the bottom, pressure outlet at the top, periodic sides. Bed faces on cell faces and
     # the centroid kernel: the voidage steps from 1 to the bed's at the bed's ends.
     _check_voidage(voidage, 0.35, 0.6)
-    a, cell, nxy, nz_bed = _bed_geometry(voidage, 0.05, 0.1)
+    _, cell, nxy, nz_bed = _bed_geometry(voidage, 0.05, 0.1)
     n_entry = max(2, round(0.05 / cell))
     nz = nz_bed + 2 * n_entry
     z0, z1 = n_entry * cell, (n_entry + nz_bed) * cell
     faces = {"x_lo": "periodic", "x_hi": "periodic", "y_lo": "periodic", "y_hi": "periodic",
              "z_lo": "inlet", "z_hi": "outlet"}
-    return Config(
-        name="packed-bed-inlet",
-        domain=DomainConfig(size=(nxy * cell, nxy * cell, nz * cell), cells=(nxy, nxy, nz),
-                            inlet_velocity=float(velocity), **faces),
-        fluid=FluidConfig(rho=1000.0, mu=1.0e-3),
-        particles=ParticlesConfig(radius=BED_DIAMETER / 2, rho=2500.0, packing="bcc", solid_fraction=1.0 - voidage,
-                                  fixed=True, region=((0.0, 0.0, z0), (nxy * cell, nxy * cell, z1 + 1e-9))),
-        drag=DragConfig(law="gidaspow"),
-        coupling=CouplingConfig(substeps=1, kernel="centroid", eps_floor=0.2),
-        time=TimeConfig(dt=1.0e-3, t_end=0.5),
-        output=OutputConfig(interval=0.05),
-        gravity=(0.0, 0.0, 0.0),
-    )
+    domain = DomainConfig(size=(nxy * cell, nxy * cell, nz * cell), cells=(nxy, nxy, nz),
+                          inlet_velocity=float(velocity), **faces)
+    region = ((0.0, 0.0, z0), (nxy * cell, nxy * cell, z1 + 1e-9))
+    return _fixed_bed("packed-bed-inlet", voidage, domain, region=region, kernel="centroid")
 
 
 def _packed_bed_inlet_summary(cfg: Config, final, frames) -> dict:
