@@ -24,7 +24,7 @@ def test_readme_research_script():
 
 def test_grad_through_a_many_particle_rollout_is_finite():
     # 150 particles with a jax-md neighbour list in the state, jit(grad(rollout(jitted step))).
-    cfg = cd.with_updates(cd.cases.get("cloud"), {"particles.count": "40"})
+    cfg = cd.with_updates(cd.cases.get("small-cloud"), {"particles.count": "40"})
     state, params = cd.init(cfg)
     step = cd.make_step(cfg)
 
@@ -54,7 +54,7 @@ def test_step_is_pure_and_params_are_traced():
 
 def test_uncoupled_run_keeps_the_fluid_at_rest():
     # coupling.two_way = false: particles feel drag and buoyancy from a fluid that never moves.
-    cfg = cd.with_updates(cd.cases.get("cloud"), {"coupling.two_way": "false", "particles.count": "20"})
+    cfg = cd.with_updates(cd.cases.get("small-cloud"), {"coupling.two_way": "false", "particles.count": "20"})
     state, params = cd.init(cfg)
     final, _ = cd.rollout(cd.make_step(cfg), state, params, n_steps=50, save_every=25)
     assert all(float(jnp.abs(u).max()) == 0.0 for u in final.fluid.u)
@@ -69,7 +69,7 @@ def test_the_documented_set_keys_all_work():
             "particles.count": "100", "drag.law": "gidaspow", "drag.slip": "interstitial", "drag.a": "3.5",
             "drag.b": "0.6", "drag.c": "1.4", "drag.d": "0.6", "drag.e": "4.5", "coupling.two_way": "false",
             "coupling.substeps": "60", "time.dt": "0.001", "time.t_end": "0.5"}
-    cfg = cd.with_updates(cd.cases.get("cloud"), good)
+    cfg = cd.with_updates(cd.cases.get("small-cloud"), good)
     assert cfg.particles.radius == 0.006 and cfg.particles.radius_range is None
     assert cfg.drag.law == "gidaspow" and cfg.coupling.two_way is False and cfg.coupling.substeps == 60
     for law in ("di_felice", "stokes", "schiller_naumann"):
@@ -83,3 +83,19 @@ def test_import_is_fast_and_does_not_load_jax_md():
     code = "import sys, cfddem_jax; print('jax_md' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.stdout.strip() == "False"
+
+
+def test_cloud_case_summary_by_size_class():
+    # The paper's cloud at a tiny size: the summary splits the particles into the four radius
+    # classes of issue #3 and reports each class's mean settling speed (the coupled-versus-
+    # uncoupled criteria hold at full size only; see the validation issue's note).
+    cfg = cd.with_updates(cd.cases.get("cloud"), {
+        "domain.size": (0.4, 0.4, 0.8), "domain.cells": (4, 4, 8), "particles.count": 60,
+        "particles.region": ((0.1, 0.1, 0.5), (0.3, 0.3, 0.7)), "time.t_end": 0.1})
+    state, params = cd.init(cfg)
+    final, frames = cd.rollout(cd.make_step(cfg), state, params, n_steps=cfg.n_steps, save_every=cfg.save_every)
+    s = cd.cases.summarize(cfg, final, frames)
+    r = np.asarray(state.particles.radius)
+    assert sum(s["class_count"].values()) == 60
+    assert s["class_count"]["A"] == int(np.sum(r < 0.010)) and s["class_count"]["D"] == int(np.sum(r >= 0.020))
+    assert all(v > 0 for v in s["class_mean_velocity"].values())

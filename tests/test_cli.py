@@ -27,7 +27,7 @@ def test_cases_lists_one_line_each(capsys):
     code, out, _ = run_cli(["cases"], capsys)
     assert code == 0
     lines = out.strip().splitlines()
-    assert any(line.startswith("cloud ") and "(default)" in line for line in lines)
+    assert any(line.startswith("small-cloud ") and "(default)" in line for line in lines)
     assert any(line.startswith("single-sphere ") for line in lines)
 
 
@@ -86,7 +86,7 @@ def test_bad_value_from_the_shell_has_no_traceback(tmp_path):
 def test_killed_run_leaves_a_readable_file(tmp_path):
     # Kill -9 a run once it has written a few frames: the file must open and hold complete frames.
     out_file = tmp_path / "killed.h5"
-    proc = subprocess.Popen([sys.executable, "-m", "cfddem_jax.cli", "run", "cloud", "--out", str(out_file),
+    proc = subprocess.Popen([sys.executable, "-m", "cfddem_jax.cli", "run", "small-cloud", "--out", str(out_file),
                              "--t-end", "5"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL)
     seen = []
 

@@ -30,7 +30,7 @@ SPHERE = "single-sphere"
 ])
 def test_bad_value_names_key_and_range(key, value, allowed):
     with pytest.raises(ConfigError) as err:
-        cd.with_updates(cd.cases.get("cloud"), {key: value})
+        cd.with_updates(cd.cases.get("small-cloud"), {key: value})
     msg = str(err.value)
     assert msg.startswith(key)
     assert allowed in msg
@@ -64,11 +64,11 @@ def test_particle_outside_domain():
 
 def test_too_many_particles_for_region():
     with pytest.raises(ConfigError, match=r"^particles\.count .*at most \d+ spheres"):
-        cd.init(cd.with_updates(cd.cases.get("cloud"), {"particles.count": "100000"}))
+        cd.init(cd.with_updates(cd.cases.get("small-cloud"), {"particles.count": "100000"}))
 
 
 def test_runtime_cfl_check_stops_the_run():
-    cfg = cd.with_updates(cd.cases.get("cloud"), {"fluid.cfl_max": "1e-6", "time.t_end": "0.02"})
+    cfg = cd.with_updates(cd.cases.get("small-cloud"), {"fluid.cfl_max": "1e-6", "time.t_end": "0.02"})
     state, params = cd.init(cfg)
     with pytest.raises(cd.SimulationError, match=r"CFL number .* exceeded fluid\.cfl_max = 1e-06.*time\.dt"):
         cd.rollout(cd.make_step(cfg), state, params, n_steps=10, save_every=5)
@@ -84,7 +84,7 @@ def test_nan_is_detected():
 
 
 def test_eps_floor_reached_is_an_error_when_asked():
-    cfg = cd.with_updates(cd.cases.get("cloud"), {"coupling.eps_floor": "0.995", "coupling.on_eps_floor": "error",
+    cfg = cd.with_updates(cd.cases.get("small-cloud"), {"coupling.eps_floor": "0.995", "coupling.on_eps_floor": "error",
                                                    "time.t_end": "0.02"})
     state, params = cd.init(cfg)
     with pytest.raises(cd.SimulationError, match=r"eps floor coupling\.eps_floor = 0\.995 reached"):

@@ -22,7 +22,7 @@ def _run(args, capsys):
 @pytest.fixture(scope="module")
 def cloud_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("cloud") / "run.h5"
-    assert cli.main(["run", "cloud", "--out", str(path), "--quiet", "--t-end", "0.1",
+    assert cli.main(["run", "small-cloud", "--out", str(path), "--quiet", "--t-end", "0.1",
                      "--set", "particles.count=40"]) == 0
     return path
 
@@ -78,8 +78,8 @@ def test_xdmf_sidecar_describes_every_frame(cloud_file):
 def test_restart_is_bit_identical_and_grows_the_file(tmp_path, capsys):
     whole, part = tmp_path / "whole.h5", tmp_path / "part.h5"
     common = ["--quiet", "--set", "particles.count=30"]
-    assert _run(["run", "cloud", "--out", str(whole), "--t-end", "0.2"] + common, capsys)[0] == 0
-    assert _run(["run", "cloud", "--out", str(part), "--t-end", "0.1"] + common, capsys)[0] == 0
+    assert _run(["run", "small-cloud", "--out", str(whole), "--t-end", "0.2"] + common, capsys)[0] == 0
+    assert _run(["run", "small-cloud", "--out", str(part), "--t-end", "0.1"] + common, capsys)[0] == 0
     assert len(io.read(str(part))["time"]) == 3
     code, out, err = _run(["run", "--restart", str(part), "--t-end", "0.2", "--quiet", "--json"], capsys)
     assert code == 0, err
@@ -115,7 +115,7 @@ def test_incompatible_file_version_is_named(tmp_path, capsys, cloud_file):
 def test_info_describes_the_file(cloud_file, capsys):
     code, out, _ = _run(["info", str(cloud_file)], capsys)
     assert code == 0
-    assert "case: cloud" in out and "particles: 40" in out and "frames: 3" in out and "0.1 s" in out
+    assert "case: small-cloud" in out and "particles: 40" in out and "frames: 3" in out and "0.1 s" in out
     assert "written by cfddem 0.1.0" in out
 
 

@@ -29,7 +29,7 @@ class Case:
 
 
 _CASES: Dict[str, Case] = {}
-DEFAULT = "cloud"
+DEFAULT = "small-cloud"
 
 
 def register(case: Case) -> Case:
@@ -114,12 +114,12 @@ def common_summary(cfg: Config, final, frames) -> dict:
 
 
 # ---------------------------------------------------------------------------
-# cloud: the default case
+# small-cloud: the default case
 
 
-def _cloud() -> Config:
+def _small_cloud() -> Config:
     return Config(
-        name="cloud",
+        name="small-cloud",
         domain=DomainConfig(size=(0.4, 0.4, 0.8), cells=(8, 8, 16)),
         fluid=FluidConfig(rho=1000.0, mu=1.0e-3),
         particles=ParticlesConfig(count=150, radius_range=(0.005, 0.010), rho=2500.0,
@@ -143,8 +143,52 @@ def _cloud_summary(cfg: Config, final, frames) -> dict:
     }
 
 
-register(Case("cloud", "a 0.16 m cloud of 150 glass spheres (r 5-10 mm) settling in water, two-way coupled "
-              "(the default)", _cloud, _cloud_summary))
+register(Case("small-cloud", "a 0.16 m cloud of 150 glass spheres (r 5-10 mm) settling in water, two-way "
+              "coupled (about half a minute)", _small_cloud, _cloud_summary))
+
+
+# ---------------------------------------------------------------------------
+# cloud: the reference paper's case 5
+
+SIZE_CLASSES = {"A": (0.0, 0.010), "B": (0.010, 0.015), "C": (0.015, 0.020), "D": (0.020, float("inf"))}  # radius, m
+
+
+def _paper_cloud() -> Config:
+    # About 1200 glass spheres, r uniform in 5-25 mm, packed by random sequential addition
+    # into a 0.4 m cube at the top centre of a 1 x 1 x 2 m box of water (solid fraction ~0.39).
+    return Config(
+        name="cloud",
+        domain=DomainConfig(size=(1.0, 1.0, 2.0), cells=(10, 10, 20)),
+        fluid=FluidConfig(rho=1000.0, mu=1.0e-3),
+        particles=ParticlesConfig(count=1200, radius_range=(0.005, 0.025), rho=2500.0, packing="rsa",
+                                  region=((0.3, 0.3, 1.55), (0.7, 0.7, 1.95)), seed=1),
+        contact=ContactConfig(model="linear", stiffness=1.0e4, restitution=0.5, friction=0.5),
+        coupling=CouplingConfig(two_way=True, substeps=50),
+        time=TimeConfig(dt=2.0e-3, t_end=1.0),
+        output=OutputConfig(interval=0.05),
+    )
+
+
+def _paper_cloud_summary(cfg: Config, final, frames) -> dict:
+    """Mean settling speed per size class between the first frame and the one nearest t = 1 s."""
+    z = np.asarray(frames.position)[:, :, 2]
+    t = np.asarray(frames.time)
+    r = np.asarray(final.particles.radius)
+    k = int(np.argmin(np.abs(t - 1.0)))
+    speed = (z[0] - z[k]) / (t[k] - t[0]) if k > 0 else np.zeros(len(r))
+    classes = {c: (r >= lo) & (r < hi) for c, (lo, hi) in SIZE_CLASSES.items()}
+    means = {c: float(speed[m].mean()) if m.any() else float("nan") for c, m in classes.items()}
+    finite = [v for v in means.values() if np.isfinite(v)]
+    return {
+        "class_mean_velocity": means,
+        "class_count": {c: int(m.sum()) for c, m in classes.items()},
+        "class_spread": (max(finite) - min(finite)) / float(np.mean(finite)) if finite else float("nan"),
+        "measured_over": [float(t[0]), float(t[k])],
+    }
+
+
+register(Case("cloud", "about 1200 glass spheres (r 5-25 mm) released as a 0.4 m cube in a 1 x 1 x 2 m box of water; "
+              "--set coupling.two_way=false for the uncoupled run", _paper_cloud, _paper_cloud_summary))
 
 
 # ---------------------------------------------------------------------------
