@@ -117,19 +117,23 @@ def common_summary(cfg: Config, final, frames) -> dict:
 # small-cloud: the default case
 
 
-def _small_cloud() -> Config:
+def _water_cloud(name, domain, particles) -> Config:
+    """Glass spheres released as a cloud in water: linear contacts, two-way coupled, 1 s."""
     return Config(
-        name="small-cloud",
-        domain=DomainConfig(size=(0.4, 0.4, 0.8), cells=(8, 8, 16)),
+        name=name, domain=domain, particles=particles,
         fluid=FluidConfig(rho=1000.0, mu=1.0e-3),
-        particles=ParticlesConfig(count=150, radius_range=(0.005, 0.010), rho=2500.0,
-                                  region=((0.12, 0.12, 0.52), (0.28, 0.28, 0.68)), seed=1),
         contact=ContactConfig(model="linear", stiffness=1.0e4, restitution=0.5, friction=0.5),
-        drag=DragConfig(),
         coupling=CouplingConfig(two_way=True, substeps=50),
         time=TimeConfig(dt=2.0e-3, t_end=1.0),
         output=OutputConfig(interval=0.05),
     )
+
+
+def _small_cloud() -> Config:
+    return _water_cloud(
+        "small-cloud", DomainConfig(size=(0.4, 0.4, 0.8), cells=(8, 8, 16)),
+        ParticlesConfig(count=150, radius_range=(0.005, 0.010), rho=2500.0,
+                        region=((0.12, 0.12, 0.52), (0.28, 0.28, 0.68)), seed=1))
 
 
 def _cloud_summary(cfg: Config, final, frames) -> dict:
@@ -156,17 +160,10 @@ SIZE_CLASSES = {"A": (0.0, 0.010), "B": (0.010, 0.015), "C": (0.015, 0.020), "D"
 def _paper_cloud() -> Config:
     # About 1200 glass spheres, r uniform in 5-25 mm, packed by random sequential addition
     # into a 0.4 m cube at the top centre of a 1 x 1 x 2 m box of water (solid fraction ~0.39).
-    return Config(
-        name="cloud",
-        domain=DomainConfig(size=(1.0, 1.0, 2.0), cells=(10, 10, 20)),
-        fluid=FluidConfig(rho=1000.0, mu=1.0e-3),
-        particles=ParticlesConfig(count=1200, radius_range=(0.005, 0.025), rho=2500.0, packing="rsa",
-                                  region=((0.3, 0.3, 1.55), (0.7, 0.7, 1.95)), seed=1),
-        contact=ContactConfig(model="linear", stiffness=1.0e4, restitution=0.5, friction=0.5),
-        coupling=CouplingConfig(two_way=True, substeps=50),
-        time=TimeConfig(dt=2.0e-3, t_end=1.0),
-        output=OutputConfig(interval=0.05),
-    )
+    return _water_cloud(
+        "cloud", DomainConfig(size=(1.0, 1.0, 2.0), cells=(10, 10, 20)),
+        ParticlesConfig(count=1200, radius_range=(0.005, 0.025), rho=2500.0, packing="rsa",
+                        region=((0.3, 0.3, 1.55), (0.7, 0.7, 1.95)), seed=1))
 
 
 def _paper_cloud_summary(cfg: Config, final, frames) -> dict:
