@@ -77,16 +77,22 @@ def _relaxed_random(key, max_iterations, chunk):
         outside = jnp.where(bound, jnp.maximum(a_ - x, 0.0) + jnp.maximum(x - b_, 0.0), 0.0)
         return pair_energy(x, neighbor) + 0.5 * jnp.sum(outside**2)
 
+    def plain(nbrs):
+        # jax-md keeps the cell size as an Array among the list's static fields; jax-md's inner
+        # jit then compares it with the one cached by an earlier packing (Array == Array is no
+        # bool) and the second packing in a process failed. A float compares.
+        return nbrs.set(cell_size=float(nbrs.cell_size))
+
     init_fn, apply_fn = minimize.fire_descent(total_energy, shift, dt_start=0.05, dt_max=0.2)
     rng = np.random.default_rng(seed)
     x = jnp.asarray(rng.uniform(a, b, size=(n, 3)))
-    nbrs = neighbor_fn.allocate(x)
+    nbrs = plain(neighbor_fn.allocate(x))
 
     @jax.jit
     def run(state, nbrs):
         def body(_, carry):
             state, nbrs = carry
-            nbrs = nbrs.update(state.position)
+            nbrs = plain(nbrs.update(state.position))
             return apply_fn(state, neighbor=nbrs), nbrs
 
         state, nbrs = jax.lax.fori_loop(0, chunk, body, (state, nbrs))
@@ -98,7 +104,7 @@ def _relaxed_random(key, max_iterations, chunk):
     for _ in range(0, max_iterations, chunk):
         new_state, new_nbrs, e = run(state, nbrs)
         if new_nbrs.did_buffer_overflow:
-            nbrs = neighbor_fn.allocate(state.position)
+            nbrs = plain(neighbor_fn.allocate(state.position))
             continue
         state, nbrs = new_state, new_nbrs
         if float(e) < tolerance:

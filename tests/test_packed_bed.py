@@ -107,3 +107,20 @@ def test_inlet_bed_voidage_range_is_checked():
         cd.cases.get("packed-bed-inlet", {"voidage": 0.7, "packing": "bcc"})
     with pytest.raises(ConfigError, match=r"^packed_bed\.voidage .*\[0\.4, 0\.6\].*packed_bed\.packing=bcc"):
         cd.cases.get("packed-bed-inlet", {"voidage": 0.37})
+
+
+def test_second_packing_of_the_same_shape_in_one_process():
+    # Two relaxed packings with the same number of spheres, one scaled copy of the other: the
+    # second used to fail inside jax-md's FIRE step ("checking equality of metadata fields",
+    # the neighbour list's cell size is an Array); both must run and give the same geometry.
+    from cfddem_jax.packing import relaxed_random
+
+    def periodic_cube(radius):
+        side = 6.0 * radius
+        return cd.with_updates(cd.cases.get("packed-bed"), {
+            "domain.size": (side,) * 3, "domain.cells": (2, 2, 2), "particles.radius": radius,
+            "particles.solid_fraction": 0.3, "particles.packing": "relaxed", "particles.region": None})
+
+    small, large = (relaxed_random(periodic_cube(r)) for r in (1e-3, 3e-3))
+    assert len(small) == len(large) > 0
+    np.testing.assert_allclose(small / 1e-3, large / 3e-3, atol=1e-9)
