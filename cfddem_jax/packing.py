@@ -18,19 +18,29 @@ import numpy as np
 from .config import Config, ConfigError
 
 
-def _region(cfg: Config):
-    p = cfg.particles
-    size = np.asarray(cfg.domain.size, float)
-    if p.region is None:
-        return np.zeros(3), size
-    return np.asarray(p.region[0], float), np.asarray(p.region[1], float)
+def _key(cfg: Config):
+    """The packing problem in units of the diameter (12 significant digits), so that boxes of the
+    same shape in diameters (e.g. the calibration boxes of two particle sizes) share one packing."""
+    p, d = cfg.particles, cfg.domain
+    diameter = 2.0 * p.radius
+    size = np.asarray(d.size, float)
+    lo, hi = (np.zeros(3), size) if p.region is None else (np.asarray(p.region[0], float),
+                                                           np.asarray(p.region[1], float))
+
+    def scaled(x):
+        return tuple(float(f"{v / diameter:.12g}") for v in x)
+
+    return (p.solid_fraction, p.seed, scaled(lo), scaled(hi), scaled(size), tuple(d.periodic))
+
+
+def _count(key) -> int:
+    solid_fraction, _, lo, hi, _, _ = key
+    return int(round(solid_fraction * float(np.prod(np.subtract(hi, lo))) / (math.pi / 6.0)))
 
 
 def relaxed_count(cfg: Config) -> int:
     """Number of spheres that fill ``particles.region`` at ``particles.solid_fraction``."""
-    lo, hi = _region(cfg)
-    r = cfg.particles.radius
-    return int(round(cfg.particles.solid_fraction * float(np.prod(hi - lo)) / (4.0 / 3.0 * math.pi * r**3)))
+    return _count(_key(cfg))
 
 
 def relaxed_random(cfg: Config, max_iterations: int = 20000, chunk: int = 100):
@@ -42,32 +52,27 @@ def relaxed_random(cfg: Config, max_iterations: int = 20000, chunk: int = 100):
     with warnings.catch_warnings():
         # jax-md's FIRE asks for float64 sums; without x64 they are float32, which is enough here.
         warnings.filterwarnings("ignore", message="Explicitly requested dtype", category=UserWarning)
-        return _relaxed_random(_key(cfg), max_iterations, chunk).copy()
-
-
-def _key(cfg: Config):
-    p, d = cfg.particles, cfg.domain
-    return (p.radius, p.solid_fraction, p.seed, p.region, d.size, d.periodic)
+        return _relaxed_random(_key(cfg), max_iterations, chunk) * (2.0 * cfg.particles.radius)
 
 
 @functools.lru_cache(maxsize=8)
 def _relaxed_random(key, max_iterations, chunk):
+    """Centres in diameters (sigma = 1) for ``_key``'s problem."""
     import jax
     import jax.numpy as jnp
     from jax_md import energy, minimize, space
 
-    radius, solid_fraction, seed, region, size, periodic = key
-    diameter = 2.0 * radius
-    size = np.asarray(size, float)
-    lo, hi = (np.zeros(3), size) if region is None else (np.asarray(region[0], float), np.asarray(region[1], float))
-    n = int(round(solid_fraction * float(np.prod(hi - lo)) / (4.0 / 3.0 * math.pi * radius**3)))
+    solid_fraction, seed, lo, hi, size, periodic = key
+    lo, hi, size = np.asarray(lo), np.asarray(hi), np.asarray(size)
+    radius = 0.5
+    n = _count(key)
     per = np.asarray(periodic, bool)
     # Work in units of the diameter (sigma = 1). A periodic axis the region spans is free;
     # elsewhere centres are held in [a, b] by a harmonic wall on the centre.
     free = per & np.isclose(lo, 0.0) & np.isclose(hi, size)
-    a = np.where(per, lo, np.maximum(lo, radius)) / diameter
-    b = np.where(per, hi, np.minimum(hi, size - radius)) / diameter
-    sides = np.where(per, size, size + 2.0 * diameter + 1e-9) / diameter
+    a = np.where(per, lo, np.maximum(lo, radius))
+    b = np.where(per, hi, np.minimum(hi, size - radius))
+    sides = np.where(per, size, size + 2.0 + 1e-9)
     displacement, shift = space.periodic(jnp.asarray(sides))
     neighbor_fn, pair_energy = energy.soft_sphere_neighbor_list(
         displacement, jnp.asarray(sides), sigma=1.0, dr_threshold=0.3, capacity_multiplier=1.5)
@@ -114,5 +119,6 @@ def _relaxed_random(key, max_iterations, chunk):
                           f"overlaps remain after {max_iterations} relaxation steps; a random packing "
                           "needs a solid fraction below about 0.6")
     pos = np.asarray(state.position, float)
-    pos = np.where(free, np.mod(pos, sides), np.clip(pos, a, b)) * diameter
+    pos = np.where(free, np.mod(pos, sides), np.clip(pos, a, b))
+    pos.setflags(write=False)  # cached: callers get scaled copies
     return pos

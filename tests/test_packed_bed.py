@@ -109,18 +109,25 @@ def test_inlet_bed_voidage_range_is_checked():
         cd.cases.get("packed-bed-inlet", {"voidage": 0.37})
 
 
-def test_second_packing_of_the_same_shape_in_one_process():
-    # Two relaxed packings with the same number of spheres, one scaled copy of the other: the
-    # second used to fail inside jax-md's FIRE step ("checking equality of metadata fields",
-    # the neighbour list's cell size is an Array); both must run and give the same geometry.
-    from cfddem_jax.packing import relaxed_random
+def test_second_packing_with_as_many_spheres_in_one_process():
+    # Two relaxed packings with the same number of spheres in slightly different boxes: the
+    # second used to fail inside jax-md's FIRE step ("checking equality of metadata fields";
+    # the neighbour list's cell size is an Array). Both must run and be free of overlaps.
+    from cfddem_jax.packing import relaxed_count, relaxed_random
 
-    def periodic_cube(radius):
-        side = 6.0 * radius
+    def periodic_cube(radius, side):
         return cd.with_updates(cd.cases.get("packed-bed"), {
             "domain.size": (side,) * 3, "domain.cells": (2, 2, 2), "particles.radius": radius,
             "particles.solid_fraction": 0.3, "particles.packing": "relaxed", "particles.region": None})
 
-    small, large = (relaxed_random(periodic_cube(r)) for r in (1e-3, 3e-3))
-    assert len(small) == len(large) > 0
-    np.testing.assert_allclose(small / 1e-3, large / 3e-3, atol=1e-9)
+    cfgs = [periodic_cube(1e-3, 7e-3), periodic_cube(1e-3, 7.02e-3)]
+    assert relaxed_count(cfgs[0]) == relaxed_count(cfgs[1]) > 10
+    for cfg in cfgs:
+        pos, side = relaxed_random(cfg), cfg.domain.size[0]
+        delta = pos[:, None, :] - pos[None, :, :]
+        delta -= side * np.round(delta / side)  # periodic: nearest image
+        dist = np.linalg.norm(delta, axis=-1) + np.eye(len(pos)) * side
+        assert dist.min() >= 2e-3 * (1 - 1e-4)
+    # A box of the same shape in diameters is the same packing, scaled.
+    scaled = relaxed_random(periodic_cube(3e-3, 21e-3))
+    np.testing.assert_allclose(scaled / 3e-3, relaxed_random(cfgs[0]) / 1e-3, atol=1e-9)
