@@ -29,7 +29,10 @@ def _parser():
     fit.add_argument("--fit", default="a,b", help="constants to fit, among a,b,c,d,e (default: a,b)")
     fit.add_argument("--init", default="", help="starting values, e.g. a=3.7,b=0.65 (others: defaults)")
     fit.add_argument("--iterations", type=int, default=200, help="most iterations (default 200)")
-    fit.add_argument("--lr", type=float, default=0.05, help="initial learning rate on the log-constants")
+    fit.add_argument("--optimizer", default="lbfgs", choices=("lbfgs", "adam"),
+                     help="lbfgs (default): quasi-Newton steps with a line search; adam: optax.adam with a "
+                     "decaying learning rate (see README: adam is slow along the a-b valley)")
+    fit.add_argument("--lr", type=float, default=0.05, help="adam's initial learning rate on the log-constants")
     fit.add_argument("--out", default="fit.json", help="result JSON (default: fit.json)")
     fit.add_argument("--plot", default=None, help="PNG of the loss history and data versus fitted model")
     fit.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -128,7 +131,7 @@ def cmd_fit(args) -> int:
             bar.update(1)
             bar.set_postfix_str(f"loss {loss:.3e} " + " ".join(f"{k}={values[k]:.4g}" for k in names))
 
-    result = cal.fit(prob, iterations=args.iterations, lr=args.lr, callback=progress)
+    result = cal.fit(prob, iterations=args.iterations, method=args.optimizer, lr=args.lr, callback=progress)
     if bar is not None:
         bar.close()
     out = result.to_json()
@@ -142,7 +145,7 @@ def cmd_fit(args) -> int:
         from cfddem_jax.plot import calibration_fit
 
         calibration_fit(out, args.plot)
-    print(json.dumps({k: out[k] for k in ("params", "loss", "iterations", "converged")}))
+    print(json.dumps({k: out[k] for k in ("params", "loss", "iterations", "converged", "reason")}))
     return 0
 
 

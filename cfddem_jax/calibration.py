@@ -77,7 +77,7 @@ class SettlingBox:
     cells: int = 2
     cell_diameters: float = 2.5
     relaxation_times: float = 8.0
-    steps: int = 40
+    steps: int = 20
     substeps: int = 10
     save_every: int = 4
     seed: int = 0
@@ -362,59 +362,153 @@ class FitResult:
     iterations: int
     converged: bool
     speeds: List[float]
+    initial_speeds: List[float] = dataclasses.field(default_factory=list)  # at the starting constants
+    method: str = "lbfgs"
+    evaluations: int = 0  # loss + gradient evaluations (each runs every row's rollout)
+    reason: str = ""
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
 
 
-def fit(prob: Problem, iterations: int = 200, lr: float = 0.05, rtol: float = 1e-4, atol: float = 1e-10,
-        patience: int = 5, callback: Optional[Callable] = None) -> FitResult:
-    """Adam on the log-constants with an exponentially decaying learning rate.
+METHODS = ("lbfgs", "adam")
 
-    Stops early when the loss is below ``atol`` or its relative change stays below ``rtol`` for
-    ``patience`` iterations. ``callback(iteration, loss, values)`` reports progress.
+
+def fit(prob: Problem, iterations: int = 200, method: str = "lbfgs", lr: float = 0.05, rtol: float = 1e-4,
+        atol: float = 1e-10, patience: int = 5, max_step: float = 0.25, callback: Optional[Callable] = None
+        ) -> FitResult:
+    """Minimise the loss over the log-constants; at most ``iterations`` optimizer steps.
+
+    ``method="lbfgs"`` (default): ``optax.scale_by_lbfgs`` directions with a backtracking
+    (Armijo) line search, each step capped at ``max_step`` in every log-constant (a factor
+    e^0.25 = 1.28). ``method="adam"``: ``optax.adam`` with an exponentially decaying learning
+    rate from ``lr``. Why L-BFGS by default: settling data at one particle size determine
+    chi = a - b E(Re) over a narrow band of E, so a and b lie along a long valley; adam crawls
+    along it (from a, b = 3.7, 0.65 towards 3.3, 0.5 it was still 19% off in b after 200
+    iterations), a quasi-Newton step follows it.
+
+    Stops when the loss is below ``atol``, when its relative change stays below ``rtol`` for
+    ``patience`` iterations (``converged``), or when the line search finds no decrease (converged
+    if the loss had already stopped changing, i.e. its last change was below ``rtol``).
+    ``callback(iteration, loss, values)`` reports progress.
     """
     import jax
-    import optax
 
     if iterations < 1:
         raise ValueError(f"iterations = {iterations}: must be >= 1")
-    schedule = optax.exponential_decay(lr, transition_steps=max(1, iterations // 4), decay_rate=0.5)
-    opt = optax.adam(schedule)
+    if method not in METHODS:
+        raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
     value_and_grad = jax.jit(jax.value_and_grad(loss_function(prob), has_aux=True))
+    counter = [0]
+
+    def evaluate(theta, strict=False):
+        """(loss, gradient, speeds); None where a run failed its checks or gave a NaN, unless ``strict``."""
+        from .step import SimulationError
+
+        counter[0] += 1
+        (loss, (speeds, diag)), grad = value_and_grad(theta)
+        try:
+            check_runs(prob, diag)
+            loss = float(loss)
+            if not math.isfinite(loss) or not bool(np.all(np.isfinite(np.asarray(grad)))):
+                raise SimulationError("NaN detected in the calibration loss or gradient at constants "
+                                      + ", ".join(f"{k}={v:.6g}" for k, v in _values(prob, theta).items()))
+        except SimulationError:
+            if strict:
+                raise
+            return None
+        return loss, grad, speeds
+
+    step = (_lbfgs_stepper(evaluate, max_step) if method == "lbfgs"
+            else _adam_stepper(evaluate, lr, iterations))
     theta = theta_of(prob)
-    opt_state = opt.init(theta)
-    history, quiet, converged = [], 0, False
-    best = (math.inf, theta, None)
+    current = evaluate(theta, strict=True)
+    initial_speeds = [float(s) for s in np.asarray(current[2])]
+    history, quiet, converged, reason = [], 0, False, "iteration limit"
+    best = (theta, current)
     it = 0
     for it in range(1, iterations + 1):
-        (loss, (speeds, diag)), grad = value_and_grad(theta)
-        check_runs(prob, diag)
-        loss = float(loss)
-        if not math.isfinite(loss) or not bool(np.all(np.isfinite(np.asarray(grad)))):
-            from .step import SimulationError
-
-            raise SimulationError(f"NaN detected in the calibration loss or gradient at iteration {it}")
+        loss = current[0]
         history.append(loss)
-        if loss < best[0]:
-            best = (loss, theta, speeds)
+        if loss < best[1][0]:
+            best = (theta, current)
         if callback is not None:
             callback(it, loss, _values(prob, theta))
         if loss < atol:
-            converged = True
+            converged, reason = True, f"loss below {atol:g}"
             break
         if len(history) > 1 and abs(history[-2] - loss) <= rtol * max(history[-2], 1e-300):
             quiet += 1
             if quiet >= patience:
-                converged = True
+                converged, reason = True, f"relative loss change below {rtol:g} for {patience} iterations"
                 break
         else:
             quiet = 0
-        updates, opt_state = opt.update(grad, opt_state, theta)
+        if it == iterations:
+            break
+        moved = step(theta, current)
+        if moved is None:
+            # Where the loss had already stopped changing this is the minimum to round-off.
+            converged = quiet > 0
+            reason = "line search found no decrease" + (" (loss already steady)" if converged else "")
+            break
+        theta, current = moved
+    theta, current = best
+    return FitResult(params=_values(prob, theta), loss=current[0], history=history, iterations=it,
+                     converged=converged, speeds=[float(s) for s in np.asarray(current[2])],
+                     initial_speeds=initial_speeds, method=method,
+                     evaluations=counter[0], reason=reason)
+
+
+def _adam_stepper(evaluate, lr, iterations):
+    import optax
+
+    opt = optax.adam(optax.exponential_decay(lr, transition_steps=max(1, iterations // 4), decay_rate=0.5))
+    state = []
+
+    def step(theta, current):
+        if not state:
+            state.append(opt.init(theta))
+        updates, state[0] = opt.update(current[1], state[0], theta)
         theta = optax.apply_updates(theta, updates)
-    loss, theta, speeds = best
-    return FitResult(params=_values(prob, theta), loss=loss, history=history, iterations=it, converged=converged,
-                     speeds=[float(s) for s in np.asarray(speeds)])
+        return theta, evaluate(theta, strict=True)  # adam cannot step back: a failed run ends the fit
+
+    return step
+
+
+def _lbfgs_stepper(evaluate, max_step, c1=1e-4, backtracks=10, min_step=1e-8):
+    import jax.numpy as jnp
+    import optax
+
+    lbfgs = optax.scale_by_lbfgs()
+    state = []
+
+    def step(theta, current):
+        loss, grad, _ = current
+        if not state:
+            state.append(lbfgs.init(theta))
+        direction, new_state = lbfgs.update(grad, state[0], theta)
+        down = -direction
+        if not float(jnp.vdot(grad, down)) < 0.0:
+            # The curvature pairs stopped describing a convex model: restart from steepest descent.
+            new_state = lbfgs.update(grad, lbfgs.init(theta), theta)[1]
+            down = -grad
+        state[0] = new_state
+        down = down * jnp.minimum(1.0, max_step / jnp.max(jnp.abs(down)))
+        slope = float(jnp.vdot(grad, down))
+        size = float(jnp.max(jnp.abs(down)))
+        t = 1.0
+        for _ in range(backtracks):
+            if t * size < min_step:
+                break
+            trial = theta + t * down
+            result = evaluate(trial)
+            if result is not None and result[0] <= loss + c1 * t * slope:
+                return trial, result
+            t *= 0.5
+        return None
+
+    return step
 
 
 def _values(prob: Problem, theta) -> Dict[str, float]:

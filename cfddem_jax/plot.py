@@ -260,15 +260,26 @@ def movie(path, out, color="radius", background="eps", fps=10):
     return out
 
 
-def calibration_fit(result: dict, path: str) -> str:
-    """PNG of a calibration: loss per iteration, and measured versus fitted settling velocity."""
-    import matplotlib
+def save_png(fig, path, dpi=110) -> str:
+    """Write ``fig`` to ``path`` as PNG atomically: an existing file is replaced only when complete."""
+    path = os.fspath(path)
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=dpi, format="png")
+    os.replace(tmp, path)
+    return path
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
-    ax1.semilogy(np.arange(1, len(result["history"]) + 1), result["history"])
+def calibration_fit(result: dict, path=None):
+    """A calibration's loss per iteration, and measured versus fitted settling velocity.
+
+    ``result``: the JSON object ``cfddem-calibrate fit`` writes (or ``FitResult.to_json()`` plus
+    ``voidage``, ``measured`` and ``fitted``). Returns the figure, or writes it to ``path`` (PNG).
+    """
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4))
+    ax1, ax2 = fig.subplots(1, 2)
+    ax1.semilogy(np.arange(1, len(result["history"]) + 1), result["history"], "o-", ms=3)
     ax1.set(xlabel="iteration", ylabel="loss (mean squared relative error)", title="Loss history")
     eps = np.asarray(result["voidage"])
     order = np.argsort(eps)
@@ -278,8 +289,6 @@ def calibration_fit(result: dict, path: str) -> str:
     ax2.set(xlabel="voidage", ylabel="settling velocity (m/s)", title=fitted)
     ax2.legend()
     fig.tight_layout()
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    if path is None:
+        return fig
+    return save_png(fig, path)

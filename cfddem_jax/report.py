@@ -158,11 +158,10 @@ FIGURES = {"single-sphere": [fig_single_sphere], "packed-bed": [fig_packed_bed],
 def _save(fig, plt, out_dir, name, tight=True) -> str:
     if tight:
         fig.tight_layout()
-    path = os.path.join(out_dir, name)
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=110)
+    from .plot import save_png
+
+    save_png(fig, os.path.join(out_dir, name))
     plt.close(fig)
-    os.replace(tmp, path)
     return name
 
 

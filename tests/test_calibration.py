@@ -1,5 +1,7 @@
 """Calibration: data files, and the gradient of the loss through coupled rollouts (float64)."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -73,3 +75,34 @@ def test_loss_gradient_matches_finite_differences_for_all_five_constants():
         e[k] = h
         fd = (float(f(theta + e)[0]) - float(f(theta - e)[0])) / (2 * h)
         assert grad[k] == pytest.approx(fd, rel=1e-4, abs=1e-9 * abs(float(loss))), name
+
+
+def test_synth_then_fit_recovers_the_constants(tmp_path, capsys):
+    # The recovery check, through the two commands a user runs: data made by the simulator with
+    # a = 3.3, b = 0.5 (c, d, e default) at four voidages, then a and b fitted from 3.7 and 0.65.
+    data, out, png = tmp_path / "synth.csv", tmp_path / "fit.json", tmp_path / "fit.png"
+    assert calibrate_cli.main(["synth", "--set", "drag.a=3.3", "--set", "drag.b=0.5", "--voidage", "0.6,0.7,0.8,0.9",
+                               "--out", str(data)]) == 0
+    rows = cal.read_csv(data)
+    # The boxes settle at the uniform-suspension force balance of the same drag law (2-5% faster
+    # measured: each sphere's own deposited drag reduces its slip in cells of 2.5 d).
+    from cfddem_jax.config import DragConfig
+    from cfddem_jax.exchange import settling_velocity
+
+    for r in rows:
+        balance = settling_velocity(cal.row_config(r, DragConfig(a=3.3, b=0.5)), r.voidage)
+        assert r.settling_velocity == pytest.approx(balance, rel=0.08), r.voidage
+    assert calibrate_cli.main(["fit", "--data", str(data), "--fit", "a,b", "--init", "a=3.7,b=0.65",
+                               "--iterations", "200", "--out", str(out), "--plot", str(png), "--quiet"]) == 0
+    result = json.loads(out.read_text())
+    assert result["params"]["a"] == pytest.approx(3.3, rel=0.03)
+    assert result["params"]["b"] == pytest.approx(0.5, rel=0.03)
+    assert {k: result["params"][k] for k in "cde"} == dict(c=1.5, d=0.63, e=4.8)
+    assert result["iterations"] <= 200 and result["converged"] and result["fitted"] == ["a", "b"]
+    assert len(result["history"]) == result["iterations"] and result["loss"] == min(result["history"])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # An existing result is not replaced without --force.
+    before = out.read_bytes()
+    capsys.readouterr()
+    assert calibrate_cli.main(["fit", "--data", str(data), "--out", str(out), "--quiet"]) == 2
+    assert "exists; use --force" in capsys.readouterr().err and out.read_bytes() == before
