@@ -1,7 +1,20 @@
+import atexit
 import os
+import shutil
 import sys
+import tempfile
 
-import jax
+# One XLA compilation cache for the session, set before jax is imported: the notebook kernels
+# inherit it through the environment, so notebooks/03 reuses what test_calibration compiled for
+# the same calibration boxes (a cache of compiled code: results are unchanged). A cache the user
+# set up is used as it is and kept.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="cfddem-jax-xla-")
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+
+import jax  # noqa: E402
 
 # Verification runs in float64; float32 configs still build float32 arrays (see test_precision).
 jax.config.update("jax_enable_x64", True)
