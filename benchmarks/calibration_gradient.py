@@ -1,0 +1,66 @@
+"""Time of the calibration loss + gradient over the loss alone, for the default fit.
+
+The default fit is the README's: four rows (voidage 0.6, 0.7, 0.8, 0.9; r = 1 mm, rho_p 2500,
+rho_f 1000, mu 0.02 Pa s), the default SettlingBox (float64, 20 fluid steps x 10 DEM substeps
+per row), constants a and b fitted. Both functions are jitted and compiled first; each is then
+run ``--repeats`` times, alternating, and the medians are compared. Prints one JSON object on
+its last line: value_s, value_and_grad_s, ratio, compile times, and the machine.
+
+    python benchmarks/calibration_gradient.py [--repeats 7]
+"""
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from cfddem_jax import calibration as cal  # noqa: E402
+
+
+def cpu_model():
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    args = ap.parse_args()
+    rows = [cal.DataRow(eps, 1.0, 1e-3, 2500.0, 1000.0, 0.02) for eps in (0.6, 0.7, 0.8, 0.9)]
+    prob = cal.problem(rows, fit=("a", "b"))
+    loss = cal.loss_function(prob)
+    theta = cal.theta_of(prob)
+    value = jax.jit(lambda t: loss(t)[0])
+    value_and_grad = jax.jit(jax.value_and_grad(lambda t: loss(t)[0]))
+    compile_s = {}
+    for name, fn in (("value", value), ("value_and_grad", value_and_grad)):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(theta))
+        compile_s[name] = time.perf_counter() - t0
+    times = {"value": [], "value_and_grad": []}
+    for _ in range(args.repeats):
+        for name, fn in (("value", value), ("value_and_grad", value_and_grad)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(theta))
+            times[name].append(time.perf_counter() - t0)
+    v, vg = statistics.median(times["value"]), statistics.median(times["value_and_grad"])
+    result = dict(value_s=v, value_and_grad_s=vg, ratio=vg / v, repeats=args.repeats,
+                  compile_value_s=compile_s["value"], compile_value_and_grad_s=compile_s["value_and_grad"],
+                  rows=len(rows), spheres=[int(s.particles.position.shape[0]) for s in prob.states],
+                  substeps_per_row=prob.configs[0].n_steps * prob.configs[0].coupling.substeps,
+                  cpu=cpu_model(), cores=os.cpu_count(), jax=jax.__version__)
+    print(f"loss alone {v:.3f} s, loss + gradient {vg:.3f} s (medians of {args.repeats}): ratio {vg / v:.2f}")
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
