@@ -1,4 +1,4 @@
-"""The ``cfddem`` command: ``cases``, ``run``, ``info``, ``plot``, ``reference``, ``validate``.
+"""The ``cfddem`` command: ``cases``, ``run``, ``info``, ``plot``, ``reference``, ``validate``, ``bench``.
 
 Errors in what the user asked for print one line on stderr
 (``cfddem: error: KEY = VALUE: allowed range``) and exit with status 2; a
@@ -48,6 +48,25 @@ def _parser():
                      help="only these sections: " + ", ".join(("single-sphere", "packed-bed", "packed-bed-inlet",
                                                                "hindered-settling", "cloud")))
     val.add_argument("--force", action="store_true", help="replace a report already in the folder")
+    bench = sub.add_parser("bench", help="throughput benchmarks (compile time reported separately)")
+    kinds = bench.add_subparsers(dest="bench")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--json", action="store_true", help="print the figures as JSON on the last stdout line")
+    common.add_argument("--repeats", type=int, default=3, help="timed repetitions after the warm-up (median)")
+    common.add_argument("--precision", default="float32", choices=("float32", "float64"))
+    b = kinds.add_parser("dem", parents=[common], help="the peers' DEM settling column: particle-steps/s")
+    b.add_argument("--data", required=True, help="CSV from ../shared/peers/make_settle_data.py N PREFIX")
+    b.add_argument("--steps", type=int, default=2000, help="DEM steps per timed repetition (default 2000)")
+    b = kinds.add_parser("goldschmidt", parents=[common], help="the DPMFoam Goldschmidt column: wall s per "
+                         "simulated s")
+    b.add_argument("--t-end", type=float, default=0.001, help="simulated seconds per repetition (default 0.001)")
+    b.add_argument("--positions", default=None, help="initial centres CSV (default: the peers' "
+                   "openfoam/goldschmidt_positions.csv, found through $CFDDEM_PEERS or ../shared/peers)")
+    b = kinds.add_parser("fluid", parents=[common], help="the VANS step alone at 64^3: cell-steps/s")
+    b.add_argument("--cells", type=int, default=64)
+    b.add_argument("--steps", type=int, default=10)
+    b = kinds.add_parser("grad", parents=[common], help="value+gradient over value of a coupled rollout")
+    b.add_argument("--substeps", type=int, default=1000, help="DEM substeps of the rollout (default 1000)")
     return p
 
 
@@ -266,6 +285,59 @@ def cmd_validate(args) -> int:
     return 0 if not failed else 1
 
 
+def _peers_file(*parts):
+    roots = [os.environ.get("CFDDEM_PEERS"), os.path.join(os.getcwd(), "..", "shared", "peers"),
+             os.path.join(os.path.dirname(__file__), "..", "..", "shared", "peers")]
+    for root in filter(None, roots):
+        path = os.path.join(root, *parts)
+        if os.path.exists(path):
+            return os.path.abspath(path)
+    return None
+
+
+def cmd_bench(args) -> int:
+    from . import bench
+    from .config import ConfigError
+
+    if args.bench is None:
+        return _fail("bench: name one of dem, goldschmidt, fluid, grad (cfddem bench --help)")
+    if args.repeats < 1:
+        return _fail(f"--repeats {args.repeats}: must be >= 1")
+    try:
+        if args.bench == "dem":
+            if args.steps < 1:
+                return _fail(f"--steps {args.steps}: must be >= 1")
+            if not os.path.exists(args.data):
+                return _fail(f"--data {args.data}: no such file (make one with make_settle_data.py N PREFIX)")
+            r = bench.dem(args.data, steps=args.steps, repeats=args.repeats, precision=args.precision)
+            line = (f"DEM column: {r['particles']} spheres, {r['steps']} steps: {r['particle_steps_per_s']:.3g} "
+                    f"particle-steps/s (compile {r['compile_s']:.1f} s)")
+        elif args.bench == "goldschmidt":
+            path = args.positions or _peers_file("openfoam", bench.GOLDSCHMIDT_POSITIONS)
+            if path is None or not os.path.exists(path):
+                return _fail("--positions: goldschmidt_positions.csv not found (give --positions FILE or set "
+                             "CFDDEM_PEERS to the peers folder)")
+            if not args.t_end > 0:
+                return _fail(f"--t-end {args.t_end:g}: must be positive")
+            r = bench.goldschmidt(path, t_end=args.t_end, repeats=args.repeats, precision=args.precision)
+            line = (f"Goldschmidt: {r['particles']} spheres, {r['fluid_steps']} fluid steps: "
+                    f"{r['wall_per_sim_second']:.4g} wall-s per simulated s, "
+                    f"{r['particle_fluid_steps_per_s']:.3g} particle-fluid-steps/s (compile {r['compile_s']:.1f} s)")
+        elif args.bench == "fluid":
+            r = bench.fluid(cells=args.cells, steps=args.steps, repeats=args.repeats, precision=args.precision)
+            line = f"fluid {args.cells}^3: {r['cell_steps_per_s']:.3g} cell-steps/s (compile {r['compile_s']:.1f} s)"
+        else:
+            r = bench.grad(substeps=args.substeps, repeats=args.repeats, precision=args.precision)
+            line = (f"gradient: {r['substeps']} substeps, {r['particles']} spheres: value {r['value_s']:.3f} s, "
+                    f"value+grad {r['value_and_grad_s']:.3f} s, ratio {r['ratio']:.2f}")
+    except (ConfigError, ValueError) as exc:
+        return _fail(str(exc))
+    print(line)
+    if args.json:
+        print(json.dumps(r))
+    return 0
+
+
 def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
@@ -273,7 +345,7 @@ def main(argv=None) -> int:
         parser.print_help()
         return 0
     handler = {"cases": cmd_cases, "run": cmd_run, "info": cmd_info, "plot": cmd_plot,
-               "reference": cmd_reference, "validate": cmd_validate}[args.command]
+               "reference": cmd_reference, "validate": cmd_validate, "bench": cmd_bench}[args.command]
     return handler(args)
 
 

@@ -1,0 +1,221 @@
+"""Throughput benchmarks: the problems of ``cfddem bench`` (and ``benchmarks/compare.py``).
+
+Each function builds its problem, compiles (timed separately), then times whole jitted chunks of
+steps with ``block_until_ready``, so the figures are wall-clock throughput on the current JAX
+device, compile excluded. They return plain dicts (the ``--json`` objects).
+
+- ``dem``: the peers' DEM column (``../shared/peers/make_settle_data.py``): equal spheres
+  d = 5 mm, rho 2500, Hertz with tangential history, E = 5e6 Pa, nu = 0.45, e = 0.3,
+  friction 0.5 (walls too), dt = 1e-5 s, closed box, gravity; particles only.
+- ``goldschmidt``: OpenFOAM's DPMFoam "Goldschmidt" tutorial as the issue states it: 24,750
+  spheres d = 2.5 mm, rho 2526, in air (rho 1.2, nu 1e-5) entering at 1.875 m/s through the
+  bottom of a 15 x 150 x 450 mm column on 2 x 30 x 90 cells, pressure outlet on top, fluid
+  dt 2e-5 s, 12 DEM substeps, Gidaspow (Ergun / Wen-Yu) drag, restitution 0.97. The contact
+  stiffness (Hertz, E = 1e8 Pa, nu = 0.35, friction 0.52) does not change the cost at a fixed
+  substep count.
+- ``fluid``: the VANS step alone on a 64^3 periodic box (eps = 1, no particles).
+- ``grad``: value and value + gradient (w.r.t. the drag constants) of a coupled rollout.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import statistics
+import time
+from typing import Optional
+
+import numpy as np
+
+from .config import (Config, ContactConfig, CouplingConfig, DomainConfig, DragConfig, FluidConfig, OutputConfig,
+                     ParticlesConfig, TimeConfig, validate)
+
+DEM_DT = 1.0e-5  # s, the peers' DEM step
+GOLDSCHMIDT_POSITIONS = "goldschmidt_positions.csv"
+
+
+def machine() -> dict:
+    """What the figures were measured on."""
+    import jax
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    dev = jax.devices()[0]
+    return dict(cpu=cpu, cores=os.cpu_count(), jax=jax.__version__, device=f"{dev.platform}:{dev.device_kind}")
+
+
+# ---------------------------------------------------------------------------
+# problems
+
+
+def read_settle_csv(path):
+    """(positions, velocities, box size) of a ``make_settle_data.py`` CSV; SI units."""
+    with open(path) as f:
+        header = f.readline()
+    if not header.startswith("# box="):
+        raise ValueError(f"{path}: not a make_settle_data.py CSV (first line should start with '# box=')")
+    fields = dict(item.split("=", 1) for item in header[2:].split())
+    box = tuple(float(x) for x in fields["box"].split(","))
+    if float(fields.get("d", 0.005)) != 0.005 or float(fields.get("rho", 2500.0)) != 2500.0:
+        raise ValueError(f"{path}: expected d = 0.005, rho = 2500 (the peers' problem)")
+    data = np.loadtxt(path, delimiter=",", comments="#", ndmin=2)
+    return data[:, :3], data[:, 3:6], box
+
+
+def dem_config(path, substeps: int = 100, precision: str = "float32") -> Config:
+    """The DEM settling column of ``path``: particles only, DEM step 1e-5 s."""
+    pos, vel, box = read_settle_csv(path)
+    return validate(Config(
+        name="bench-dem",
+        domain=DomainConfig(size=box, cells=(2, 2, 2)),
+        particles=ParticlesConfig(count=len(pos), radius=0.0025, rho=2500.0, positions=tuple(map(tuple, pos)),
+                                  velocities=tuple(map(tuple, vel))),
+        contact=ContactConfig(model="hertz", youngs_modulus=5.0e6, poisson=0.45, restitution=0.3, friction=0.5,
+                              wall_friction=0.5),
+        coupling=CouplingConfig(fluid_forces=False, two_way=False, substeps=substeps),
+        time=TimeConfig(dt=DEM_DT * substeps, t_end=DEM_DT * substeps),
+        output=OutputConfig(interval=DEM_DT * substeps),
+        gravity=(0.0, 0.0, -9.81), precision=precision))
+
+
+def goldschmidt_config(positions_path, t_end: float = 0.004, precision: str = "float32") -> Config:
+    """The Goldschmidt column; positions from the tutorial's file (domain shifted to start at 0)."""
+    with open(positions_path) as f:
+        lines = [line for line in f if line.strip() and not line.startswith("#")]
+    if lines and lines[0].strip().lower().startswith("x"):
+        lines = lines[1:]  # the header x,y,z
+    pos = np.loadtxt(lines, delimiter=",", ndmin=2)[:, :3]
+    pos = pos + np.array([0.0075, 0.075, 0.0])
+    dt = 2.0e-5
+    return validate(Config(
+        name="bench-goldschmidt",
+        domain=DomainConfig(size=(0.015, 0.15, 0.45), cells=(2, 30, 90), z_lo="inlet", z_hi="outlet",
+                            inlet_velocity=1.875),
+        fluid=FluidConfig(rho=1.2, mu=1.2e-5),
+        particles=ParticlesConfig(count=len(pos), radius=0.00125, rho=2526.0, positions=tuple(map(tuple, pos))),
+        contact=ContactConfig(model="hertz", youngs_modulus=1.0e8, poisson=0.35, restitution=0.97, friction=0.52,
+                              wall_friction=0.52),
+        drag=DragConfig(law="gidaspow"),
+        coupling=CouplingConfig(substeps=12, eps_floor=0.3),
+        time=TimeConfig(dt=dt, t_end=t_end),
+        output=OutputConfig(interval=t_end),
+        gravity=(0.0, 0.0, -9.81), precision=precision))
+
+
+def fluid_config(cells: int = 64, steps: int = 10, precision: str = "float32") -> Config:
+    periodic = {f: "periodic" for f in ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi")}
+    return validate(Config(
+        name="bench-fluid", domain=DomainConfig(size=(1.0, 1.0, 1.0), cells=(cells,) * 3, **periodic),
+        particles=ParticlesConfig(count=0), coupling=CouplingConfig(substeps=1),
+        time=TimeConfig(dt=1e-3, t_end=1e-3 * steps), output=OutputConfig(interval=1e-3 * steps),
+        precision=precision))
+
+
+# ---------------------------------------------------------------------------
+# timing
+
+
+def _time_chunks(cfg: Config, fluid_steps: int, repeats: int):
+    """Compile time and the median wall time of ``fluid_steps`` jitted steps (after one warm-up)."""
+    import jax
+
+    from .step import advance_chunk, init, make_step
+
+    state, params = init(cfg)
+    step = make_step(cfg)
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(advance_chunk(step, state, params, fluid_steps))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(advance_chunk(step, state, params, fluid_steps))
+        times.append(time.perf_counter() - t0)
+    median = statistics.median(times)
+    from .step import check
+
+    check(state, cfg)
+    return max(first - median, 0.0), median, times, state
+
+
+def dem(path, steps: int = 2000, repeats: int = 3, substeps: int = 100, precision: str = "float32") -> dict:
+    """Particle-steps per second of the DEM column in ``path`` (``steps`` DEM steps per timing)."""
+    substeps = min(substeps, steps)
+    cfg = dem_config(path, substeps, precision)
+    fluid_steps = max(1, math.ceil(steps / substeps))
+    compile_s, wall, times, state = _time_chunks(cfg, fluid_steps, repeats)
+    n = int(state.particles.position.shape[0])
+    dem_steps = fluid_steps * substeps
+    return dict(bench="dem", particles=n, steps=dem_steps, compile_s=compile_s, wall_s=wall, repeats=repeats,
+                particle_steps_per_s=n * dem_steps / wall, precision=precision, **machine())
+
+
+def goldschmidt(positions_path, t_end: float = 0.001, repeats: int = 2, precision: str = "float32") -> dict:
+    """Wall seconds per simulated second of the Goldschmidt column (``t_end`` simulated per timing)."""
+    cfg = goldschmidt_config(positions_path, t_end, precision)
+    fluid_steps = cfg.n_steps
+    compile_s, wall, times, state = _time_chunks(cfg, fluid_steps, repeats)
+    n = int(state.particles.position.shape[0])
+    return dict(bench="goldschmidt", particles=n, fluid_steps=fluid_steps, substeps=cfg.coupling.substeps,
+                simulated_s=fluid_steps * cfg.time.dt, compile_s=compile_s, wall_s=wall, repeats=repeats,
+                wall_per_sim_second=wall / (fluid_steps * cfg.time.dt),
+                particle_fluid_steps_per_s=n * fluid_steps / wall, precision=precision, **machine())
+
+
+def fluid(cells: int = 64, steps: int = 10, repeats: int = 3, precision: str = "float32") -> dict:
+    """Cell-steps per second of the VANS step alone on a periodic cells^3 box."""
+    cfg = fluid_config(cells, steps, precision)
+    compile_s, wall, times, _ = _time_chunks(cfg, steps, repeats)
+    return dict(bench="fluid", cells=cells**3, steps=steps, compile_s=compile_s, wall_s=wall, repeats=repeats,
+                cell_steps_per_s=cells**3 * steps / wall, precision=precision, **machine())
+
+
+def grad(substeps: int = 1000, particles: Optional[int] = None, repeats: int = 3, precision: str = "float32") -> dict:
+    """Time of value + gradient over value for a coupled rollout of ``substeps`` DEM substeps.
+
+    The rollout: the ``small-cloud`` case (150 spheres settling in water, two-way coupled),
+    ``substeps // 50`` fluid steps of 50 DEM substeps; the value is the cloud's mean height at
+    the end, the gradient is with respect to all five drag constants.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from . import cases
+    from .config import with_updates
+    from .step import init, make_step, rollout
+
+    cfg = cases.get("small-cloud")
+    updates = {"precision": precision, "coupling.substeps": 50}
+    if particles is not None:
+        updates["particles.count"] = particles
+    cfg = with_updates(cfg, updates)
+    n_steps = max(1, substeps // cfg.coupling.substeps)
+    state, params = init(cfg)
+    step = make_step(cfg)
+
+    def height(p):
+        final, _ = rollout(step, state, p, n_steps=n_steps, save_every=1)
+        return jnp.mean(final.particles.position[:, 2])
+
+    fns = dict(value=jax.jit(height), value_and_grad=jax.jit(jax.value_and_grad(height)))
+    compile_s, times = {}, {k: [] for k in fns}
+    for name, fn in fns.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(params))
+        compile_s[name] = time.perf_counter() - t0
+    for _ in range(repeats):
+        for name, fn in fns.items():  # alternating, so both see the same machine
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(params))
+            times[name].append(time.perf_counter() - t0)
+    v, vg = statistics.median(times["value"]), statistics.median(times["value_and_grad"])
+    return dict(bench="grad", particles=int(state.particles.position.shape[0]),
+                substeps=n_steps * cfg.coupling.substeps,
+                value_s=v, value_and_grad_s=vg, ratio=vg / v, compile_value_s=compile_s["value"],
+                compile_value_and_grad_s=compile_s["value_and_grad"], repeats=repeats, precision=precision,
+                **machine())

@@ -1,0 +1,90 @@
+"""``cfddem bench``: the problems are the peers' (same constants), and every figure is reported.
+
+No timing is asserted here (benchmarks print figures; docs/performance.md has them): these tests
+check what is run and what is printed.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from cfddem_jax import bench, cli
+from cfddem_jax.dem import contact_time
+
+
+def settle_csv(tmp_path, n_side=3, layers=2):
+    # The format of ../shared/peers/make_settle_data.py: d = 5 mm spheres, 0.05 mm lattice gap.
+    a = 0.005 + 0.00005
+    g = np.stack(np.meshgrid(np.arange(n_side), np.arange(n_side), np.arange(layers), indexing="ij"), -1)
+    pos = (g.reshape(-1, 3) + 0.5) * a
+    vel = np.random.default_rng(1).uniform(-0.05, 0.05, pos.shape)
+    box = (n_side * a, n_side * a, layers * a * 1.2)
+    path = tmp_path / "settle.csv"
+    np.savetxt(path, np.hstack([pos, vel]), delimiter=",", comments="# ",
+               header=f"box={box[0]:.6f},{box[1]:.6f},{box[2]:.6f} d=0.005 rho=2500.0\nx,y,z,vx,vy,vz")
+    return path, pos, vel, box
+
+
+def test_dem_problem_is_the_peers(tmp_path):
+    path, pos, vel, box = settle_csv(tmp_path)
+    cfg = bench.dem_config(path, substeps=100)
+    # in.settle: Hertz, E 5e6, nu 0.45, e 0.3, friction 0.5, dt 1e-5 s, six plane walls, gravity.
+    c = cfg.contact
+    assert (c.model, c.youngs_modulus, c.poisson, c.restitution, c.friction, c.wall_friction) == (
+        "hertz", 5e6, 0.45, 0.3, 0.5, 0.5)
+    assert cfg.time.dt / cfg.coupling.substeps == pytest.approx(1e-5, rel=1e-12)
+    assert all(cfg.domain.face(a, s) == "wall" for a in range(3) for s in range(2))
+    assert cfg.domain.size == pytest.approx(box) and cfg.gravity == (0.0, 0.0, -9.81)
+    assert not cfg.coupling.fluid_forces
+    assert cfg.particles.radius == 0.0025 and cfg.particles.rho == 2500.0
+    np.testing.assert_allclose(np.asarray(cfg.particles.positions), pos, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(cfg.particles.velocities), vel, atol=1e-7)
+    # The DEM step resolves a Hertz contact at 1 m/s by the configured factor (20 steps).
+    assert contact_time(cfg) / 1e-5 >= cfg.contact.dt_factor
+
+
+def test_bench_dem_prints_its_figures_as_json(tmp_path, capsys):
+    path, pos, _, _ = settle_csv(tmp_path)
+    assert cli.main(["bench", "dem", "--data", str(path), "--steps", "50", "--repeats", "1", "--json"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    r = json.loads(out[-1])
+    assert r["particles"] == len(pos) and r["steps"] == 50
+    assert r["particle_steps_per_s"] == pytest.approx(r["particles"] * r["steps"] / r["wall_s"])
+    assert r["compile_s"] >= 0 and math.isfinite(r["particle_steps_per_s"])
+    assert {"cpu", "cores", "jax", "device"} <= set(r) and "particle-steps/s" in out[0]
+
+
+def test_bench_errors_name_the_argument(tmp_path, capsys):
+    assert cli.main(["bench", "dem", "--data", str(tmp_path / "none.csv")]) == 2
+    assert "--data" in capsys.readouterr().err
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x,y,z\n0,0,0\n")
+    assert cli.main(["bench", "dem", "--data", str(bad)]) == 2
+    assert "make_settle_data.py" in capsys.readouterr().err
+    assert cli.main(["bench", "goldschmidt", "--positions", str(tmp_path / "none.csv")]) == 2
+    assert "goldschmidt_positions.csv" in capsys.readouterr().err
+
+
+def test_goldschmidt_problem_is_the_tutorials(tmp_path):
+    # A few centres in the tutorial's file format (domain x, y centred on 0).
+    path = tmp_path / "pos.csv"
+    path.write_text("# centres (m)\nx,y,z\n-0.006,-0.0735,0.0015\n0.006,0.07,0.2\n")
+    cfg = bench.goldschmidt_config(path, t_end=0.0004)
+    assert cfg.domain.size == (0.015, 0.15, 0.45) and cfg.domain.cells == (2, 30, 90)
+    assert (cfg.domain.z_lo, cfg.domain.z_hi, cfg.domain.inlet_velocity) == ("inlet", "outlet", 1.875)
+    assert cfg.fluid.rho == 1.2 and cfg.fluid.mu == pytest.approx(1.2 * 1e-5)
+    assert cfg.particles.radius == 0.00125 and cfg.particles.rho == 2526.0
+    assert cfg.time.dt == 2e-5 and cfg.coupling.substeps == 12 and cfg.drag.law == "gidaspow"
+    assert cfg.contact.restitution == 0.97 and cfg.n_steps == 20
+    np.testing.assert_allclose(np.asarray(cfg.particles.positions)[0], (0.0015, 0.0015, 0.0015), atol=1e-12)
+
+
+def test_bench_fluid_and_grad_report_their_keys(capsys):
+    assert cli.main(["bench", "fluid", "--cells", "8", "--steps", "2", "--repeats", "1", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["cells"] == 512 and r["cell_steps_per_s"] == pytest.approx(512 * 2 / r["wall_s"])
+    r = bench.grad(substeps=50, particles=8, repeats=1)
+    assert r["substeps"] == 50 and r["particles"] == 8
+    assert r["ratio"] == pytest.approx(r["value_and_grad_s"] / r["value_s"])
