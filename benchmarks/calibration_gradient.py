@@ -11,8 +11,6 @@ its last line: value_s, value_and_grad_s, ratio, compile times, and the machine.
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import time
 
@@ -21,14 +19,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from cfddem_jax import calibration as cal  # noqa: E402
-
-
-def cpu_model():
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or platform.machine()
+from cfddem_jax.bench import machine  # noqa: E402
 
 
 def main():
@@ -57,7 +48,7 @@ def main():
                   compile_value_s=compile_s["value"], compile_value_and_grad_s=compile_s["value_and_grad"],
                   rows=len(rows), spheres=[int(s.particles.position.shape[0]) for s in prob.states],
                   substeps_per_row=prob.configs[0].n_steps * prob.configs[0].coupling.substeps,
-                  cpu=cpu_model(), cores=os.cpu_count(), jax=jax.__version__)
+                  **machine())
     print(f"loss alone {v:.3f} s, loss + gradient {vg:.3f} s (medians of {args.repeats}): ratio {vg / v:.2f}")
     print(json.dumps(result))
 

@@ -73,7 +73,8 @@ def scaling_plot(points, path):
     ax = fig.subplots()
     n = [p["particles"] for p in points]
     cost = [1e9 / p["particle_steps_per_s"] for p in points]
-    ax.loglog(n, cost, "o-", label="cfddem-jax (float32, CPU)")
+    ax.semilogx(n, cost, "o-", label="cfddem-jax (float32, CPU)")
+    ax.set_ylim(0, 1.2 * max(cost))  # from zero: a flat line is O(N)
     ax.set(xlabel="particles", ylabel="ns per particle-step", title="DEM cost per particle-step (settling column)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
@@ -97,6 +98,7 @@ def main():
         with open(args.from_json) as f:
             results = json.load(f)
         args.rounds = results.get("rounds", args.rounds)
+        scaling_plot(results["scaling"], os.path.splitext(args.out)[0] + "_scaling.png")
         write_report(args.out, results, os.path.basename(os.path.splitext(args.out)[0] + "_scaling.png"), args)
         return
     peers = os.path.abspath(args.peers)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import platform
 from typing import List
 
 import numpy as np
@@ -169,15 +168,10 @@ def _save(fig, plt, out_dir, name, tight=True) -> str:
 
 
 def machine() -> str:
-    import jax
+    from .bench import machine as facts
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, jax {jax.__version__} on {jax.default_backend()}"
+    m = facts()
+    return f"{m['cpu']}, {m['cores']} cores, jax {m['jax']} on {m['device'].split(':')[0]}"
 
 
 def write(sections: List[Section], out_dir: str, command: str, wall_s: float, quick: bool) -> str:
