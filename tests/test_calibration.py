@@ -75,6 +75,10 @@ def test_loss_gradient_matches_finite_differences_for_all_five_constants():
         e[k] = h
         fd = (float(f(theta + e)[0]) - float(f(theta - e)[0])) / (2 * h)
         assert grad[k] == pytest.approx(fd, rel=1e-4, abs=1e-9 * abs(float(loss))), name
+    # The adam path (--optimizer adam) on the same problem: it lowers the loss and keeps the best.
+    result = cal.fit(prob, iterations=4, method="adam", lr=0.02)
+    assert result.method == "adam" and result.evaluations == 4 and len(result.history) == 4
+    assert result.loss == min(result.history) < result.history[0] == pytest.approx(float(loss), rel=1e-12)
 
 
 def test_synth_then_fit_recovers_the_constants(tmp_path, capsys):
