@@ -11,15 +11,13 @@ its last line: value_s, value_and_grad_s, ratio, compile times, and the machine.
 
 import argparse
 import json
-import statistics
-import time
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
 from cfddem_jax import calibration as cal  # noqa: E402
-from cfddem_jax.bench import machine  # noqa: E402
+from cfddem_jax.bench import machine, value_and_grad_times  # noqa: E402
 
 
 def main():
@@ -30,20 +28,8 @@ def main():
     prob = cal.problem(rows, fit=("a", "b"))
     loss = cal.loss_function(prob)
     theta = cal.theta_of(prob)
-    value = jax.jit(lambda t: loss(t)[0])
-    value_and_grad = jax.jit(jax.value_and_grad(lambda t: loss(t)[0]))
-    compile_s = {}
-    for name, fn in (("value", value), ("value_and_grad", value_and_grad)):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(theta))
-        compile_s[name] = time.perf_counter() - t0
-    times = {"value": [], "value_and_grad": []}
-    for _ in range(args.repeats):
-        for name, fn in (("value", value), ("value_and_grad", value_and_grad)):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(theta))
-            times[name].append(time.perf_counter() - t0)
-    v, vg = statistics.median(times["value"]), statistics.median(times["value_and_grad"])
+    compile_s, medians = value_and_grad_times(lambda t: loss(t)[0], theta, args.repeats)
+    v, vg = medians["value"], medians["value_and_grad"]
     result = dict(value_s=v, value_and_grad_s=vg, ratio=vg / v, repeats=args.repeats,
                   compile_value_s=compile_s["value"], compile_value_and_grad_s=compile_s["value_and_grad"],
                   rows=len(rows), spheres=[int(s.particles.position.shape[0]) for s in prob.states],

@@ -175,6 +175,28 @@ def fluid(cells: int = 64, steps: int = 10, repeats: int = 3, precision: str = "
                 cell_steps_per_s=cells**3 * steps / wall, precision=precision, **machine())
 
 
+def value_and_grad_times(fn, arg, repeats: int):
+    """Compile times and median run times (s) of ``jit(fn)`` and ``jit(value_and_grad(fn))`` at ``arg``.
+
+    Each is compiled (and run once) first; then they run alternately ``repeats`` times, so both
+    see the same machine.
+    """
+    import jax
+
+    fns = dict(value=jax.jit(fn), value_and_grad=jax.jit(jax.value_and_grad(fn)))
+    compile_s, times = {}, {k: [] for k in fns}
+    for name, f in fns.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(arg))
+        compile_s[name] = time.perf_counter() - t0
+    for _ in range(repeats):
+        for name, f in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(arg))
+            times[name].append(time.perf_counter() - t0)
+    return compile_s, {k: statistics.median(v) for k, v in times.items()}
+
+
 def grad(substeps: int = 1000, particles: Optional[int] = None, repeats: int = 3, precision: str = "float32") -> dict:
     """Time of value + gradient over value for a coupled rollout of ``substeps`` DEM substeps.
 
@@ -182,7 +204,6 @@ def grad(substeps: int = 1000, particles: Optional[int] = None, repeats: int = 3
     ``substeps // 50`` fluid steps of 50 DEM substeps; the value is the cloud's mean height at
     the end, the gradient is with respect to all five drag constants.
     """
-    import jax
     import jax.numpy as jnp
 
     from . import cases
@@ -202,18 +223,8 @@ def grad(substeps: int = 1000, particles: Optional[int] = None, repeats: int = 3
         final, _ = rollout(step, state, p, n_steps=n_steps, save_every=1)
         return jnp.mean(final.particles.position[:, 2])
 
-    fns = dict(value=jax.jit(height), value_and_grad=jax.jit(jax.value_and_grad(height)))
-    compile_s, times = {}, {k: [] for k in fns}
-    for name, fn in fns.items():
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(params))
-        compile_s[name] = time.perf_counter() - t0
-    for _ in range(repeats):
-        for name, fn in fns.items():  # alternating, so both see the same machine
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(params))
-            times[name].append(time.perf_counter() - t0)
-    v, vg = statistics.median(times["value"]), statistics.median(times["value_and_grad"])
+    compile_s, medians = value_and_grad_times(height, params, repeats)
+    v, vg = medians["value"], medians["value_and_grad"]
     return dict(bench="grad", particles=int(state.particles.position.shape[0]),
                 substeps=n_steps * cfg.coupling.substeps,
                 value_s=v, value_and_grad_s=vg, ratio=vg / v, compile_value_s=compile_s["value"],

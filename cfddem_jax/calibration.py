@@ -494,9 +494,10 @@ def _lbfgs_stepper(evaluate, max_step, c1=1e-4, backtracks=10, min_step=1e-8):
             new_state = lbfgs.update(grad, lbfgs.init(theta), theta)[1]
             down = -grad
         state[0] = new_state
-        down = down * jnp.minimum(1.0, max_step / jnp.max(jnp.abs(down)))
-        slope = float(jnp.vdot(grad, down))
         size = float(jnp.max(jnp.abs(down)))
+        if size > max_step:
+            down, size = down * (max_step / size), max_step
+        slope = float(jnp.vdot(grad, down))
         t = 1.0
         for _ in range(backtracks):
             if t * size < min_step:
