@@ -9,10 +9,14 @@ A research script needs three things::
     final, saved = cd.rollout(step, state, params, n_steps=500, save_every=50)
 """
 
-from . import cases
-from .config import Config, ConfigError, validate, with_updates
-from .exchange import DragParams, Params
-from .step import Frame, SimulationError, State, check, init, make_step, rollout
+from . import _xla
+
+_xla.configure()  # before anything creates JAX's CPU backend
+
+from . import cases  # noqa: E402
+from .config import Config, ConfigError, validate, with_updates  # noqa: E402
+from .exchange import DragParams, Params  # noqa: E402
+from .step import Frame, SimulationError, State, check, init, make_step, rollout  # noqa: E402
 
 __version__ = "0.1.0"
 
