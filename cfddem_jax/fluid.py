@@ -325,9 +325,22 @@ def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter):
         rhs = rhs - jnp.mean(rhs)  # the all-Neumann problem is solvable for zero-mean rhs only
     op = _poisson_operator(lay, eps_f)
     inv_diag = 1.0 / _poisson_diagonal(lay, eps_f)
-    phi, _ = jax.scipy.sparse.linalg.cg(
-        lambda x: -op(x), -rhs, x0=jnp.zeros_like(rhs), tol=tol, maxiter=maxiter,
-        M=lambda r: inv_diag * r)
+
+    def positive(x):
+        return -op(x)
+
+    def cg(matvec, b):
+        # CG sums squares of the residual: in float32 a right-hand side below ~1e-15 (the
+        # cotangents of a gradient, for one) underflows into a wrong answer or 0/0 = NaN. So
+        # solve for b / max|b| and scale back; as the solve of a custom_linear_solve, this also
+        # runs for the transposed solve of reverse mode.
+        scale = jnp.max(jnp.abs(b))
+        scale = jnp.where(scale > 0, scale, 1.0)
+        x, _ = jax.scipy.sparse.linalg.cg(matvec, b / scale, x0=jnp.zeros_like(b), tol=tol, maxiter=maxiter,
+                                          M=lambda r: inv_diag * r)
+        return x * scale
+
+    phi = jax.lax.custom_linear_solve(positive, -rhs, solve=cg, symmetric=True)
     if not lay.has_outlet:
         phi = phi - jnp.mean(phi)
     return phi

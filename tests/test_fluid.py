@@ -133,3 +133,19 @@ def test_constant_eps_projection_matches_jax_cfd():
     for d in range(3):
         np.testing.assert_allclose(np.asarray(jnp.roll(ours[d], -1, d)), np.asarray(theirs[d].array.data),
                                    atol=1e-9)
+
+
+@pytest.mark.parametrize("scale", [1e-15, 1e-19, 1e-25])
+def test_float32_pressure_solve_of_a_tiny_right_hand_side(scale):
+    # Reverse mode runs the pressure solve on cotangents, which for a rollout's gradient can be
+    # 1e-20 and smaller. The solve is linear, so phi(s b) = s phi(b); jax's CG alone, in float32 on
+    # the Goldschmidt grid, gave 0.33 phi at s = 1e-15, NaN at 1e-19 and 0 at 1e-25 (its squared
+    # residuals underflow); all three scales fail here without the rescaling.
+    faces = ("wall", "wall", "periodic", "periodic", "inlet", "outlet")
+    lay = fluid.layout(fluid_only((0.015, 0.15, 0.45), (2, 6, 18), faces, mu=1e-5, inlet_velocity=1.0))
+    eps_f = fluid.face_voidage(lay, jnp.full(lay.shape, 0.6, jnp.float32))
+    rhs = jax.random.normal(jax.random.PRNGKey(0), lay.shape, jnp.float32)
+    unit = fluid.solve_pressure(lay, eps_f, rhs, 1e-6, 400)
+    tiny = fluid.solve_pressure(lay, eps_f, rhs * jnp.float32(scale), 1e-6, 400)
+    assert tiny.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(tiny) / scale, np.asarray(unit), rtol=1e-3, atol=1e-3 * float(jnp.abs(unit).max()))
