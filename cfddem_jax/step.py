@@ -254,11 +254,13 @@ class Step:
     def __call__(self, state: State, params: Params) -> State:
         return self._jitted(state, params)
 
-    def chunk_fn(self, n_steps: int):
-        """Pure function advancing ``n_steps`` fluid steps (a scan)."""
+    def chunk_fn(self, n_steps: int, checkpoint_steps: bool = False):
+        """Pure function advancing ``n_steps`` fluid steps (a scan); ``checkpoint_steps``: each
+        step under ``jax.checkpoint`` (reverse mode then keeps step states, not DEM residuals)."""
+        one = jax.checkpoint(self.raw) if checkpoint_steps else self.raw
 
         def run(state, params):
-            return lax.scan(lambda s, _: (self.raw(s, params), None), state, None, length=n_steps)[0]
+            return lax.scan(lambda s, _: (one(s, params), None), state, None, length=n_steps)[0]
 
         return run
 
@@ -366,7 +368,7 @@ def _traced(*trees) -> bool:
 
 
 def rollout(step: Step, state: State, params: Params, n_steps: int, save_every: Optional[int] = None,
-            callback=None):
+            callback=None, checkpoint_steps: bool = False):
     """Run ``n_steps`` fluid steps; return ``(final_state, frames)``.
 
     ``frames`` is a :class:`Frame` whose leaves have a leading axis of
@@ -375,7 +377,10 @@ def rollout(step: Step, state: State, params: Params, n_steps: int, save_every: 
     Under a JAX transformation (``jax.grad``, ``jax.jit``) the rollout is a
     ``lax.scan`` over ``jax.checkpoint``-ed chunks of ``save_every`` steps, so
     reverse-mode memory grows with the number of chunks plus one chunk's
-    steps. Called on concrete arrays it runs the same chunks from Python,
+    steps. With ``checkpoint_steps`` each fluid step inside a chunk is checkpointed too, so the
+    memory is about (chunks + ``save_every``) states plus one fluid step's DEM residuals, for one
+    more forward pass (see docs/performance.md: 20,000 spheres x 10,000 substeps). Called on
+    concrete arrays it runs the same chunks from Python,
     reallocating the neighbour list on overflow and raising
     :class:`SimulationError` when a runtime check fails; ``callback(state)``
     is then called after every chunk (progress bars, output).
@@ -385,7 +390,7 @@ def rollout(step: Step, state: State, params: Params, n_steps: int, save_every: 
         raise ValueError(f"n_steps = {n_steps} must be a positive multiple of save_every = {save_every}")
     n_chunks = n_steps // save_every
     if _traced(state, params):
-        chunk = jax.checkpoint(step.chunk_fn(save_every))
+        chunk = jax.checkpoint(step.chunk_fn(save_every, checkpoint_steps))
 
         def outer(s, _):
             s = chunk(s, params)

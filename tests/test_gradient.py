@@ -61,3 +61,21 @@ def test_all_drag_constant_gradients_finite_at_zero_slip():
     assert len(leaves) == 5
     assert all(np.isfinite(float(x)) for x in leaves)
     assert float(grad.drag.e) != 0.0  # C_D's Stokes-regime constant acts from the first substep
+
+
+def test_checkpointing_every_fluid_step_gives_the_same_gradient():
+    # checkpoint_steps=True recomputes each fluid step's DEM residuals instead of storing them (the
+    # memory of long rollouts); it must change the memory and time, not the gradient.
+    cfg = _config((0.01, 0.0, -0.05))
+    state, params = cd.init(cfg)
+    step = cd.make_step(cfg)
+
+    def loss(p, checkpoint_steps):
+        final, _ = cd.rollout(step, state, p, n_steps=N_STEPS, save_every=5, checkpoint_steps=checkpoint_steps)
+        return jnp.mean(final.position[:, 2])
+
+    stored = jax.tree_util.tree_leaves(jax.jit(jax.grad(lambda p: loss(p, False)))(params))
+    recomputed = jax.tree_util.tree_leaves(jax.jit(jax.grad(lambda p: loss(p, True)))(params))
+    assert any(float(x) != 0.0 for x in stored)
+    for a, b in zip(recomputed, stored):
+        assert float(a) == pytest.approx(float(b), rel=1e-10, abs=1e-300)
