@@ -124,7 +124,7 @@ def main():
     scaling = [ours("dem", "--data", settle_csv(peers, int(n), work), "--steps", str(args.scaling_steps),
                     "--repeats", "2") for n in args.scaling.split(",")]
     shutil.rmtree(work, ignore_errors=True)
-    machine = {k: rows["ours_dem"][0][k] for k in ("cpu", "cores", "jax", "device")}
+    machine = {k: rows["ours_dem"][0].get(k) for k in ("cpu", "cores", "jax", "device", "xla_flags")}
     results = dict(rows=rows, fluid=fluid, grad=grad, scaling=scaling, rounds=args.rounds, machine=machine,
                    wall_s=time.time() - started)
     base = os.path.splitext(args.out)[0]
@@ -149,8 +149,9 @@ def write_report(path, r, png, args):
         f"{m['cores']} cores, jax {m['jax']}, device {m['device']}. Each figure is the median of "
         f"{args.rounds} rounds run alternately with the peer (ours, peer, ours, peer, ...), each in its own process; "
         "compile time excluded (reported). The peers run with their defaults (LIGGGHTS 1 MPI rank; DPMFoam serial), "
-        "ours with XLA's default threading. Ratios, not absolute times, are the comparable figures: the machine is "
-        "shared and noisy.", "",
+        "ours with XLA's default threading" + (f" and XLA_FLAGS `{m['xla_flags']}` (set by cfddem_jax/_xla.py)"
+                                                if m.get("xla_flags") else "") +
+        ". Ratios, not absolute times, are the comparable figures: the machine is shared and noisy.", "",
         "| problem | figure | cfddem-jax | peer | ours / peer | goal |", "| --- | --- | --- | --- | --- | --- |"]
     n = r["rows"]["ours_dem"][0]["particles"]
     if r["rows"]["liggghts"]:

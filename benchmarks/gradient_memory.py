@@ -31,7 +31,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fluid-steps", type=int, default=840)
     ap.add_argument("--save-every", type=int, default=28)
-    ap.add_argument("--peers", default=os.environ.get("CFDDEM_PEERS", os.path.join(HERE, "..", "..", "shared", "peers")))
+    peers = os.environ.get("CFDDEM_PEERS", os.path.join(HERE, "..", "..", "shared", "peers"))
+    ap.add_argument("--peers", default=peers)
     args = ap.parse_args()
     positions = os.path.join(args.peers, "openfoam", bench.GOLDSCHMIDT_POSITIONS)
     cfg = bench.goldschmidt_config(positions)
@@ -40,7 +41,8 @@ def main():
     step = cd.make_step(cfg)
     n = int(state.particles.position.shape[0])
     print(f"{n} spheres, {args.fluid_steps} fluid steps x {cfg.coupling.substeps} = "
-          f"{args.fluid_steps * cfg.coupling.substeps} DEM substeps, chunks of {args.save_every} fluid steps", flush=True)
+          f"{args.fluid_steps * cfg.coupling.substeps} DEM substeps, chunks of {args.save_every} fluid steps",
+          flush=True)
 
     def height(p):
         final, _ = cd.rollout(step, state, p, n_steps=args.fluid_steps, save_every=args.save_every,

@@ -46,7 +46,8 @@ def machine() -> dict:
     except (OSError, StopIteration):
         pass
     dev = jax.devices()[0]
-    return dict(cpu=cpu, cores=os.cpu_count(), jax=jax.__version__, device=f"{dev.platform}:{dev.device_kind}")
+    return dict(cpu=cpu, cores=os.cpu_count(), jax=jax.__version__, device=f"{dev.platform}:{dev.device_kind}",
+                xla_flags=os.environ.get("XLA_FLAGS", ""))
 
 
 # ---------------------------------------------------------------------------

@@ -148,4 +148,5 @@ def test_float32_pressure_solve_of_a_tiny_right_hand_side(scale):
     unit = fluid.solve_pressure(lay, eps_f, rhs, 1e-6, 400)
     tiny = fluid.solve_pressure(lay, eps_f, rhs * jnp.float32(scale), 1e-6, 400)
     assert tiny.dtype == jnp.float32
-    np.testing.assert_allclose(np.asarray(tiny) / scale, np.asarray(unit), rtol=1e-3, atol=1e-3 * float(jnp.abs(unit).max()))
+    np.testing.assert_allclose(np.asarray(tiny) / scale, np.asarray(unit), rtol=1e-3,
+                               atol=1e-3 * float(jnp.abs(unit).max()))
