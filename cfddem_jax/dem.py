@@ -394,7 +394,7 @@ def wall_forces(cm: ContactModel, ps: ParticleState, v, omega, dt):
     an axis: the nearer one. All bounded axes go through the contact law at once, as (N, A)
     arrays, with one history slot per axis (a sphere crossing the middle is touching neither).
     That is one pass over A <= 3 slots instead of one pass per face (six copies of every kernel:
-    3.0 ms -> 1.4 ms per substep for the 20,216 spheres of ``cfddem bench dem`` here).
+    3.0 ms -> 1.6 ms per substep for the 20,216 spheres of ``cfddem bench dem`` here).
     """
     axes = sorted({axis for axis, _ in cm.wall_axes_sides})
     if not axes:
