@@ -52,7 +52,7 @@ class ParticleState:
     drag: jax.Array  # (N, 3) N, the drag part of ``force``
     torque: jax.Array  # (N, 3) N m
     history: jax.Array  # (N, K, 3) m, tangential spring per neighbour slot
-    wall_history: jax.Array  # (N, 3, 3) m, tangential spring per axis (the nearer wall)
+    wall_history: jax.Array  # (N, A, 3) m, tangential spring per bounded axis (its nearer wall)
     radius: jax.Array  # (N,) m
     mass: jax.Array  # (N,) kg
 
@@ -294,7 +294,7 @@ class ContactModel:
 def contact_model(cfg: Config) -> ContactModel:
     c = cfg.contact
     e_star, g_star = effective_moduli(cfg)
-    walls = tuple((a, s) for a in range(3) for s in range(2) if not cfg.domain.periodic[a])
+    walls = tuple((a, s) for a in bounded_axes(cfg.domain.periodic) for s in range(2))
     return ContactModel(
         model=c.model, periodic=tuple(cfg.domain.periodic), size=tuple(float(s) for s in cfg.domain.size),
         wall_axes_sides=walls, k_n=float(c.stiffness), k_t=float(c.stiffness * c.tangential_ratio),
@@ -387,6 +387,11 @@ def pair_forces(cm: ContactModel, ps: ParticleState, idx, v, omega, dt):
     return force, torque, xi
 
 
+def bounded_axes(periodic) -> tuple:
+    """The axes with walls (not periodic); ``ParticleState.wall_history`` has a slot for each."""
+    return tuple(axis for axis in range(3) if not periodic[axis])
+
+
 def wall_forces(cm: ContactModel, ps: ParticleState, v, omega, dt):
     """Forces from the plane walls of the bounded box faces (walls do not move).
 
@@ -396,7 +401,7 @@ def wall_forces(cm: ContactModel, ps: ParticleState, v, omega, dt):
     That is one pass over A <= 3 slots instead of one pass per face (six copies of every kernel:
     3.0 ms -> 1.6 ms per substep for the 20,216 spheres of ``cfddem bench dem`` here).
     """
-    axes = sorted({axis for axis, _ in cm.wall_axes_sides})
+    axes = bounded_axes(cm.periodic)
     if not axes:
         return jnp.zeros_like(v), jnp.zeros_like(v), ps.wall_history
     sel = np.asarray(axes)
@@ -411,13 +416,11 @@ def wall_forces(cm: ContactModel, ps: ParticleState, v, omega, dt):
     v_rel = v[:, None, :] + lever[..., None] * jnp.cross(omega[:, None, :], n)
     v_n = jnp.sum(v_rel * n, axis=-1)
     v_t = v_rel - v_n[..., None] * n
-    every = axes == [0, 1, 2]
-    hist = ps.wall_history if every else ps.wall_history[:, sel]
-    xi = _tangent_update(hist, n, v_t, dt)
+    xi = _tangent_update(ps.wall_history, n, v_t, dt)
     f_n, f_t, xi = _pair_law(cm, overlap, v_n, v_t, xi, ps.mass[:, None], r, cm.wall_friction)
     force = jnp.sum(-f_n[..., None] * n + f_t, axis=1)
     torque = jnp.sum(lever[..., None] * jnp.cross(n, f_t), axis=1)
-    return force, torque, xi if every else ps.wall_history.at[:, sel].set(xi)
+    return force, torque, xi
 
 
 def wrap_positions(cm: ContactModel, x):
@@ -491,6 +494,7 @@ def initial_state(cfg: Config, dtype, capacity: Optional[int] = None):
     zeros = jnp.zeros((n, 3), dtype)
     ps = ParticleState(
         position=position, velocity=jnp.asarray(vel, dtype), omega=zeros, force=zeros, drag=zeros, torque=zeros,
-        history=jnp.zeros((n, k, 3), dtype), wall_history=jnp.zeros((n, 3, 3), dtype),
+        history=jnp.zeros((n, k, 3), dtype),
+        wall_history=jnp.zeros((n, len(bounded_axes(cfg.domain.periodic)), 3), dtype),
         radius=radius, mass=jnp.asarray(cfg.particles.rho * sphere_volume(rad), dtype))
     return ps, nbrs
