@@ -14,7 +14,6 @@ device memory too).
 """
 
 import argparse
-import os
 import resource
 import time
 
@@ -24,18 +23,16 @@ import jax.numpy as jnp
 import cfddem_jax as cd
 from cfddem_jax import bench
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fluid-steps", type=int, default=840)
     ap.add_argument("--save-every", type=int, default=28)
-    peers = os.environ.get("CFDDEM_PEERS", os.path.join(HERE, "..", "..", "shared", "peers"))
-    ap.add_argument("--peers", default=peers)
+    ap.add_argument("--positions", default=bench.peers_file("openfoam", bench.GOLDSCHMIDT_POSITIONS),
+                    help="the tutorial's centres (default: found as by cfddem bench goldschmidt)")
     args = ap.parse_args()
-    positions = os.path.join(args.peers, "openfoam", bench.GOLDSCHMIDT_POSITIONS)
-    cfg = bench.goldschmidt_config(positions)
+    if args.positions is None:
+        ap.error("--positions: goldschmidt_positions.csv not found (give the file or set CFDDEM_PEERS)")
+    cfg = bench.goldschmidt_config(args.positions)
     cfg = cd.with_updates(cfg, {"drag.law": "di_felice", "time.t_end": args.fluid_steps * cfg.time.dt})
     state, params = cd.init(cfg)
     step = cd.make_step(cfg)

@@ -54,6 +54,19 @@ def machine() -> dict:
 # problems
 
 
+def peers_file(*parts) -> Optional[str]:
+    """A file of the peers' folder (``../shared/peers``): under $CFDDEM_PEERS, else beside the
+    current directory's parent or the checkout's; None if none has it."""
+    roots = [os.environ.get("CFDDEM_PEERS"), os.path.join(os.getcwd(), "..", "shared", "peers"),
+             os.path.join(os.path.dirname(__file__), "..", "..", "shared", "peers")]
+    for root in filter(None, roots):
+        path = os.path.join(root, *parts)
+        if os.path.exists(path):
+            return os.path.abspath(path)
+    return None
+
+
+
 def read_settle_csv(path):
     """(positions, velocities, box size) of a ``make_settle_data.py`` CSV; SI units."""
     with open(path) as f:
@@ -125,7 +138,7 @@ def _time_chunks(cfg: Config, fluid_steps: int, repeats: int):
     """Compile time and the median wall time of ``fluid_steps`` jitted steps (after one warm-up)."""
     import jax
 
-    from .step import advance_chunk, init, make_step
+    from .step import advance_chunk, check, init, make_step
 
     state, params = init(cfg)
     step = make_step(cfg)
@@ -138,8 +151,6 @@ def _time_chunks(cfg: Config, fluid_steps: int, repeats: int):
         state = jax.block_until_ready(advance_chunk(step, state, params, fluid_steps))
         times.append(time.perf_counter() - t0)
     median = statistics.median(times)
-    from .step import check
-
     check(state, cfg)
     return max(first - median, 0.0), median, times, state
 

@@ -285,16 +285,6 @@ def cmd_validate(args) -> int:
     return 0 if not failed else 1
 
 
-def _peers_file(*parts):
-    roots = [os.environ.get("CFDDEM_PEERS"), os.path.join(os.getcwd(), "..", "shared", "peers"),
-             os.path.join(os.path.dirname(__file__), "..", "..", "shared", "peers")]
-    for root in filter(None, roots):
-        path = os.path.join(root, *parts)
-        if os.path.exists(path):
-            return os.path.abspath(path)
-    return None
-
-
 def cmd_bench(args) -> int:
     from . import bench
     from .config import ConfigError
@@ -313,7 +303,7 @@ def cmd_bench(args) -> int:
             line = (f"DEM column: {r['particles']} spheres, {r['steps']} steps: {r['particle_steps_per_s']:.3g} "
                     f"particle-steps/s (compile {r['compile_s']:.1f} s)")
         elif args.bench == "goldschmidt":
-            path = args.positions or _peers_file("openfoam", bench.GOLDSCHMIDT_POSITIONS)
+            path = args.positions or bench.peers_file("openfoam", bench.GOLDSCHMIDT_POSITIONS)
             if path is None or not os.path.exists(path):
                 return _fail("--positions: goldschmidt_positions.csv not found (give --positions FILE or set "
                              "CFDDEM_PEERS to the peers folder)")
