@@ -83,8 +83,11 @@ def scaling_plot(points, path):
 
 
 def main():
+    from cfddem_jax.bench import peers_file
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--peers", default=os.environ.get("CFDDEM_PEERS", os.path.join(ROOT, "..", "shared", "peers")))
+    ap.add_argument("--peers", default=peers_file(), help="the peers' folder (default: $CFDDEM_PEERS or "
+                    "../shared/peers, as cfddem bench finds it)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--dem-n", type=int, default=20000)
     ap.add_argument("--dem-steps", type=int, default=1000)
@@ -101,6 +104,8 @@ def main():
         scaling_plot(results["scaling"], os.path.splitext(args.out)[0] + "_scaling.png")
         write_report(args.out, results, os.path.basename(os.path.splitext(args.out)[0] + "_scaling.png"), args)
         return
+    if args.peers is None:
+        ap.error("--peers: the peers' folder was not found (give it or set CFDDEM_PEERS)")
     peers = os.path.abspath(args.peers)
     have_liggghts = shutil.which("liggghts") is not None
     have_dpmfoam = subprocess.run(["dpkg", "-s", "openfoam-examples"], capture_output=True).returncode == 0
