@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import native
 from ._pytree import pytree_dataclass
 from ._safe import safe_norm, safe_pow
 from .config import Config, ConfigError, particle_radii_bounds
@@ -229,11 +230,12 @@ def box_sides(cfg: Config, cutoff: float):
                      for s, per in zip(cfg.domain.size, cfg.domain.periodic)])
 
 
-def neighbour_settings(cfg: Config, radii):
-    r_max = float(np.max(radii))
-    r_min = float(np.min(radii))
+def neighbour_settings(cfg: Config):
+    """(cutoff, skin) in m: contacts reach 2 r_max; the list holds pairs within cutoff + skin and is
+    rebuilt when a particle has moved skin / 2 (default skin r_min / 2), from the configured radii."""
+    r_min, r_max = particle_radii_bounds(cfg)
     skin = cfg.contact.skin if cfg.contact.skin is not None else 0.5 * r_min
-    return 2.0 * r_max, skin
+    return 2.0 * float(r_max), float(skin)
 
 
 @functools.lru_cache(maxsize=32)
@@ -246,17 +248,17 @@ def _neighbour_fn(sides: tuple, cutoff: float, skin: float, capacity_multiplier:
         capacity_multiplier=capacity_multiplier, format=partition.Dense)
 
 
-def neighbour_fn(cfg: Config, radii, capacity_multiplier=1.5):
-    cutoff, skin = neighbour_settings(cfg, radii)
+def neighbour_fn(cfg: Config, capacity_multiplier=1.5):
+    cutoff, skin = neighbour_settings(cfg)
     sides = tuple(float(s) for s in box_sides(cfg, cutoff + skin))
     return _neighbour_fn(sides, cutoff, skin, capacity_multiplier)
 
 
-def allocate_neighbours(cfg: Config, position, radii, extra_capacity: int = 0):
+def allocate_neighbours(cfg: Config, position, extra_capacity: int = 0):
     """A jax-md dense neighbour list (outside jit); None for fewer than two particles."""
     if position.shape[0] < 2:
         return None
-    nf = neighbour_fn(cfg, radii)
+    nf = neighbour_fn(cfg)
     return nf.allocate(position, extra_capacity=extra_capacity)
 
 
@@ -266,8 +268,14 @@ def neighbour_capacity(nbrs) -> int:
 
 def remap_history(old_idx, new_idx, history, n):
     """Carry each pair's tangential history from its old slot to its new one."""
+    if old_idx.shape[1] == 0:
+        return jnp.zeros(new_idx.shape + (3,), history.dtype)
     match = (new_idx[:, :, None] == old_idx[:, None, :]) & (new_idx[:, :, None] < n)
-    return jnp.einsum("nkl,nlc->nkc", match.astype(history.dtype), history)
+    # A partner sits in at most one old slot: gather from it (an einsum with the match matrix is
+    # the same sum, but 13.6 ms against ~1 ms at N = 20,216, K = 9 here).
+    slot = jnp.argmax(match, axis=-1)
+    moved = jnp.take_along_axis(history, slot[..., None], axis=1)
+    return jnp.where(jnp.any(match, axis=-1)[..., None], moved, 0.0)
 
 
 # ---------------------------------------------------------------------------
@@ -289,17 +297,20 @@ class ContactModel:
     wall_friction: float
     e_star: float
     g_star: float
+    reach: float  # m, the neighbour list's radius (cutoff + skin)
+    skin: float  # m
 
 
 def contact_model(cfg: Config) -> ContactModel:
     c = cfg.contact
     e_star, g_star = effective_moduli(cfg)
+    cutoff, skin = neighbour_settings(cfg)
     walls = tuple((a, s) for a in bounded_axes(cfg.domain.periodic) for s in range(2))
     return ContactModel(
         model=c.model, periodic=tuple(cfg.domain.periodic), size=tuple(float(s) for s in cfg.domain.size),
         wall_axes_sides=walls, k_n=float(c.stiffness), k_t=float(c.stiffness * c.tangential_ratio),
         restitution=float(c.restitution), friction=float(c.friction), wall_friction=float(c.wall_friction),
-        e_star=e_star, g_star=g_star)
+        e_star=e_star, g_star=g_star, reach=cutoff + skin, skin=skin)
 
 
 def _beta(e):
@@ -307,22 +318,28 @@ def _beta(e):
     return ln_e / math.sqrt(ln_e**2 + math.pi**2)
 
 
+def damping_factor(cm: ContactModel) -> float:
+    """The law's dimensionless damping factor: g = 2 c sqrt(m* k) (linear), g = c sqrt(S m*) (hertz)."""
+    if cm.model == "linear":
+        ln_e = math.log(cm.restitution)
+        return -ln_e / math.sqrt(math.pi**2 + ln_e**2)
+    return -2.0 * math.sqrt(5.0 / 6.0) * _beta(cm.restitution)
+
+
 def _pair_law(cm: ContactModel, overlap, v_n, v_t, xi, m_eff, r_eff, mu):
     """Normal force magnitude (repulsive > 0, acts along -n), tangential force, new history."""
     touching = overlap > 0
     d = jnp.where(touching, overlap, 0.0)
+    c = damping_factor(cm)
     if cm.model == "linear":
-        ln_e = math.log(cm.restitution)
-        ratio = -ln_e / math.sqrt(math.pi**2 + ln_e**2)
         k_t = jnp.full_like(d, cm.k_t)
-        g_n = 2.0 * ratio * jnp.sqrt(m_eff * cm.k_n)
-        g_t = 2.0 * ratio * jnp.sqrt(m_eff * cm.k_t)
+        g_n = 2.0 * c * jnp.sqrt(m_eff * cm.k_n)
+        g_t = 2.0 * c * jnp.sqrt(m_eff * cm.k_t)
         f_n = cm.k_n * d + g_n * v_n
     else:
         root = safe_pow(r_eff * d, 0.5)  # sqrt(R* delta)
         s_n = 2.0 * cm.e_star * root
         k_t = 8.0 * cm.g_star * root
-        c = -2.0 * math.sqrt(5.0 / 6.0) * _beta(cm.restitution)
         g_n = c * safe_pow(s_n * m_eff, 0.5)
         g_t = c * safe_pow(k_t * m_eff, 0.5)
         f_n = (4.0 / 3.0) * cm.e_star * root * d + g_n * v_n
@@ -429,21 +446,63 @@ def wrap_positions(cm: ContactModel, x):
     return jnp.where(per, jnp.mod(x, size), x)
 
 
-def contact_forces(cm: ContactModel, ps: ParticleState, nbrs, v, omega, dt):
-    """All contact forces on the particles; returns (force, torque, history, wall_history)."""
-    if nbrs is not None:
-        f_p, t_p, hist = pair_forces(cm, ps, nbrs.idx, v, omega, dt)
-    else:
-        f_p, t_p, hist = jnp.zeros_like(v), jnp.zeros_like(v), ps.history
-    f_w, t_w, whist = wall_forces(cm, ps, v, omega, dt)
-    return f_p + f_w, t_p + t_w, hist, whist
+def contact_forces(cm: ContactModel, ps: ParticleState, nbrs, v, omega, dt, use_native: bool = True):
+    """All contact forces on the particles; returns (force, torque, history, wall_history).
+
+    On the CPU the value comes from the compiled kernel (``native``) when it is available; its
+    derivatives, and everything on other platforms, from the JAX laws above. ``use_native=False``
+    forces the JAX version.
+    """
+    if nbrs is None:
+        f_w, t_w, whist = wall_forces(cm, ps, v, omega, dt)
+        return f_w, t_w, ps.history, whist
+
+    def reference(position, velocity, omega_, history, wall_history, radius, mass, idx):
+        p = dataclasses.replace(ps, position=position, history=history, wall_history=wall_history, radius=radius,
+                                mass=mass)
+        f_p, t_p, hist = pair_forces(cm, p, idx, velocity, omega_, dt)
+        f_w, t_w, whist = wall_forces(cm, p, velocity, omega_, dt)
+        return f_p + f_w, t_p + t_w, hist, whist
+
+    args = (ps.position, v, omega, ps.history, ps.wall_history, ps.radius, ps.mass, nbrs.idx)
+    if use_native and native.usable(ps.position.dtype, dt):
+        return native.contact_forces(cm, damping_factor(cm), float(dt), reference, *args)
+    return reference(*args)
 
 
-def update_neighbours(nbrs, position, history):
-    """jax-md update (rebuilds only past the skin), with the histories remapped to new slots."""
+def _rebuild_on_cpu(cm: ContactModel, nbrs, position):
+    """jax-md's ``nbrs.update`` with the rebuild done by the compiled cell list (``native``).
+
+    The same rule as jax-md's: rebuild when a particle has moved more than skin / 2 since the last
+    build, and flag an overflow when a row needs more slots than the list has. jax-md's own
+    rebuild sorts every candidate of every row: 244 ms at N = 20,216 here, against about 1 ms.
+    """
+    from jax_md.partition import PartitionErrorCode
+
+    moved = _min_image(position - nbrs.reference_position, cm)
+    far = jnp.max(jnp.sum(moved * moved, axis=-1)) > (0.5 * cm.skin) ** 2
+
+    def rebuild(_):
+        idx, occupancy = native.neighbour_list(position, nbrs.idx.shape[1], cm.reach, cm.size, cm.periodic)
+        return idx.astype(nbrs.idx.dtype), position, occupancy > nbrs.idx.shape[1]
+
+    def keep(_):
+        return nbrs.idx, nbrs.reference_position, jnp.zeros((), bool)
+
+    idx, reference, overflow = jax.lax.cond(far, rebuild, keep, None)
+    error = nbrs.error.update(PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW, overflow)
+    return dataclasses.replace(nbrs, idx=idx, reference_position=reference, error=error)
+
+
+def update_neighbours(cm: ContactModel, nbrs, position, history):
+    """Neighbour-list update (rebuilds only past the skin), with the histories remapped to new slots."""
     if nbrs is None:
         return nbrs, history
-    new = nbrs.update(position)
+    if native.usable(position.dtype, 0.0) and position.shape[0] > 0:
+        new = jax.lax.platform_dependent(position, cpu=lambda x: _rebuild_on_cpu(cm, nbrs, x),
+                                         default=nbrs.update)
+    else:
+        new = nbrs.update(position)
     changed = jnp.any(new.idx != nbrs.idx)
     history = jax.lax.cond(changed, lambda h: remap_history(nbrs.idx, new.idx, h, position.shape[0]),
                            lambda h: h, history)
@@ -463,7 +522,7 @@ def substep(cm: ContactModel, ps: ParticleState, nbrs, dt, constant_force, drag_
     v_half = ps.velocity + 0.5 * dt * (ps.force + constant_force) * inv_m
     w_half = ps.omega + 0.5 * dt * ps.torque * inv_i
     x_new = wrap_positions(cm, ps.position + dt * v_half)
-    nbrs, history = update_neighbours(nbrs, x_new, ps.history)
+    nbrs, history = update_neighbours(cm, nbrs, x_new, ps.history)
     # Velocity-dependent forces (dashpots, friction, drag) see the end-of-step velocity
     # predicted with the old forces; v_half alone would make the damping first-order in dt.
     v_pred = v_half + 0.5 * dt * (ps.force + constant_force) * inv_m
@@ -487,9 +546,9 @@ def initial_state(cfg: Config, dtype, capacity: Optional[int] = None):
     radius = jnp.asarray(rad, dtype)
     nbrs = None
     if n >= 2 and not cfg.particles.fixed:  # a fixed bed needs no contact search
-        nbrs = allocate_neighbours(cfg, position, rad)
+        nbrs = allocate_neighbours(cfg, position)
         if capacity is not None and capacity > neighbour_capacity(nbrs):
-            nbrs = allocate_neighbours(cfg, position, rad, extra_capacity=capacity - neighbour_capacity(nbrs))
+            nbrs = allocate_neighbours(cfg, position, extra_capacity=capacity - neighbour_capacity(nbrs))
     k = neighbour_capacity(nbrs)
     zeros = jnp.zeros((n, 3), dtype)
     ps = ParticleState(

@@ -27,7 +27,6 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
 
 from . import dem, exchange, fluid
@@ -346,8 +345,7 @@ def _grow_neighbours(step: Step, state: State) -> State:
     ps = state.particles
     cfg = step.cfg
     # Room for the old capacity (at least 8 slots) on top of what the current packing needs.
-    new = dem.allocate_neighbours(cfg, ps.position, np.asarray(ps.radius),
-                                  extra_capacity=max(8, dem.neighbour_capacity(nbrs)))
+    new = dem.allocate_neighbours(cfg, ps.position, extra_capacity=max(8, dem.neighbour_capacity(nbrs)))
     history = dem.remap_history(nbrs.idx, new.idx, ps.history, ps.position.shape[0])
     return dataclasses.replace(state, neighbors=new, particles=dataclasses.replace(ps, history=history))
 

@@ -1,0 +1,161 @@
+"""The compiled CPU kernels (cfddem_jax.native) against the JAX laws and jax-md's list they replace.
+
+The references are dem.pair_forces + dem.wall_forces (checked against closed-form mechanics in
+test_dem.py) and jax-md's Dense neighbour list: the kernels must give the same numbers (float64:
+round-off, 1e-12 of the largest value; float32: 1e-5), and derivatives through them must be the
+JAX version's.
+"""
+
+import dataclasses
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import cfddem_jax as cd
+from cfddem_jax import dem, native
+from util import particles_only, run
+
+HAVE_COMPILER = bool(os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++"))
+
+
+def test_kernel_builds_where_there_is_a_compiler():
+    if not HAVE_COMPILER:
+        pytest.skip("no C++ compiler on this machine: the JAX version runs (test_fallback_* covers it)")
+    assert native.enabled()
+
+
+needs_kernel = pytest.mark.skipif(not (HAVE_COMPILER and native.enabled()), reason="compiled kernel not available")
+
+
+def _pile(model, periodic=False, precision="float64"):
+    # 4 x 4 x 3 spheres thrown into a box with random spins: sliding and sticking contacts, walls,
+    # and (periodic) pairs across the x and y boundaries.
+    r = 0.0025
+    xs = [(0.0026 + 0.0049 * i, 0.0026 + 0.0049 * j, 0.0024 + 0.0049 * k)  # 0.1 mm overlaps, walls too
+          for i in range(4) for j in range(4) for k in range(3)]
+    rng = np.random.default_rng(7)
+    vel = rng.uniform(-0.3, 0.3, size=(len(xs), 3))
+    faces = {f"domain.{f}": "periodic" for f in ("x_lo", "x_hi", "y_lo", "y_hi")} if periodic else {}
+    return particles_only(xs, vel, radius=r, size=(0.0196, 0.0196, 0.03), dt=1e-4, substeps=20,
+                          **{"contact.model": model, "contact.friction": 0.5, "contact.restitution": 0.5,
+                             "precision": precision, **faces})
+
+
+def _contact_inputs(cfg, seed=0):
+    final, _ = run(cfg, 3)
+    ps, nb = final.particles, final.neighbors
+    rng = np.random.default_rng(seed)
+    v = ps.velocity + jnp.asarray(rng.normal(0, 0.3, ps.velocity.shape), ps.velocity.dtype)
+    w = ps.omega + jnp.asarray(rng.normal(0, 300, ps.velocity.shape), ps.velocity.dtype)
+    return dem.contact_model(cfg), ps, nb, v, w
+
+
+@needs_kernel
+@pytest.mark.parametrize("model", ["hertz", "linear"])
+@pytest.mark.parametrize("periodic", [False, True])
+@pytest.mark.parametrize("precision,tol", [("float64", 1e-12), ("float32", 1e-5)])
+def test_kernel_gives_the_jax_contact_forces(model, periodic, precision, tol):
+    cm, ps, nb, v, w = _contact_inputs(_pile(model, periodic, precision))
+    forces = jax.jit(lambda ps, nb, v, w, native_: dem.contact_forces(cm, ps, nb, v, w, 1e-4, native_),
+                     static_argnums=4)
+    assert "cfddem_contact" in forces.lower(ps, nb, v, w, True).as_text()  # the kernel is what runs
+    fast, ref = forces(ps, nb, v, w, True), forces(ps, nb, v, w, False)
+    f_n = np.abs(np.asarray(ref[0])).max()
+    # The state has real contacts: pairs and walls pushing, histories held, some at Coulomb's limit.
+    assert f_n > 0 and np.count_nonzero(np.abs(np.asarray(ref[2])).sum(-1)) >= 20
+    assert np.count_nonzero(np.abs(np.asarray(ref[3])).sum(-1)) >= 5
+    for name, a, b in zip(("force", "torque", "history", "wall_history"), fast, ref):
+        scale = np.abs(np.asarray(b)).max()
+        assert np.abs(np.asarray(a) - np.asarray(b)).max() <= tol * scale, name
+
+
+@needs_kernel
+@pytest.mark.parametrize("periodic,size", [((False, False, False), (0.05, 0.04, 0.03)),
+                                           ((True, True, False), (0.05, 0.04, 0.03)),
+                                           ((True, False, True), (0.011, 0.05, 0.012))])  # 1-2 cells: wraps
+def test_neighbour_build_finds_jax_md_pairs(periodic, size):
+    rng = np.random.default_rng(1)
+    n, reach = 400, 0.0055
+    x = jnp.asarray(rng.uniform(0.0, 1.0, (n, 3)) * np.asarray(size))
+    d = x[None, :, :] - x[:, None, :]
+    box = jnp.asarray(size)
+    d = jnp.where(jnp.asarray(periodic), d - box * jnp.round(d / box), d)
+    close = (jnp.sum(d * d, -1) < reach**2) & ~jnp.eye(n, dtype=bool)  # all pairs, O(N^2)
+    most = int(close.sum(1).max())
+    idx, occupancy = jax.jit(lambda x: native.neighbour_list(x, most + 2, reach, size, periodic))(x)
+    assert int(occupancy) == most
+    found = np.zeros((n, n + 1), bool)
+    np.put_along_axis(found, np.asarray(idx), True, axis=1)
+    np.testing.assert_array_equal(found[:, :n], np.asarray(close))
+    # Too small a list: cut rows, and an occupancy that says so.
+    idx, occupancy = native.neighbour_list(x, most - 1, reach, size, periodic)
+    assert int(occupancy) == most and idx.shape == (n, most - 1)
+
+
+def _without_kernel(monkeypatch):
+    monkeypatch.setattr(native, "usable", lambda dtype, dt: False)
+
+
+@needs_kernel
+def test_simulation_with_kernels_follows_the_jax_one(monkeypatch):
+    # 60 substeps of the pile with a skin so thin that the list is rebuilt almost every substep
+    # (the compiled rebuild and the history remap, against jax-md's rebuild).
+    cfg = cd.with_updates(_pile("hertz", periodic=True), {"contact.skin": 1e-6})
+    fast, _ = run(cfg, 3)
+    _without_kernel(monkeypatch)
+    ref, _ = run(cfg, 3)
+    scale = np.abs(np.asarray(ref.particles.velocity)).max()
+    assert np.abs(np.asarray(fast.particles.velocity) - np.asarray(ref.particles.velocity)).max() < 1e-10 * scale
+    assert np.abs(np.asarray(fast.particles.position) - np.asarray(ref.particles.position)).max() < 1e-12
+
+
+@needs_kernel
+def test_derivatives_through_the_kernel_are_the_jax_ones(monkeypatch):
+    cm, ps, nb, v, w = _contact_inputs(_pile("hertz"))
+    weights = jnp.asarray(np.random.default_rng(2).normal(size=v.shape))
+
+    def loss(x, v, native_):
+        moved = dataclasses.replace(ps, position=x)
+        f, t, h, wh = dem.contact_forces(cm, moved, nb, v, w, 1e-4, native_)
+        return jnp.sum(f * weights) + jnp.sum(t * weights) + 1e3 * jnp.sum(h) + 1e3 * jnp.sum(wh)
+
+    for mode in (jax.grad, jax.jacfwd):
+        fast = mode(loss, argnums=(0, 1))(ps.position, v, True)
+        ref = mode(loss, argnums=(0, 1))(ps.position, v, False)
+        for a, b in zip(fast, ref):
+            scale = np.abs(np.asarray(b)).max()
+            assert scale > 0 and np.abs(np.asarray(a) - np.asarray(b)).max() <= 1e-12 * scale
+    # and at zero slip between all particles (every relative velocity zero) they stay finite
+    g = jax.grad(loss, argnums=1)(ps.position, jnp.zeros_like(v), True)
+    assert np.isfinite(np.asarray(g)).all()
+
+
+_SCRIPT = """
+import warnings, jax, numpy as np
+import cfddem_jax as cd
+from cfddem_jax import dem, native
+cfg = cd.with_updates(cd.cases.get("small-cloud"), {"particles.count": 40})
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    state, params = cd.init(cfg)
+    final, _ = cd.rollout(cd.make_step(cfg), state, params, n_steps=2)
+print("enabled", native.enabled(), "finite", bool(np.isfinite(np.asarray(final.particles.position)).all()))
+print("warned", any("compiled contact kernel is not available" in str(w.message) for w in caught))
+"""
+
+
+@pytest.mark.parametrize("env,expect", [({"CXX": "/bin/false"}, "enabled False finite True\nwarned True"),
+                                        ({"CFDDEM_NATIVE": "0"}, "enabled False finite True\nwarned False")])
+def test_fallback_to_the_jax_version(tmp_path, env, expect):
+    # No working compiler (an empty cache, so it must build): one warning, and the JAX version runs.
+    # CFDDEM_NATIVE=0: no build, no warning.
+    full = dict(os.environ, CFDDEM_CACHE=str(tmp_path / "cache"), **env)
+    out = subprocess.run([sys.executable, "-c", _SCRIPT], env=full, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert expect in out.stdout
