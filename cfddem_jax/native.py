@@ -2,7 +2,9 @@
 
 XLA runs ``dem.pair_forces`` + ``dem.wall_forces`` as some 300 kernels per substep, each writing
 (N, K) intermediates to memory (see docs/design.md, "Speed on the CPU"). The kernel does the same
-arithmetic in one loop over the particles and their neighbour slots, split over the CPU's cores.
+arithmetic in one loop over the particles and their neighbour slots, each pair once, with blocks
+of rows handed to the threads of XLA's own intra-op pool. jax-md's rebuild of the dense list is
+replaced by a counting-sort cell list (``neighbour_list``).
 
 When it is used: for the value of the contact forces on the CPU. Everything else runs the JAX
 version in dem.py, which stays the definition of the laws:
@@ -16,8 +18,8 @@ How it is built: on first use, with the system C++ compiler (``$CXX``, else ``c+
 XLA FFI headers that ship with jaxlib, into ``$CFDDEM_CACHE`` (default ``~/.cache/cfddem-jax``)
 under a name keyed by the source, the compiler, its flags and the jaxlib version. It takes a few
 seconds once; nothing happens at install. If it fails there is one warning, and the JAX version
-runs. ``CFDDEM_NATIVE_THREADS`` sets the kernel's thread count (default: the cores this process
-may use).
+runs. ``CFDDEM_NATIVE_THREADS`` caps the contact kernel's threads (default: the cores this process
+may use; XLA's pool size caps it too).
 """
 
 from __future__ import annotations

@@ -76,6 +76,27 @@ def test_kernel_gives_the_jax_contact_forces(model, periodic, precision, tol):
 
 
 @needs_kernel
+def test_kernel_split_over_threads_gives_the_jax_contact_forces():
+    # 9,216 spheres: enough rows (over 2 x 4,096) for the kernel to hand blocks to XLA's pool threads,
+    # whose reactions are summed separately (on a single core there are no helpers: the same check).
+    r, gap = 0.0025, 0.0049  # 0.1 mm overlaps
+    xs = [(r + gap * i, r + gap * j, r + gap * k) for i in range(24) for j in range(24) for k in range(16)]
+    vel = np.random.default_rng(5).uniform(-0.3, 0.3, size=(len(xs), 3))
+    cfg = particles_only(xs, vel, radius=r, size=(24 * gap + 0.0001, 24 * gap + 0.0001, 0.1), dt=1e-4, substeps=20,
+                         **{"contact.model": "hertz", "contact.friction": 0.5, "contact.restitution": 0.5})
+    final, _ = run(cfg, 1)
+    ps, nb = final.particles, final.neighbors
+    cm = dem.contact_model(cfg)
+    forces = jax.jit(lambda ps, nb, native_: dem.contact_forces(cm, ps, nb, ps.velocity, ps.omega, 1e-4, native_),
+                     static_argnums=2)
+    fast, ref = forces(ps, nb, True), forces(ps, nb, False)
+    assert np.count_nonzero(np.abs(np.asarray(ref[2])).sum(-1)) > 20000
+    for name, a, b in zip(("force", "torque", "history", "wall_history"), fast, ref):
+        scale = np.abs(np.asarray(b)).max()
+        assert np.abs(np.asarray(a) - np.asarray(b)).max() <= 1e-12 * scale, name
+
+
+@needs_kernel
 @pytest.mark.parametrize("periodic,size", [((False, False, False), (0.05, 0.04, 0.03)),
                                            ((True, True, False), (0.05, 0.04, 0.03)),
                                            ((True, False, True), (0.011, 0.05, 0.012))])  # 1-2 cells: wraps
