@@ -1,18 +1,19 @@
-"""The DEM contact forces and neighbour-list rebuild as compiled CPU kernels (``_native/contact.cc``).
+"""The DEM contact forces, their reverse-mode derivative and the neighbour-list rebuild as compiled
+CPU kernels (``_native/``: ``contact.cc``, ``law.h``, ``neighbours.cc``).
 
 XLA runs ``dem.pair_forces`` + ``dem.wall_forces`` as some 300 kernels per substep, each writing
 (N, K) intermediates to memory (see docs/design.md, "Speed on the CPU"). The kernel does the same
 arithmetic in one loop over the particles and their neighbour slots, each pair once, with blocks
-of rows handed to the threads of XLA's own intra-op pool. jax-md's rebuild of the dense list is
-replaced by a counting-sort cell list (``neighbour_list``).
+of rows handed to the threads of XLA's own intra-op pool; its backward pass (``contact_vjp``)
+recomputes each contact and runs its derivative by hand (``law.h``). jax-md's rebuild of the dense
+list is replaced by a counting-sort cell list (``neighbour_list``).
 
-When it is used: for the value of the contact forces on the CPU. Everything else runs the JAX
-version in dem.py, which stays the definition of the laws:
+The JAX version in dem.py stays the definition of the laws, and runs instead:
 
-* under differentiation: the kernel's JVP rule is the JAX version's, so forward- and reverse-mode
-  derivatives (and the primal computed alongside them) are exactly those of dem.py;
 * on other platforms (GPU), where ``lax.platform_dependent`` picks the JAX branch;
-* when the kernel cannot be built, or ``CFDDEM_NATIVE=0``.
+* when the kernels cannot be built, or ``CFDDEM_NATIVE=0`` (needed for forward-mode derivatives,
+  see ``contact_forces``);
+* when ``dt`` is traced.
 
 How it is built: on first use, with the system C++ compiler (``$CXX``, else ``c++``) against the
 XLA FFI headers that ship with jaxlib, into ``$CFDDEM_CACHE`` (default ``~/.cache/cfddem-jax``)
@@ -39,11 +40,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-SOURCE = Path(__file__).with_name("_native") / "contact.cc"
+FOLDER = Path(__file__).with_name("_native")
+SOURCES = ("contact.cc", "neighbours.cc")  # and the header law.h
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-pthread")
 # (XLA target, symbol in the library) per kernel and precision
-TARGETS = {(kernel, np.dtype(dtype)): (f"cfddem_{kernel}_{bits}", f"Cfddem{kernel.capitalize()}F{bits[1:]}")
-           for kernel in ("contact", "neighbours") for dtype, bits in ((np.float32, "f32"), (np.float64, "f64"))}
+TARGETS = {(kernel, np.dtype(dtype)): (f"cfddem_{kernel}_{bits}", f"Cfddem{symbol}F{bits[1:]}")
+           for kernel, symbol in (("contact", "Contact"), ("contact_vjp", "ContactVjp"), ("neighbours", "Neighbours"))
+           for dtype, bits in ((np.float32, "f32"), (np.float64, "f64"))}
 
 
 def _cache_dir() -> Path:
@@ -59,7 +62,8 @@ def build() -> Path:
     if not cxx:
         raise RuntimeError("no C++ compiler found (set CXX)")
     key = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), cxx.encode(), " ".join(FLAGS).encode(), metadata.version("jaxlib").encode()):
+    for part in (*(path.read_bytes() for path in sorted(FOLDER.iterdir()) if path.suffix in (".cc", ".h")),
+                 cxx.encode(), " ".join(FLAGS).encode(), metadata.version("jaxlib").encode()):
         key.update(part)
     out = _cache_dir() / f"contact-{key.hexdigest()[:16]}.so"
     if out.exists():
@@ -68,7 +72,7 @@ def build() -> Path:
     # Compile beside the target and rename: concurrent processes (test workers) never see half a file.
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
-    cmd = [cxx, *FLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", tmp]
+    cmd = [cxx, *FLAGS, f"-I{jax.ffi.include_dir()}", *(str(FOLDER / name) for name in SOURCES), "-o", tmp]
     try:
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         if res.returncode != 0:
@@ -106,19 +110,32 @@ def threads() -> int:
         return os.cpu_count() or 1
 
 
-def _kernel(cm, damp: float, dt: float, position, velocity, omega, history, wall_history, radius, mass, idx):
-    dtype = position.dtype
-    target = TARGETS["contact", np.dtype(dtype)][0]
-    like = lambda a: jax.ShapeDtypeStruct(a.shape, dtype)  # noqa: E731
-    call = jax.ffi.ffi_call(target, (like(position), like(position), like(history), like(wall_history)),
-                            vmap_method="sequential")
-    size = [np.float64(s) for s in cm.size]
-    return call(position, velocity, omega, radius, mass, history, wall_history, idx.astype(jnp.int32),
-                hertz=np.int64(cm.model == "hertz"), k_n=np.float64(cm.k_n), k_t=np.float64(cm.k_t),
+def _attributes(cm, damp: float, dt: float) -> dict:
+    """The law's constants as the kernels' attributes (64-bit: XLA passes them as typed scalars)."""
+    return dict(hertz=np.int64(cm.model == "hertz"), k_n=np.float64(cm.k_n), k_t=np.float64(cm.k_t),
                 damp=np.float64(damp), e_star=np.float64(cm.e_star), g_star=np.float64(cm.g_star),
                 dt=np.float64(dt), friction=np.float64(cm.friction), wall_friction=np.float64(cm.wall_friction),
-                size_x=size[0], size_y=size[1], size_z=size[2],
-                periodic=periodic_mask(cm.periodic), threads=np.int64(threads()))
+                size_x=np.float64(cm.size[0]), size_y=np.float64(cm.size[1]), size_z=np.float64(cm.size[2]),
+                periodic=periodic_mask(cm.periodic))
+
+
+def _like(*arrays):
+    return tuple(jax.ShapeDtypeStruct(a.shape, a.dtype) for a in arrays)
+
+
+def _kernel(attrs, position, velocity, omega, history, wall_history, radius, mass, idx):
+    call = jax.ffi.ffi_call(TARGETS["contact", np.dtype(position.dtype)][0],
+                            _like(position, position, history, wall_history), vmap_method="sequential")
+    return call(position, velocity, omega, radius, mass, history, wall_history, idx.astype(jnp.int32),
+                threads=np.int64(threads()), **attrs)
+
+
+def _kernel_vjp(attrs, position, velocity, omega, history, wall_history, radius, mass, idx, *cotangents):
+    call = jax.ffi.ffi_call(TARGETS["contact_vjp", np.dtype(position.dtype)][0],
+                            _like(position, velocity, omega, history, wall_history, radius, mass),
+                            vmap_method="sequential")
+    return call(position, velocity, omega, radius, mass, history, wall_history, idx.astype(jnp.int32), *cotangents,
+                **attrs)
 
 
 def usable(dtype, dt) -> bool:
@@ -128,21 +145,37 @@ def usable(dtype, dt) -> bool:
 
 def contact_forces(cm, damp: float, dt: float, reference, position, velocity, omega, history, wall_history, radius,
                    mass, idx):
-    """``reference(position, ..., idx)`` (dem's JAX contact forces), evaluated by the kernel on the CPU.
+    """``reference(position, ..., idx)`` (dem's JAX contact forces), evaluated by the kernels on the CPU.
 
     ``damp`` is the damping factor of ``cm``'s law (dem.damping_factor); ``dt`` a Python float (s).
     Returns (force (N, 3) N, torque (N, 3) N m, history (N, K, 3) m, wall_history (N, A, 3) m).
+
+    Reverse mode (``jax.grad``, ``jax.vjp``) runs the compiled backward pass (``contact_vjp``); it is
+    checked against the JAX version's. Each pair is evaluated once, from the history in the slot of
+    its smaller index, so that slot is where the history's cotangent goes (the JAX version splits it
+    between the two slots, which hold -xi and xi); derivatives of anything the simulation computes
+    are the same. Forward mode (``jax.jvp``, ``jax.jacfwd``) is not defined for it: set
+    ``CFDDEM_NATIVE=0`` for that.
     """
+    attrs = _attributes(cm, damp, dt)
 
-    @jax.custom_jvp
+    @jax.custom_vjp
     def forces(*args):
-        return jax.lax.platform_dependent(*args, cpu=functools.partial(_kernel, cm, damp, dt), default=reference)
+        return jax.lax.platform_dependent(*args, cpu=functools.partial(_kernel, attrs), default=reference)
 
-    @forces.defjvp
-    def forces_jvp(primals, tangents):
-        *floats, idx_ = primals
-        return jax.jvp(lambda *a: reference(*a, idx_), tuple(floats), tuple(tangents[:-1]))
+    def forces_fwd(*args):
+        return forces(*args), args
 
+    def forces_bwd(args, cotangents):
+        def jax_vjp(*a):
+            *floats, idx_ = a[:8]
+            return jax.vjp(lambda *f: reference(*f, idx_), *floats)[1](tuple(a[8:]))
+
+        grads = jax.lax.platform_dependent(*args, *cotangents, cpu=functools.partial(_kernel_vjp, attrs),
+                                           default=jax_vjp)
+        return (*grads, None)
+
+    forces.defvjp(forces_fwd, forces_bwd)
     return forces(position, velocity, omega, history, wall_history, radius, mass, idx)
 
 

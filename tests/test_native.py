@@ -137,24 +137,76 @@ def test_simulation_with_kernels_follows_the_jax_one(monkeypatch):
 
 
 @needs_kernel
-def test_derivatives_through_the_kernel_are_the_jax_ones(monkeypatch):
+@pytest.mark.parametrize("model,periodic", [("hertz", False), ("linear", True)])
+def test_kernel_gradient_is_the_jax_gradient(model, periodic):
+    # Reverse mode through the compiled backward pass against jax.vjp of the JAX version, for every
+    # input and with cotangents on all four outputs (float64, 1e-12 of the largest entry).
+    cm, ps, nb, v, w = _contact_inputs(_pile(model, periodic))
+    rng = np.random.default_rng(2)
+    weights = [jnp.asarray(rng.normal(size=a.shape)) for a in (v, v, ps.history, ps.wall_history)]
+    scales = (1.0, 1e3, 1e4, 1e4)  # N, N m, m: comparable terms
+
+    def loss(x, v, w, h, wh, r, m, native_):
+        p = dataclasses.replace(ps, position=x, history=h, wall_history=wh, radius=r, mass=m)
+        outs = dem.contact_forces(cm, p, nb, v, w, 1e-4, native_)
+        return sum(s * jnp.sum(o * c) for s, o, c in zip(scales, outs, weights))
+
+    args = (ps.position, v, w, ps.history, ps.wall_history, ps.radius, ps.mass)
+    grad = jax.jit(jax.grad(loss, argnums=tuple(range(7))), static_argnums=7)
+    assert "cfddem_contact_vjp" in grad.lower(*args, True).as_text()
+    fast, ref = grad(*args, True), grad(*args, False)
+    # The kernel evaluates a pair from the history in the slot of its smaller index (the other slot
+    # holds minus it); the JAX version reads both. So the history's cotangent goes to that slot, and
+    # equals the JAX one's difference of the two slots.
+    idx, n = np.asarray(nb.idx), nb.idx.shape[0]
+    h_ref = np.asarray(ref[3])
+    folded = np.zeros_like(h_ref)
+    for i, s in zip(*np.nonzero((idx < n) & (idx > np.arange(n)[:, None]))):
+        j = idx[i, s]
+        folded[i, s] = h_ref[i, s] - h_ref[j, list(idx[j]).index(i)]
+    ref = (*ref[:3], folded, *ref[4:])
+    for name, a, b in zip(("position", "velocity", "omega", "history", "wall_history", "radius", "mass"), fast, ref):
+        scale = np.abs(np.asarray(b)).max()
+        assert scale > 0 and np.abs(np.asarray(a) - np.asarray(b)).max() <= 1e-12 * scale, name
+
+
+@needs_kernel
+def test_kernel_gradient_against_finite_differences():
+    # d(sum of force . u + torque . u) / d(position, velocity) along a random direction, by central
+    # differences in float64 (step 1e-9 m and 1e-7 m/s: overlaps are ~1e-4 m), to 1e-5.
     cm, ps, nb, v, w = _contact_inputs(_pile("hertz"))
-    weights = jnp.asarray(np.random.default_rng(2).normal(size=v.shape))
+    rng = np.random.default_rng(4)
+    u = jnp.asarray(rng.normal(size=v.shape))
 
-    def loss(x, v, native_):
-        moved = dataclasses.replace(ps, position=x)
-        f, t, h, wh = dem.contact_forces(cm, moved, nb, v, w, 1e-4, native_)
-        return jnp.sum(f * weights) + jnp.sum(t * weights) + 1e3 * jnp.sum(h) + 1e3 * jnp.sum(wh)
+    def loss(x, v):
+        f, t, _, _ = dem.contact_forces(cm, dataclasses.replace(ps, position=x), nb, v, w, 1e-4)
+        return jnp.sum(f * u) + 1e3 * jnp.sum(t * u)
 
-    for mode in (jax.grad, jax.jacfwd):
-        fast = mode(loss, argnums=(0, 1))(ps.position, v, True)
-        ref = mode(loss, argnums=(0, 1))(ps.position, v, False)
-        for a, b in zip(fast, ref):
-            scale = np.abs(np.asarray(b)).max()
-            assert scale > 0 and np.abs(np.asarray(a) - np.asarray(b)).max() <= 1e-12 * scale
-    # and at zero slip between all particles (every relative velocity zero) they stay finite
-    g = jax.grad(loss, argnums=1)(ps.position, jnp.zeros_like(v), True)
-    assert np.isfinite(np.asarray(g)).all()
+    g_x, g_v = jax.grad(loss, argnums=(0, 1))(ps.position, v)
+    for g, arg, h in ((g_x, 0, 1e-9), (g_v, 1, 1e-7)):
+        d = jnp.asarray(rng.normal(size=v.shape))
+        plus = [ps.position, v]
+        minus = [ps.position, v]
+        plus[arg] = plus[arg] + h * d
+        minus[arg] = minus[arg] - h * d
+        fd = (loss(*plus) - loss(*minus)) / (2 * h)
+        assert float(jnp.sum(g * d)) == pytest.approx(float(fd), rel=1e-5)
+
+
+@needs_kernel
+def test_kernel_gradient_is_finite_at_zero_slip():
+    # Every relative velocity zero (all particles at rest, no spin) and zero histories: the tangential
+    # law sits at its 0/0 points (|xi| = 0, |f_t| = 0), where the gradient must stay finite.
+    cm, ps, nb, v, w = _contact_inputs(_pile("hertz"))
+    ps = dataclasses.replace(ps, history=jnp.zeros_like(ps.history), wall_history=jnp.zeros_like(ps.wall_history))
+
+    def loss(x, v, w):
+        f, t, h, wh = dem.contact_forces(cm, dataclasses.replace(ps, position=x), nb, v, w, 1e-4)
+        return jnp.sum(f) + jnp.sum(t) + jnp.sum(h) + jnp.sum(wh)
+
+    grads = jax.grad(loss, argnums=(0, 1, 2))(ps.position, jnp.zeros_like(v), jnp.zeros_like(w))
+    assert all(np.isfinite(np.asarray(g)).all() for g in grads)
+    assert np.abs(np.asarray(grads[0])).max() > 0
 
 
 _SCRIPT = """

@@ -1,99 +1,37 @@
-// Contact forces of the soft-sphere DEM in one pass per particle, and the neighbour-list rebuild:
-// XLA FFI handlers for the CPU.
+// Contact forces of the soft-sphere DEM, and their reverse-mode derivative: XLA FFI handlers for
+// the CPU (native.py compiles this file and registers them).
 //
-// It computes what dem.pair_forces + dem.wall_forces compute (the same laws, the same edge cases,
+// They compute what dem.pair_forces + dem.wall_forces compute (the same laws, the same edge cases,
 // the same slot layout of the histories, equal to round-off), but as one loop over the particles
 // and their neighbour slots, so the per-contact intermediates stay in registers instead of going
 // through memory as (N, K) arrays between some 300 XLA kernels, and each pair of the (full) list
-// is evaluated once, not twice. dem.py holds the reference
-// formulas and the documentation; native.py compiles this file, registers the handler and
-// falls back to the JAX version when it cannot (and always under differentiation).
+// is evaluated once, not twice. dem.py holds the definitions and the documentation; law.h the
+// law for one contact and its derivative.
 //
-// Inputs:  position, velocity, omega (N, 3); radius, mass (N); history (N, K, 3);
-//          wall_history (N, A, 3); idx (N, K) int32, jax-md's dense list (idx >= N: empty).
-// Outputs: force, torque (N, 3); new history (N, K, 3); new wall_history (N, A, 3).
-// Attributes: see the Bind() at the end; lengths in m, times in s, SI throughout.
+// Forward.  Inputs: position, velocity, omega (N, 3); radius, mass (N); history (N, K, 3);
+//   wall_history (N, A, 3); idx (N, K) int32, the dense neighbour list (idx >= N: empty).
+//   Outputs: force, torque (N, 3); new history (N, K, 3); new wall_history (N, A, 3).
+// Backward. The same inputs, then the cotangents of the four outputs; returns the cotangents of
+//   position, velocity, omega, history, wall_history, radius, mass (in that order).
+// Attributes: see the bindings at the end; SI throughout.
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
-#include <atomic>
 #include <memory>
 #include <mutex>
 #include <thread>
 #include <vector>
 
+#include "law.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
 
 namespace {
 
-template <class T>
-struct V3 {
-  T x, y, z;
-};
-
-template <class T> inline V3<T> operator+(V3<T> a, V3<T> b) { return {a.x + b.x, a.y + b.y, a.z + b.z}; }
-template <class T> inline V3<T> operator-(V3<T> a, V3<T> b) { return {a.x - b.x, a.y - b.y, a.z - b.z}; }
-template <class T> inline V3<T> operator*(T s, V3<T> a) { return {s * a.x, s * a.y, s * a.z}; }
-template <class T> inline T dot(V3<T> a, V3<T> b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
-template <class T> inline V3<T> cross(V3<T> a, V3<T> b) {
-  return {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x};
-}
-template <class T> inline T norm(V3<T> a) {
-  T s = dot(a, a);
-  return s > T(0) ? std::sqrt(s) : T(0);
-}
-template <class T> inline V3<T> load(const T* p) { return {p[0], p[1], p[2]}; }
-template <class T> inline void store(T* p, V3<T> a) { p[0] = a.x; p[1] = a.y; p[2] = a.z; }
-
-template <class T>
-struct Law {
-  bool hertz;
-  T k_n, k_t, damp, e_star, g_star, dt, gt_per_gn;
-};
-
-// dem._tangent_update: rotate the history into the tangent plane (keeping its length), add v_t dt.
-template <class T>
-inline V3<T> tangent_update(V3<T> xi, V3<T> n, V3<T> v_t, T dt) {
-  V3<T> proj = xi - dot(xi, n) * n;
-  T proj2 = dot(proj, proj);
-  V3<T> rot = proj2 > T(0) ? std::sqrt(dot(xi, xi) / proj2) * proj : V3<T>{0, 0, 0};
-  return rot + dt * v_t;
-}
-
-// dem._pair_law: returns the normal force magnitude (repulsive > 0, acting along -n); writes the
-// tangential force and the new history (xi holds the rotated, incremented history on entry).
-template <class T>
-inline T pair_law(const Law<T>& c, T overlap, T v_n, V3<T> v_t, V3<T>& xi, T m_eff, T r_eff, T mu, V3<T>& f_t) {
-  if (!(overlap > T(0))) {
-    f_t = {0, 0, 0};
-    xi = {0, 0, 0};
-    return T(0);
-  }
-  T d = overlap, k_t, g_n, f_n;
-  if (c.hertz) {
-    T root = std::sqrt(r_eff * d);
-    k_t = T(8) * c.g_star * root;
-    g_n = c.damp * std::sqrt(T(2) * c.e_star * root * m_eff);  // S_n = 2 E* root
-    f_n = T(4) / T(3) * c.e_star * root * d + g_n * v_n;
-  } else {
-    k_t = c.k_t;
-    g_n = T(2) * c.damp * std::sqrt(m_eff * c.k_n);
-    f_n = c.k_n * d + g_n * v_n;
-  }
-  T g_t = c.gt_per_gn * g_n;  // sqrt(S_t / S_n) (hertz) or sqrt(k_t / k_n) (linear): a constant
-  f_t = T(-1) * (k_t * xi + g_t * v_t);
-  T ft2 = dot(f_t, f_t);
-  T limit = mu * std::fabs(f_n);
-  if (ft2 > limit * limit) {
-    f_t = (limit / std::sqrt(ft2)) * f_t;
-    T k_safe = k_t > T(0) ? k_t : T(1);
-    xi = (T(-1) / k_safe) * (f_t + g_t * v_t);
-  }
-  return f_n;
-}
+using namespace cfddem;
 
 template <class T>
 struct Problem {
@@ -116,6 +54,72 @@ inline int64_t slot_of(const Problem<T>& p, int64_t j, int64_t i) {
   return -1;
 }
 
+// One pair i < j (slot: j's place in row i): dem.pair_forces for it.
+template <class T>
+struct PairRecord {
+  V3<T> dr, n, a_i, a_j, v_rel;
+  T dist, overlap, l_i, l_j;
+  TangentRecord<T> tangent;
+  LawRecord<T> law;
+};
+
+// False (and nothing else) when the pair does not touch: no force and a zero history, which is
+// what the JAX version's masks give, so most slots stop here.
+template <class T>
+inline bool pair_fwd(const Problem<T>& p, int64_t i, int64_t j, int64_t slot, PairRecord<T>& r) {
+  r.dr = load(p.x + 3 * j) - load(p.x + 3 * i);  // from i to j
+  T* drc[3] = {&r.dr.x, &r.dr.y, &r.dr.z};
+  for (int ax = 0; ax < 3; ++ax)  // minimum image on periodic axes
+    if (p.periodic[ax]) *drc[ax] -= p.size[ax] * std::nearbyint(*drc[ax] / p.size[ax]);
+  T dist2 = dot(r.dr, r.dr);
+  r.dist = dist2 > T(0) ? std::sqrt(dist2) : T(0);
+  T r_i = p.radius[i], r_j = p.radius[j];
+  r.overlap = r_i + r_j - r.dist;
+  if (!(dist2 > T(0)) || !(r.overlap > T(0))) return false;
+  r.n = (T(1) / r.dist) * r.dr;
+  r.l_i = r_i - T(0.5) * r.overlap;
+  r.l_j = r_j - T(0.5) * r.overlap;
+  r.a_i = r.l_i * r.n;
+  r.a_j = -r.l_j * r.n;
+  r.v_rel = (load(p.v + 3 * i) + cross(load(p.w + 3 * i), r.a_i)) - (load(p.v + 3 * j) + cross(load(p.w + 3 * j), r.a_j));
+  T v_n = dot(r.v_rel, r.n);
+  V3<T> v_t = r.v_rel - v_n * r.n;
+  V3<T> xi = tangent_fwd(load(p.hist + 3 * slot), r.n, v_t, p.law.dt, r.tangent);
+  T m_i = p.mass[i], m_j = p.mass[j];
+  law_fwd(p.law, r.overlap, v_n, v_t, xi, m_i * m_j / (m_i + m_j), r_i * r_j / (r_i + r_j), p.mu, r.law);
+  return true;
+}
+
+// The nearer wall of bounded axis s for particle i: dem.wall_forces for it.
+template <class T>
+struct WallRecord {
+  V3<T> n;
+  T overlap, lever;
+  bool high;
+  TangentRecord<T> tangent;
+  LawRecord<T> law;
+};
+
+template <class T>
+inline bool wall_fwd(const Problem<T>& p, int64_t i, int64_t s, WallRecord<T>& r) {
+  int ax = p.axes[s];
+  T x = p.x[3 * i + ax], r_i = p.radius[i];
+  r.high = x > T(0.5) * p.size[ax];
+  T gap = r.high ? p.size[ax] - x : x;
+  r.overlap = r_i - gap;
+  if (!(r.overlap > T(0))) return false;
+  r.n = {0, 0, 0};
+  T* nc[3] = {&r.n.x, &r.n.y, &r.n.z};
+  *nc[ax] = r.high ? T(1) : T(-1);
+  r.lever = r_i - T(0.5) * r.overlap;
+  V3<T> v_rel = load(p.v + 3 * i) + r.lever * cross(load(p.w + 3 * i), r.n);
+  T v_n = dot(v_rel, r.n);
+  V3<T> v_t = v_rel - v_n * r.n;
+  V3<T> xi = tangent_fwd(load(p.whist + 3 * (i * p.a + s)), r.n, v_t, p.law.dt, r.tangent);
+  law_fwd(p.law, r.overlap, v_n, v_t, xi, p.mass[i], r_i, p.mu_wall, r.law);
+  return true;
+}
+
 // Rows [begin, end). Each pair is evaluated once, by the row of its smaller index, which writes
 // both histories (j's is -xi: the law is antisymmetric in i and j) and adds the reaction to j.
 // Forces and torques accumulate into this thread's f, t (N, 3); all outputs start zeroed.
@@ -126,72 +130,139 @@ inline int64_t slot_of(const Problem<T>& p, int64_t j, int64_t i) {
 // cut, not symmetric, but its results are thrown away (step.advance_chunk redoes the chunk).
 template <class T>
 void rows(const Problem<T>& p, int64_t begin, int64_t end, T* f_acc, T* t_acc) {
+  PairRecord<T> pr;
+  WallRecord<T> wr;
   for (int64_t i = begin; i < end; ++i) {
-    V3<T> x_i = load(p.x + 3 * i), v_i = load(p.v + 3 * i), w_i = load(p.w + 3 * i);
-    T r_i = p.radius[i], m_i = p.mass[i];
     V3<T> f = {0, 0, 0}, tq = {0, 0, 0};
     for (int64_t s = 0; s < p.k; ++s) {
       int64_t slot = i * p.k + s;
       int64_t j = p.idx[slot];
       if (!(j > i && j < p.n)) continue;  // an empty slot, or a pair that row j does
-      V3<T> dr = load(p.x + 3 * j) - x_i;  // from i to j
-      T* drc[3] = {&dr.x, &dr.y, &dr.z};
-      for (int ax = 0; ax < 3; ++ax)  // minimum image on periodic axes
-        if (p.periodic[ax]) *drc[ax] -= p.size[ax] * std::nearbyint(*drc[ax] / p.size[ax]);
-      T dist2 = dot(dr, dr);
-      T dist = dist2 > T(0) ? std::sqrt(dist2) : T(0);
-      T r_j = p.radius[j];
-      T overlap = r_i + r_j - dist;
-      // A pair apart has no force and a zero history (the JAX version's masks): most slots stop here.
-      if (!(dist2 > T(0)) || !(overlap > T(0))) continue;
-      V3<T> n = (T(1) / dist) * dr;
-      T m_j = p.mass[j];
-      T half = T(0.5) * overlap;
-      V3<T> a_i = (r_i - half) * n, a_j = -(r_j - half) * n;
-      V3<T> v_rel = (v_i + cross(w_i, a_i)) - (load(p.v + 3 * j) + cross(load(p.w + 3 * j), a_j));
-      T v_n = dot(v_rel, n);
-      V3<T> v_t = v_rel - v_n * n;
-      V3<T> xi = tangent_update(load(p.hist + 3 * slot), n, v_t, p.law.dt);
-      V3<T> f_t;
-      T f_n = pair_law(p.law, overlap, v_n, v_t, xi, m_i * m_j / (m_i + m_j), r_i * r_j / (r_i + r_j), p.mu, f_t);
-      V3<T> f_ij = f_t - f_n * n;
-      store(p.hist_out + 3 * slot, xi);
-      f = f + f_ij;
-      tq = tq + cross(a_i, f_t);
+      if (!pair_fwd(p, i, j, slot, pr)) continue;
+      const LawRecord<T>& c = pr.law;
+      V3<T> f_ij = c.f_t - c.f_n * pr.n;
+      store(p.hist_out + 3 * slot, c.xi_out);
+      f += f_ij;
+      tq += cross(pr.a_i, c.f_t);
       int64_t back = slot_of(p, j, i);
       if (back >= 0) {
-        store(p.hist_out + 3 * back, T(-1) * xi);
-        store(f_acc + 3 * j, load(f_acc + 3 * j) - f_ij);
-        store(t_acc + 3 * j, load(t_acc + 3 * j) + (r_j - half) * cross(n, f_t));
+        store(p.hist_out + 3 * back, T(-1) * c.xi_out);
+        add_to(f_acc + 3 * j, T(-1) * f_ij);
+        add_to(t_acc + 3 * j, pr.l_j * cross(pr.n, c.f_t));
       }
     }
-    const T* x_c[3] = {&x_i.x, &x_i.y, &x_i.z};
-    for (int64_t s = 0; s < p.a; ++s) {  // dem.wall_forces: the nearer wall of each bounded axis
-      int ax = p.axes[s];
+    for (int64_t s = 0; s < p.a; ++s) {
       int64_t slot = i * p.a + s;
-      bool high = *x_c[ax] > T(0.5) * p.size[ax];
-      T gap = high ? p.size[ax] - *x_c[ax] : *x_c[ax];
-      V3<T> n = {0, 0, 0};
-      T* nc[3] = {&n.x, &n.y, &n.z};
-      *nc[ax] = high ? T(1) : T(-1);
-      T overlap = r_i - gap;
-      if (!(overlap > T(0))) {  // not touching: no force, a zero history
+      if (!wall_fwd(p, i, s, wr)) {
         store(p.whist_out + 3 * slot, V3<T>{0, 0, 0});
         continue;
       }
-      T lever = r_i - T(0.5) * overlap;
-      V3<T> v_rel = v_i + lever * cross(w_i, n);
-      T v_n = dot(v_rel, n);
-      V3<T> v_t = v_rel - v_n * n;
-      V3<T> xi = tangent_update(load(p.whist + 3 * slot), n, v_t, p.law.dt);
-      V3<T> f_t;
-      T f_n = pair_law(p.law, overlap, v_n, v_t, xi, m_i, r_i, p.mu_wall, f_t);
-      store(p.whist_out + 3 * slot, xi);
-      f = f + (f_t - f_n * n);
-      tq = tq + lever * cross(n, f_t);
+      store(p.whist_out + 3 * slot, wr.law.xi_out);
+      f += wr.law.f_t - wr.law.f_n * wr.n;
+      tq += wr.lever * cross(wr.n, wr.law.f_t);
     }
-    store(f_acc + 3 * i, load(f_acc + 3 * i) + f);
-    store(t_acc + 3 * i, load(t_acc + 3 * i) + tq);
+    add_to(f_acc + 3 * i, f);
+    add_to(t_acc + 3 * i, tq);
+  }
+}
+
+// Cotangent arrays of the backward pass (outputs), and those it reads (of the forward's outputs).
+template <class T>
+struct Adjoint {
+  const T *force_b, *torque_b, *hist_out_b, *whist_out_b;
+  T *x_b, *v_b, *w_b, *hist_b, *whist_b, *radius_b, *mass_b;
+};
+
+// The reverse sweep of rows() over all particles (one thread: it is for the gradient's small systems).
+template <class T>
+void rows_bwd(const Problem<T>& p, const Adjoint<T>& g) {
+  PairRecord<T> pr;
+  WallRecord<T> wr;
+  for (int64_t i = 0; i < p.n; ++i) {
+    for (int64_t s = 0; s < p.k; ++s) {
+      int64_t slot = i * p.k + s;
+      int64_t j = p.idx[slot];
+      if (!(j > i && j < p.n)) continue;
+      if (!pair_fwd(p, i, j, slot, pr)) continue;
+      const LawRecord<T>& c = pr.law;
+      int64_t back = slot_of(p, j, i);
+      V3<T> fi_b = load(g.force_b + 3 * i), ti_b = load(g.torque_b + 3 * i);
+      V3<T> fij_b = fi_b, ft_b = {0, 0, 0}, n_b = {0, 0, 0}, ai_b = {0, 0, 0};
+      V3<T> xo_b = load(g.hist_out_b + 3 * slot);
+      T lj_b = 0;
+      ai_b += cross(c.f_t, ti_b);  // torque_i += a_i x f_t
+      ft_b += cross(ti_b, pr.a_i);
+      if (back >= 0) {
+        fij_b -= load(g.force_b + 3 * j);  // force_j -= f_ij
+        V3<T> tj_b = load(g.torque_b + 3 * j);  // torque_j += l_j (n x f_t)
+        lj_b += dot(cross(pr.n, c.f_t), tj_b);
+        V3<T> u_b = pr.l_j * tj_b;
+        n_b += cross(c.f_t, u_b);
+        ft_b += cross(u_b, pr.n);
+        xo_b -= load(g.hist_out_b + 3 * back);  // history_back = -xi_out
+      }
+      ft_b += fij_b;  // f_ij = f_t - f_n n
+      T fn_b = -dot(fij_b, pr.n);
+      n_b += (-c.f_n) * fij_b;
+      T d_b, vn_b, meff_b, reff_b;
+      V3<T> vt_b, xi_b, h_b = {0, 0, 0};
+      law_bwd(p.law, c, fn_b, ft_b, xo_b, d_b, vn_b, vt_b, xi_b, meff_b, reff_b);
+      tangent_bwd(pr.tangent, pr.n, p.law.dt, xi_b, h_b, n_b, vt_b);
+      add_to(g.hist_b + 3 * slot, h_b);
+      V3<T> vrel_b = vt_b;  // v_t = v_rel - v_n n
+      vn_b -= dot(vt_b, pr.n);
+      n_b += (-c.v_n) * vt_b;
+      vrel_b += vn_b * pr.n;  // v_n = v_rel . n
+      n_b += vn_b * pr.v_rel;
+      V3<T> w_i = load(p.w + 3 * i), w_j = load(p.w + 3 * j);
+      add_to(g.v_b + 3 * i, vrel_b);  // v_rel = v_i + w_i x a_i - v_j - w_j x a_j
+      add_to(g.v_b + 3 * j, T(-1) * vrel_b);
+      add_to(g.w_b + 3 * i, cross(pr.a_i, vrel_b));
+      ai_b += cross(vrel_b, w_i);
+      add_to(g.w_b + 3 * j, T(-1) * cross(pr.a_j, vrel_b));
+      V3<T> aj_b = T(-1) * cross(vrel_b, w_j);
+      T li_b = dot(ai_b, pr.n);  // a_i = l_i n, a_j = -l_j n
+      n_b += pr.l_i * ai_b;
+      lj_b -= dot(aj_b, pr.n);
+      n_b += (-pr.l_j) * aj_b;
+      T r_i = p.radius[i], r_j = p.radius[j], m_i = p.mass[i], m_j = p.mass[j];
+      d_b -= T(0.5) * (li_b + lj_b);  // l = r - overlap / 2
+      T rs = r_i + r_j, ms = m_i + m_j;
+      g.radius_b[i] += li_b + d_b + reff_b * r_j * r_j / (rs * rs);  // overlap = r_i + r_j - dist
+      g.radius_b[j] += lj_b + d_b + reff_b * r_i * r_i / (rs * rs);
+      g.mass_b[i] += meff_b * m_j * m_j / (ms * ms);
+      g.mass_b[j] += meff_b * m_i * m_i / (ms * ms);
+      T dist_b = -d_b - dot(n_b, pr.n) / pr.dist;  // n = dr / dist
+      V3<T> dr_b = (T(1) / pr.dist) * n_b + dist_b * pr.n;  // dist = |dr|
+      add_to(g.x_b + 3 * j, dr_b);
+      add_to(g.x_b + 3 * i, T(-1) * dr_b);
+    }
+    for (int64_t s = 0; s < p.a; ++s) {
+      int64_t slot = i * p.a + s;
+      if (!wall_fwd(p, i, s, wr)) continue;
+      const LawRecord<T>& c = wr.law;
+      V3<T> f_b = load(g.force_b + 3 * i), t_b = load(g.torque_b + 3 * i);
+      T lever_b = dot(cross(wr.n, c.f_t), t_b);  // torque += lever (n x f_t); n is constant
+      V3<T> ft_b = cross(wr.lever * t_b, wr.n);
+      ft_b += f_b;  // force += f_t - f_n n
+      T fn_b = -dot(f_b, wr.n);
+      T d_b, vn_b, meff_b, reff_b;
+      V3<T> vt_b, xi_b, h_b = {0, 0, 0}, n_unused = {0, 0, 0};
+      law_bwd(p.law, c, fn_b, ft_b, load(g.whist_out_b + 3 * slot), d_b, vn_b, vt_b, xi_b, meff_b, reff_b);
+      tangent_bwd(wr.tangent, wr.n, p.law.dt, xi_b, h_b, n_unused, vt_b);
+      add_to(g.whist_b + 3 * slot, h_b);
+      V3<T> vrel_b = vt_b;
+      vn_b -= dot(vt_b, wr.n);
+      vrel_b += vn_b * wr.n;
+      V3<T> w_i = load(p.w + 3 * i);
+      add_to(g.v_b + 3 * i, vrel_b);  // v_rel = v + lever (w x n)
+      lever_b += dot(vrel_b, cross(w_i, wr.n));
+      add_to(g.w_b + 3 * i, wr.lever * cross(wr.n, vrel_b));
+      d_b -= T(0.5) * lever_b;  // lever = r - overlap / 2
+      g.radius_b[i] += lever_b + d_b + reff_b;  // overlap = r - gap; r_eff = r
+      g.mass_b[i] += meff_b;  // m_eff = m
+      g.x_b[3 * i + p.axes[s]] += wr.high ? d_b : -d_b;  // gap = size - x (high) or x
+    }
   }
 }
 
@@ -257,19 +328,18 @@ void contact_rows(const Problem<T>& p, int64_t n_threads, ffi::ThreadPool* pool)
   }
 }
 
+// The inputs and constants shared by both handlers.
 template <ffi::DataType D>
-ffi::Error Contact(ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w, ffi::Buffer<D> radius,
-                   ffi::Buffer<D> mass, ffi::Buffer<D> hist, ffi::Buffer<D> whist, ffi::Buffer<ffi::S32> idx,
-                   ffi::ResultBuffer<D> force, ffi::ResultBuffer<D> torque, ffi::ResultBuffer<D> hist_out,
-                   ffi::ResultBuffer<D> whist_out, int64_t hertz, double k_n, double k_t, double damp,
-                   double e_star, double g_star, double dt, double friction, double wall_friction, double size_x,
-                   double size_y, double size_z, int64_t periodic, int64_t threads, ffi::ThreadPool pool) {
+ffi::Error setup(Problem<ffi::NativeType<D>>& p, ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w,
+                 ffi::Buffer<D> radius, ffi::Buffer<D> mass, ffi::Buffer<D> hist, ffi::Buffer<D> whist,
+                 ffi::Buffer<ffi::S32> idx, int64_t hertz, double k_n, double k_t, double damp, double e_star,
+                 double g_star, double dt, double friction, double wall_friction, double size_x, double size_y,
+                 double size_z, int64_t periodic) {
   using T = ffi::NativeType<D>;
   auto dims = hist.dimensions();
   auto wdims = whist.dimensions();
   if (x.dimensions().size() != 2 || dims.size() != 3 || wdims.size() != 3)
     return ffi::Error::InvalidArgument("contact: expected position (N, 3), history (N, K, 3), wall_history (N, A, 3)");
-  Problem<T> p;
   p.x = x.typed_data();
   p.v = v.typed_data();
   p.w = w.typed_data();
@@ -278,10 +348,6 @@ ffi::Error Contact(ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w, ffi::Bu
   p.hist = hist.typed_data();
   p.whist = whist.typed_data();
   p.idx = idx.typed_data();
-  p.force = force->typed_data();
-  p.torque = torque->typed_data();
-  p.hist_out = hist_out->typed_data();
-  p.whist_out = whist_out->typed_data();
   p.n = x.dimensions()[0];
   p.k = dims[1];
   p.a = wdims[1];
@@ -298,109 +364,56 @@ ffi::Error Contact(ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w, ffi::Bu
     if (!p.periodic[ax]) p.axes[a++] = ax;
   }
   if (a != p.a) return ffi::Error::InvalidArgument("contact: wall_history needs one slot per bounded axis");
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType D>
+ffi::Error Contact(ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w, ffi::Buffer<D> radius,
+                   ffi::Buffer<D> mass, ffi::Buffer<D> hist, ffi::Buffer<D> whist, ffi::Buffer<ffi::S32> idx,
+                   ffi::ResultBuffer<D> force, ffi::ResultBuffer<D> torque, ffi::ResultBuffer<D> hist_out,
+                   ffi::ResultBuffer<D> whist_out, int64_t hertz, double k_n, double k_t, double damp,
+                   double e_star, double g_star, double dt, double friction, double wall_friction, double size_x,
+                   double size_y, double size_z, int64_t periodic, int64_t threads, ffi::ThreadPool pool) {
+  Problem<ffi::NativeType<D>> p;
+  ffi::Error err = setup<D>(p, x, v, w, radius, mass, hist, whist, idx, hertz, k_n, k_t, damp, e_star, g_star, dt,
+                            friction, wall_friction, size_x, size_y, size_z, periodic);
+  if (err.failure()) return err;
+  p.force = force->typed_data();
+  p.torque = torque->typed_data();
+  p.hist_out = hist_out->typed_data();
+  p.whist_out = whist_out->typed_data();
   contact_rows(p, threads, &pool);
   return ffi::Error::Success();
 }
 
-// ---------------------------------------------------------------------------
-// Neighbour list: the dense (N, K) list of every j != i within `reach` (cutoff + skin), built from
-// a cell list (counting sort by cell, then the 27 cells around each particle), empty slots = N.
-// It replaces the rebuild of jax-md's Dense list, which sorts every candidate of every row.
-
 template <ffi::DataType D>
-ffi::Error Neighbours(ffi::Buffer<D> x, ffi::ResultBuffer<ffi::S32> idx, ffi::ResultBuffer<ffi::S32> occupancy,
-                      double reach, double size_x, double size_y, double size_z, int64_t periodic) {
+ffi::Error ContactVjp(ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w, ffi::Buffer<D> radius,
+                      ffi::Buffer<D> mass, ffi::Buffer<D> hist, ffi::Buffer<D> whist, ffi::Buffer<ffi::S32> idx,
+                      ffi::Buffer<D> force_b, ffi::Buffer<D> torque_b, ffi::Buffer<D> hist_out_b,
+                      ffi::Buffer<D> whist_out_b, ffi::ResultBuffer<D> x_b, ffi::ResultBuffer<D> v_b,
+                      ffi::ResultBuffer<D> w_b, ffi::ResultBuffer<D> hist_b, ffi::ResultBuffer<D> whist_b,
+                      ffi::ResultBuffer<D> radius_b, ffi::ResultBuffer<D> mass_b, int64_t hertz, double k_n,
+                      double k_t, double damp, double e_star, double g_star, double dt, double friction,
+                      double wall_friction, double size_x, double size_y, double size_z, int64_t periodic) {
   using T = ffi::NativeType<D>;
-  const T* pos = x.typed_data();
-  int32_t* out = idx->typed_data();
-  int64_t n = x.dimensions()[0], k = idx->dimensions()[1];
-  double size[3] = {size_x, size_y, size_z};
-  bool per[3];
-  int64_t nc[3];
-  for (int a = 0; a < 3; ++a) {
-    per[a] = (periodic >> a) & 1;
-    nc[a] = std::max<int64_t>(1, static_cast<int64_t>(size[a] / reach));  // cells at least `reach` wide
-  }
-  while (nc[0] * nc[1] * nc[2] > std::max<int64_t>(27, 8 * n)) {  // a sparse system: fewer, larger cells
-    int a = std::max_element(nc, nc + 3) - nc;
-    nc[a] = std::max<int64_t>(1, nc[a] / 2);
-  }
-  std::vector<int64_t> cell(n), start(nc[0] * nc[1] * nc[2] + 1, 0), order(n);
-  auto coord = [&](int64_t i, int a) {
-    double u = static_cast<double>(pos[3 * i + a]) / size[a];
-    if (per[a]) u -= std::floor(u);
-    return std::min<int64_t>(nc[a] - 1, std::max<int64_t>(0, static_cast<int64_t>(u * nc[a])));
-  };
-  for (int64_t i = 0; i < n; ++i) {
-    cell[i] = (coord(i, 0) * nc[1] + coord(i, 1)) * nc[2] + coord(i, 2);
-    ++start[cell[i] + 1];
-  }
-  for (size_t c = 1; c < start.size(); ++c) start[c] += start[c - 1];
-  std::vector<int64_t> fill(start.begin(), start.end() - 1);
-  for (int64_t i = 0; i < n; ++i) order[fill[cell[i]]++] = i;
-  T reach2 = T(reach * reach);
-  int32_t most = 0;
-  for (int64_t i = 0; i < n; ++i) {
-    int64_t c[3] = {coord(i, 0), coord(i, 1), coord(i, 2)};
-    // The distinct neighbouring cells along each axis (a periodic axis of < 3 cells wraps onto itself).
-    int64_t near[3][3], count[3];
-    for (int a = 0; a < 3; ++a) {
-      count[a] = 0;
-      for (int64_t o = -1; o <= 1; ++o) {
-        int64_t q = c[a] + o;
-        if (per[a]) q = ((q % nc[a]) + nc[a]) % nc[a];
-        else if (q < 0 || q >= nc[a]) continue;
-        bool seen = false;
-        for (int64_t m = 0; m < count[a]; ++m) seen |= near[a][m] == q;
-        if (!seen) near[a][count[a]++] = q;
-      }
-    }
-    int32_t found = 0;
-    int32_t* row = out + i * k;
-    for (int64_t ua = 0; ua < count[0]; ++ua)
-      for (int64_t ub = 0; ub < count[1]; ++ub)
-        for (int64_t uc = 0; uc < count[2]; ++uc) {
-          int64_t q = (near[0][ua] * nc[1] + near[1][ub]) * nc[2] + near[2][uc];
-          for (int64_t m = start[q]; m < start[q + 1]; ++m) {
-            int64_t j = order[m];
-            if (j == i) continue;
-            T d2 = 0;
-            for (int a = 0; a < 3; ++a) {
-              T d = pos[3 * j + a] - pos[3 * i + a];
-              if (per[a]) d -= T(size[a]) * std::nearbyint(d / T(size[a]));
-              d2 += d * d;
-            }
-            if (d2 < reach2) {
-              if (found < k) row[found] = static_cast<int32_t>(j);
-              ++found;
-            }
-          }
-        }
-    for (int64_t s = found; s < k; ++s) row[s] = static_cast<int32_t>(n);
-    most = std::max(most, found);
-  }
-  *occupancy->typed_data() = most;
+  Problem<T> p;
+  ffi::Error err = setup<D>(p, x, v, w, radius, mass, hist, whist, idx, hertz, k_n, k_t, damp, e_star, g_star, dt,
+                            friction, wall_friction, size_x, size_y, size_z, periodic);
+  if (err.failure()) return err;
+  Adjoint<T> g{force_b.typed_data(), torque_b.typed_data(), hist_out_b.typed_data(), whist_out_b.typed_data(),
+               x_b->typed_data(), v_b->typed_data(), w_b->typed_data(), hist_b->typed_data(),
+               whist_b->typed_data(), radius_b->typed_data(), mass_b->typed_data()};
+  for (auto [out, size] : {std::pair{g.x_b, 3 * p.n}, {g.v_b, 3 * p.n}, {g.w_b, 3 * p.n}, {g.hist_b, 3 * p.n * p.k},
+                           {g.whist_b, 3 * p.n * p.a}, {g.radius_b, p.n}, {g.mass_b, p.n}})
+    std::fill(out, out + size, T(0));
+  rows_bwd(p, g);
   return ffi::Error::Success();
 }
 
 }  // namespace
 
-#define CFDDEM_NEIGHBOURS_BINDING(D)  \
-  ffi::Ffi::Bind()  \
-      .Arg<ffi::Buffer<D>>()  \
-      .Ret<ffi::Buffer<ffi::S32>>()  \
-      .Ret<ffi::Buffer<ffi::S32>>()  \
-      .Attr<double>("reach")  \
-      .Attr<double>("size_x")  \
-      .Attr<double>("size_y")  \
-      .Attr<double>("size_z")  \
-      .Attr<int64_t>("periodic")
-
-XLA_FFI_DEFINE_HANDLER_SYMBOL(CfddemNeighboursF32, Neighbours<ffi::F32>, CFDDEM_NEIGHBOURS_BINDING(ffi::F32));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(CfddemNeighboursF64, Neighbours<ffi::F64>, CFDDEM_NEIGHBOURS_BINDING(ffi::F64));
-
-// The handler's signature, in the order of Contact's parameters, spelled out once for both precisions.
-#define CFDDEM_CONTACT_BINDING(D)  \
+// The handlers' signatures, in the order of their parameters, spelled out once for both precisions.
+#define CFDDEM_CONTACT_INPUTS(D)  \
   ffi::Ffi::Bind()  \
       .Arg<ffi::Buffer<D>>()  \
       .Arg<ffi::Buffer<D>>()  \
@@ -409,11 +422,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(CfddemNeighboursF64, Neighbours<ffi::F64>, CFDDEM_
       .Arg<ffi::Buffer<D>>()  \
       .Arg<ffi::Buffer<D>>()  \
       .Arg<ffi::Buffer<D>>()  \
-      .Arg<ffi::Buffer<ffi::S32>>()  \
-      .Ret<ffi::Buffer<D>>()  \
-      .Ret<ffi::Buffer<D>>()  \
-      .Ret<ffi::Buffer<D>>()  \
-      .Ret<ffi::Buffer<D>>()  \
+      .Arg<ffi::Buffer<ffi::S32>>()
+
+#define CFDDEM_FOUR(D) .Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>()
+
+#define CFDDEM_LAW_ATTRS  \
       .Attr<int64_t>("hertz")  \
       .Attr<double>("k_n")  \
       .Attr<double>("k_t")  \
@@ -426,9 +439,18 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(CfddemNeighboursF64, Neighbours<ffi::F64>, CFDDEM_
       .Attr<double>("size_x")  \
       .Attr<double>("size_y")  \
       .Attr<double>("size_z")  \
-      .Attr<int64_t>("periodic")  \
-      .Attr<int64_t>("threads")  \
-      .Ctx<ffi::ThreadPool>()
+      .Attr<int64_t>("periodic")
+
+#define CFDDEM_CONTACT_BINDING(D) \
+  CFDDEM_CONTACT_INPUTS(D) CFDDEM_FOUR(D) CFDDEM_LAW_ATTRS.Attr<int64_t>("threads").Ctx<ffi::ThreadPool>()
+
+#define CFDDEM_CONTACT_VJP_BINDING(D)  \
+  CFDDEM_CONTACT_INPUTS(D)  \
+      .Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()  \
+      CFDDEM_FOUR(D).Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>()  \
+      CFDDEM_LAW_ATTRS
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(CfddemContactF32, Contact<ffi::F32>, CFDDEM_CONTACT_BINDING(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(CfddemContactF64, Contact<ffi::F64>, CFDDEM_CONTACT_BINDING(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(CfddemContactVjpF32, ContactVjp<ffi::F32>, CFDDEM_CONTACT_VJP_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(CfddemContactVjpF64, ContactVjp<ffi::F64>, CFDDEM_CONTACT_VJP_BINDING(ffi::F64));
