@@ -129,7 +129,7 @@ def main():
     scaling = [ours("dem", "--data", settle_csv(peers, int(n), work), "--steps", str(args.scaling_steps),
                     "--repeats", "2") for n in args.scaling.split(",")]
     shutil.rmtree(work, ignore_errors=True)
-    machine = {k: rows["ours_dem"][0].get(k) for k in ("cpu", "cores", "jax", "device", "xla_flags")}
+    machine = {k: rows["ours_dem"][0].get(k) for k in ("cpu", "cores", "jax", "device", "xla_flags", "native_kernels")}
     results = dict(rows=rows, fluid=fluid, grad=grad, scaling=scaling, rounds=args.rounds, machine=machine,
                    wall_s=time.time() - started)
     base = os.path.splitext(args.out)[0]
@@ -156,6 +156,8 @@ def write_report(path, r, png, args):
         "compile time excluded (reported). The peers run with their defaults (LIGGGHTS 1 MPI rank; DPMFoam serial), "
         "ours with XLA's default threading" + (f" and XLA_FLAGS `{m['xla_flags']}` (set by cfddem_jax/_xla.py)"
                                                 if m.get("xla_flags") else "") +
+        (", with the compiled contact kernels (cfddem_jax/native.py)" if m.get("native_kernels")
+         else ", with the JAX contact law (no compiled kernels)") +
         ". Ratios, not absolute times, are the comparable figures: the machine is shared and noisy.", "",
         "| problem | figure | cfddem-jax | peer | ours / peer | goal |", "| --- | --- | --- | --- | --- | --- |"]
     n = r["rows"]["ours_dem"][0]["particles"]

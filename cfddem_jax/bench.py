@@ -45,9 +45,11 @@ def machine() -> dict:
             cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
+    from . import native
+
     dev = jax.devices()[0]
     return dict(cpu=cpu, cores=os.cpu_count(), jax=jax.__version__, device=f"{dev.platform}:{dev.device_kind}",
-                xla_flags=os.environ.get("XLA_FLAGS", ""))
+                xla_flags=os.environ.get("XLA_FLAGS", ""), native_kernels=native.enabled())
 
 
 # ---------------------------------------------------------------------------

@@ -453,9 +453,9 @@ def wrap_positions(cm: ContactModel, x):
 def contact_forces(cm: ContactModel, ps: ParticleState, nbrs, v, omega, dt, use_native: bool = True):
     """All contact forces on the particles; returns (force, torque, history, wall_history).
 
-    On the CPU the value comes from the compiled kernel (``native``) when it is available; its
-    derivatives, and everything on other platforms, from the JAX laws above. ``use_native=False``
-    forces the JAX version.
+    On the CPU they come from the compiled kernels (``native``: the value and its reverse-mode
+    derivative) when those are available; on other platforms, and with ``use_native=False``, from
+    the JAX laws above, which define them.
     """
     if nbrs is None:
         f_w, t_w, whist = wall_forces(cm, ps, v, omega, dt)
@@ -479,7 +479,7 @@ def _rebuild_on_cpu(cm: ContactModel, nbrs, position):
 
     The same rule as jax-md's: rebuild when a particle has moved more than skin / 2 since the last
     build, and flag an overflow when a row needs more slots than the list has. jax-md's own
-    rebuild sorts every candidate of every row: 244 ms at N = 20,216 here, against about 1 ms.
+    rebuild sorts every candidate of every row: 178-244 ms at N = 20,216 here, against 3-6 ms.
     """
     from jax_md.partition import PartitionErrorCode
 

@@ -86,7 +86,7 @@ def build() -> Path:
 
 @functools.lru_cache(maxsize=1)
 def enabled() -> bool:
-    """Whether the kernel is built and registered with XLA (builds it on the first call)."""
+    """Whether the kernels are built and registered with XLA (builds them on the first call)."""
     if os.environ.get("CFDDEM_NATIVE", "1") == "0":
         return False
     try:
@@ -102,8 +102,12 @@ def enabled() -> bool:
 
 
 def threads() -> int:
-    if os.environ.get("CFDDEM_NATIVE_THREADS"):
-        return max(1, int(os.environ["CFDDEM_NATIVE_THREADS"]))
+    """The contact kernel's thread cap: $CFDDEM_NATIVE_THREADS, else the cores this process may use."""
+    value = os.environ.get("CFDDEM_NATIVE_THREADS")
+    if value:
+        if not value.isdigit() or int(value) < 1:
+            raise ValueError(f"CFDDEM_NATIVE_THREADS = {value!r}: must be a whole number >= 1")
+        return int(value)
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:

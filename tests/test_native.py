@@ -77,8 +77,8 @@ def test_kernel_gives_the_jax_contact_forces(model, periodic, precision, tol):
 
 @needs_kernel
 def test_kernel_split_over_threads_gives_the_jax_contact_forces():
-    # 9,216 spheres: enough rows (over 2 x 4,096) for the kernel to hand blocks to XLA's pool threads,
-    # whose reactions are summed separately (on a single core there are no helpers: the same check).
+    # 9,216 spheres: 18 blocks of 512 rows for the calling thread and XLA's pool threads, whose
+    # reactions are summed separately (on a single core there are no helpers: the same check).
     r, gap = 0.0025, 0.0049  # 0.1 mm overlaps
     xs = [(r + gap * i, r + gap * j, r + gap * k) for i in range(24) for j in range(24) for k in range(16)]
     vel = np.random.default_rng(5).uniform(-0.3, 0.3, size=(len(xs), 3))
@@ -232,3 +232,10 @@ def test_fallback_to_the_jax_version(tmp_path, env, expect):
     out = subprocess.run([sys.executable, "-c", _SCRIPT], env=full, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert expect in out.stdout
+
+
+@pytest.mark.parametrize("value", ["two", "0", "-1"])
+def test_thread_cap_must_be_a_whole_number(monkeypatch, value):
+    monkeypatch.setenv("CFDDEM_NATIVE_THREADS", value)
+    with pytest.raises(ValueError, match="CFDDEM_NATIVE_THREADS"):
+        native.threads()

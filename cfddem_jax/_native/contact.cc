@@ -300,8 +300,8 @@ void contact_rows(const Problem<T>& p, int64_t n_threads, ffi::ThreadPool* pool)
   std::fill(p.force, p.force + 3 * p.n, T(0));
   std::fill(p.torque, p.torque + 3 * p.n, T(0));
   std::fill(p.hist_out, p.hist_out + 3 * p.n * p.k, T(0));
-  // Helpers only pay for themselves on large systems.
-  int64_t n_helpers = pool ? std::max<int64_t>(0, std::min({n_threads, pool->num_threads(), p.n / 4096}) - 1) : 0;
+  // A helper per 1,024 rows at most (two blocks each): below that, scheduling costs more than it saves.
+  int64_t n_helpers = pool ? std::max<int64_t>(0, std::min({n_threads, pool->num_threads(), p.n / 1024}) - 1) : 0;
   if (n_helpers == 0) {
     rows(p, 0, p.n, p.force, p.torque);
     return;
