@@ -377,7 +377,7 @@ def rollout(step: Step, state: State, params: Params, n_steps: int, save_every: 
     reverse-mode memory grows with the number of chunks plus one chunk's
     steps. With ``checkpoint_steps`` each fluid step inside a chunk is checkpointed too, so the
     memory is about (chunks + ``save_every``) states plus one fluid step's DEM residuals, for one
-    more forward pass (docs/performance.md: 2.8 GiB for 24,750 spheres x 10,080 substeps). Called on
+    more forward pass (docs/performance.md: 1.4 GiB for 24,750 spheres x 10,080 substeps). Called on
     concrete arrays it runs the same chunks from Python,
     reallocating the neighbour list on overflow and raising
     :class:`SimulationError` when a runtime check fails; ``callback(state)``
