@@ -16,8 +16,9 @@ The JAX version in dem.py stays the definition of the laws, and runs instead:
 * when ``dt`` is traced.
 
 How it is built: on first use, with the system C++ compiler (``$CXX``, else ``c++``) against the
-XLA FFI headers that ship with jaxlib, into ``$CFDDEM_CACHE`` (default ``~/.cache/cfddem-jax``)
-under a name keyed by the source, the compiler, its flags and the jaxlib version. It takes a few
+XLA FFI headers that ship with jaxlib, into ``$CFDDEM_CACHE`` (default ``~/.cache/cfddem-jax``; a
+folder under the temporary directory if that cannot be written) under a name keyed by the
+sources, the compiler, its flags and the jaxlib version. It takes a few
 seconds once; nothing happens at install. If it fails there is one warning, and the JAX version
 runs. ``CFDDEM_NATIVE_THREADS`` caps the contact kernel's threads (default: the cores this process
 may use; XLA's pool size caps it too).
@@ -49,8 +50,11 @@ TARGETS = {(kernel, np.dtype(dtype)): (f"cfddem_{kernel}_{bits}", f"Cfddem{symbo
            for dtype, bits in ((np.float32, "f32"), (np.float64, "f64"))}
 
 
-def _cache_dir() -> Path:
-    return Path(os.environ.get("CFDDEM_CACHE") or Path.home() / ".cache" / "cfddem-jax")
+def _cache_dirs():
+    """Where the library may live: $CFDDEM_CACHE, else ~/.cache/cfddem-jax; then a folder under the
+    temporary directory, for a home that cannot be written."""
+    yield Path(os.environ.get("CFDDEM_CACHE") or Path.home() / ".cache" / "cfddem-jax")
+    yield Path(tempfile.gettempdir()) / f"cfddem-jax-{os.getuid() if hasattr(os, 'getuid') else 'user'}"
 
 
 def build() -> Path:
@@ -65,14 +69,23 @@ def build() -> Path:
     for part in (*(path.read_bytes() for path in sorted(FOLDER.iterdir()) if path.suffix in (".cc", ".h")),
                  cxx.encode(), " ".join(FLAGS).encode(), metadata.version("jaxlib").encode()):
         key.update(part)
-    out = _cache_dir() / f"contact-{key.hexdigest()[:16]}.so"
-    if out.exists():
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    # Compile beside the target and rename: concurrent processes (test workers) never see half a file.
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    name = f"contact-{key.hexdigest()[:16]}.so"
+    for folder in _cache_dirs():
+        if (folder / name).exists():
+            return folder / name
+    for folder in _cache_dirs():
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            # Compile beside the target and rename: concurrent processes never see half a file.
+            fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
+            break
+        except OSError:
+            continue
+    else:
+        raise RuntimeError("no writable folder for the compiled kernels (set CFDDEM_CACHE)")
     os.close(fd)
-    cmd = [cxx, *FLAGS, f"-I{jax.ffi.include_dir()}", *(str(FOLDER / name) for name in SOURCES), "-o", tmp]
+    out = folder / name
+    cmd = [cxx, *FLAGS, f"-I{jax.ffi.include_dir()}", *(str(FOLDER / source) for source in SOURCES), "-o", tmp]
     try:
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         if res.returncode != 0:

@@ -224,11 +224,14 @@ print("warned", any("compiled contact kernel is not available" in str(w.message)
 
 
 @pytest.mark.parametrize("env,expect", [({"CXX": "/bin/false"}, "enabled False finite True\nwarned True"),
-                                        ({"CFDDEM_NATIVE": "0"}, "enabled False finite True\nwarned False")])
+                                        ({"CFDDEM_NATIVE": "0"}, "enabled False finite True\nwarned False"),
+                                        ({"CFDDEM_CACHE": "/proc/cfddem-jax"},
+                                         f"enabled {HAVE_COMPILER} finite True\nwarned {not HAVE_COMPILER}")])
 def test_fallback_to_the_jax_version(tmp_path, env, expect):
     # No working compiler (an empty cache, so it must build): one warning, and the JAX version runs.
-    # CFDDEM_NATIVE=0: no build, no warning.
-    full = dict(os.environ, CFDDEM_CACHE=str(tmp_path / "cache"), **env)
+    # CFDDEM_NATIVE=0: no build, no warning. A cache folder that cannot be made: the kernels are
+    # built under the temporary directory instead.
+    full = {**os.environ, "CFDDEM_CACHE": str(tmp_path / "cache"), **env}
     out = subprocess.run([sys.executable, "-c", _SCRIPT], env=full, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert expect in out.stdout
