@@ -1,9 +1,8 @@
-"""The compiled CPU kernels (cfddem_jax.native) against the JAX laws and jax-md's list they replace.
+"""The compiled CPU kernels (cfddem_jax.native) against the JAX laws and the neighbour search they replace.
 
 The references are dem.pair_forces + dem.wall_forces (checked against closed-form mechanics in
-test_dem.py) and jax-md's Dense neighbour list: the kernels must give the same numbers (float64:
-round-off, 1e-12 of the largest value; float32: 1e-5), and derivatives through them must be the
-JAX version's.
+test_dem.py), their jax.vjp, finite differences, and an O(N^2) search of all pairs: the kernels must
+give the same numbers (float64: round-off, 1e-12 of the largest value; float32: 1e-5).
 """
 
 import dataclasses
@@ -67,9 +66,12 @@ def test_kernel_gives_the_jax_contact_forces(model, periodic, precision, tol):
     assert "cfddem_contact" in forces.lower(ps, nb, v, w, True).as_text()  # the kernel is what runs
     fast, ref = forces(ps, nb, v, w, True), forces(ps, nb, v, w, False)
     f_n = np.abs(np.asarray(ref[0])).max()
-    # The state has real contacts: pairs and walls pushing, histories held, some at Coulomb's limit.
+    # The state has real contacts: pairs and walls pushing, histories held, some at Coulomb's limit
+    # (without the limit the histories would differ).
     assert f_n > 0 and np.count_nonzero(np.abs(np.asarray(ref[2])).sum(-1)) >= 20
     assert np.count_nonzero(np.abs(np.asarray(ref[3])).sum(-1)) >= 5
+    stuck = dem.contact_forces(dataclasses.replace(cm, friction=1e9, wall_friction=1e9), ps, nb, v, w, 1e-4, False)
+    assert np.abs(np.asarray(stuck[2]) - np.asarray(ref[2])).max() > 1e-3 * np.abs(np.asarray(ref[2])).max()
     for name, a, b in zip(("force", "torque", "history", "wall_history"), fast, ref):
         scale = np.abs(np.asarray(b)).max()
         assert np.abs(np.asarray(a) - np.asarray(b)).max() <= tol * scale, name
@@ -100,7 +102,7 @@ def test_kernel_split_over_threads_gives_the_jax_contact_forces():
 @pytest.mark.parametrize("periodic,size", [((False, False, False), (0.05, 0.04, 0.03)),
                                            ((True, True, False), (0.05, 0.04, 0.03)),
                                            ((True, False, True), (0.011, 0.05, 0.012))])  # 1-2 cells: wraps
-def test_neighbour_build_finds_jax_md_pairs(periodic, size):
+def test_neighbour_build_finds_every_pair_within_reach(periodic, size):
     rng = np.random.default_rng(1)
     n, reach = 400, 0.0055
     x = jnp.asarray(rng.uniform(0.0, 1.0, (n, 3)) * np.asarray(size))
