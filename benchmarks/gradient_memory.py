@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import cfddem_jax as cd
 from cfddem_jax import bench
 
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fluid-steps", type=int, default=840)

@@ -68,7 +68,6 @@ def peers_file(*parts) -> Optional[str]:
     return None
 
 
-
 def read_settle_csv(path):
     """(positions, velocities, box size) of a ``make_settle_data.py`` CSV; SI units."""
     with open(path) as f:

@@ -507,7 +507,7 @@ def update_neighbours(cm: ContactModel, nbrs, position, history):
     """Neighbour-list update (rebuilds only past the skin), with the histories remapped to new slots."""
     if nbrs is None:
         return nbrs, history
-    if native.usable(position.dtype, 0.0) and position.shape[0] > 0:
+    if native.usable(position.dtype, 0.0):
         new, changed = jax.lax.platform_dependent(position, cpu=lambda x: _rebuild_on_cpu(cm, nbrs, x),
                                                   default=lambda x: _jax_md_update(nbrs, x))
     else:
