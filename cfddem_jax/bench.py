@@ -139,7 +139,8 @@ def _time_chunks(cfg: Config, fluid_steps: int, repeats: int):
     """Compile time and the median wall time of ``fluid_steps`` jitted steps (after one warm-up)."""
     import jax
 
-    from .step import advance_chunk, check, init, make_step
+    from .setup import init, make_step
+    from .step import advance_chunk, check
 
     state, params = init(cfg)
     step = make_step(cfg)
@@ -221,7 +222,8 @@ def grad(substeps: int = 1000, particles: Optional[int] = None, repeats: int = 3
 
     from . import cases
     from .config import with_updates
-    from .step import init, make_step, rollout
+    from .setup import init, make_step
+    from .step import rollout
 
     cfg = cases.get("small-cloud")
     updates = {"precision": precision, "coupling.substeps": 50}

@@ -178,7 +178,7 @@ def write_csv(path, rows: Sequence[DataRow], comments: Iterable[str] = ()) -> No
 
 def _reference_velocity(row: DataRow) -> float:
     """Single-sphere terminal velocity with the default constants (m/s): sets the time scale only."""
-    from .exchange import terminal_velocity
+    from .setup import terminal_velocity
 
     probe = Config(name="probe", fluid=FluidConfig(rho=row.rho_f, mu=row.mu),
                    particles=ParticlesConfig(count=1, radius=row.radius, rho=row.rho_p))
@@ -187,7 +187,8 @@ def _reference_velocity(row: DataRow) -> float:
 
 def row_config(row: DataRow, drag: DragConfig = DragConfig(), box: SettlingBox = SettlingBox()) -> Config:
     """The validated periodic settling box of one data row (independent of the constants fitted)."""
-    from .dem import contact_time, sphere_volume
+    from .config import contact_time
+    from .drag import sphere_volume
 
     d = 2.0 * row.radius
     side_guess = box.cells * box.cell_diameters * d
@@ -228,8 +229,9 @@ def settling_speed(cfg: Config, frames, start: int):
     import jax
     import jax.numpy as jnp
 
-    from .dem import sphere_volume
-    from .fluid import face_voidage, layout
+    from .drag import sphere_volume
+    from .fluid import face_voidage
+    from .setup import layout
 
     lay = layout(cfg)
     volume = sphere_volume(jnp.asarray(cfg.particles.radius, frames.velocity.dtype))
@@ -245,12 +247,13 @@ def settling_speed(cfg: Config, frames, start: int):
 # the loss
 
 
-def _to_params(values: Dict[str, float], dtype):
+def _to_law(values: Dict[str, float], dtype):
+    """The Di Felice law (superficial slip, the rows' convention) at constants ``values``."""
     import jax.numpy as jnp
 
-    from .exchange import DragParams, Params
+    from .drag import DiFelice
 
-    return Params(drag=DragParams(*(jnp.asarray(values[k], dtype) for k in CONSTANTS)))
+    return DiFelice(*(jnp.asarray(values[k], dtype) for k in CONSTANTS))
 
 
 @dataclass
@@ -264,10 +267,11 @@ class Problem:
     configs: List[Config]
     steps: list
     states: list
+    params: list  # each row's own constants (fluid, particles, contacts); the drag law is replaced
 
     @property
     def dtype(self):
-        from .step import dtype_of
+        from .setup import dtype_of
 
         return dtype_of(self.configs[0])
 
@@ -276,8 +280,8 @@ def problem(rows: Sequence[DataRow], fit: Sequence[str] = ("a", "b"), init: Opti
             box: SettlingBox = SettlingBox()) -> Problem:
     """Set up the rows' simulations; ``init`` gives starting (fitted) or held (others) constants."""
     from .config import ConfigError
-    from .step import init as init_state
-    from .step import make_step
+    from .setup import init as init_state
+    from .setup import make_step
 
     for name in fit:
         if name not in CONSTANTS:
@@ -290,22 +294,25 @@ def problem(rows: Sequence[DataRow], fit: Sequence[str] = ("a", "b"), init: Opti
             raise ConfigError(f"drag.{k}", v, "must be positive (the constants are fitted as logarithms)")
         values[k] = float(v)
     configs = [row_config(r, DragConfig(**values), box) for r in rows]
-    states, steps = [], []
+    states, steps, params = [], [], []
     for cfg in configs:
-        state, _ = init_state(cfg, capacity=24)
+        state, p = init_state(cfg, capacity=24)
         states.append(state)
+        params.append(p)
         steps.append(make_step(cfg))
-    return Problem(tuple(rows), tuple(fit), values, box, configs, steps, states)
+    return Problem(tuple(rows), tuple(fit), values, box, configs, steps, states, params)
 
 
-def simulate(prob: Problem, params):
-    """Simulated settling speeds of every row (traced; one rollout per row) and their final states."""
+def simulate(prob: Problem, law):
+    """Simulated settling speeds of every row with the drag ``law`` (traced; one rollout per row)
+    and their final states."""
     import jax.numpy as jnp
 
     from .step import rollout
 
     speeds, finals = [], []
-    for cfg, step, state in zip(prob.configs, prob.steps, prob.states):
+    for cfg, step, state, params in zip(prob.configs, prob.steps, prob.states, prob.params):
+        params = dataclasses.replace(params, drag=law)
         final, frames = rollout(step, state, params, n_steps=cfg.n_steps, save_every=cfg.save_every)
         speeds.append(settling_speed(cfg, frames, start=frames.time.shape[0] // 2))
         finals.append(final)
@@ -323,7 +330,7 @@ def loss_function(prob: Problem) -> Callable:
         values = dict(prob.fixed)
         for k, name in enumerate(prob.fit):
             values[name] = jnp.exp(theta[k])
-        speeds, finals = simulate(prob, _to_params(values, prob.dtype))
+        speeds, finals = simulate(prob, _to_law(values, prob.dtype))
         err = (speeds - measured) / measured
         return jnp.sum(weight * err**2) / jnp.sum(weight), (speeds, [f.diagnostics for f in finals])
 
@@ -343,11 +350,8 @@ def check_runs(prob: Problem, diagnostics) -> None:
     from .step import check
 
     for cfg, state, diag in zip(prob.configs, prob.states, diagnostics):
-        check(dataclasses.replace(state, diagnostics=diag, time=jax.numpy.asarray(cfg.time.t_end)), cfg)
-        if bool(diag.overflow):
-            from .step import SimulationError
-
-            raise SimulationError("neighbour list overflowed in a calibration box; raise its capacity")
+        check(dataclasses.replace(state, diagnostics=diag, time=jax.numpy.asarray(cfg.time.t_end),
+                                  steps=jax.numpy.asarray(cfg.n_steps)))
 
 
 # ---------------------------------------------------------------------------
@@ -525,6 +529,6 @@ def synthesize(rows: Sequence[DataRow], values: Dict[str, float], box: SettlingB
     import jax
 
     prob = problem(rows, fit=(), init=values, box=box)
-    speeds, finals = jax.jit(lambda p: simulate(prob, p))(_to_params(prob.fixed, prob.dtype))
+    speeds, finals = jax.jit(lambda law: simulate(prob, law))(_to_law(prob.fixed, prob.dtype))
     check_runs(prob, [f.diagnostics for f in finals])
     return tuple(dataclasses.replace(r, settling_velocity=float(s)) for r, s in zip(rows, np.asarray(speeds)))

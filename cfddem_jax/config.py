@@ -360,6 +360,42 @@ def _triple(key, value, kind=float):
             raise ConfigError(key, value, "must be 3 integers")
 
 
+def _gravity(key, value):
+    _triple(key, value)
+    for g in value:
+        _in_range(key, g, -1e3, 1e3)
+
+
+# The range of every physical constant (the traced params), checked by ``validate`` and by
+# ``cfddem_jax.with_params``; one rule per key.
+PHYSICAL = {
+    "domain.inlet_velocity": lambda k, v: _in_range(k, v, -1e3, 1e3),
+    "domain.outlet_pressure": lambda k, v: _in_range(k, v, -1e12, 1e12),
+    "domain.pressure_difference": lambda k, v: _in_range(k, v, -1e12, 1e12),
+    "fluid.rho": lambda k, v: _positive(k, v, "kg/m^3"),
+    "fluid.mu": lambda k, v: _positive(k, v, "Pa s"),
+    "particles.rho": lambda k, v: _positive(k, v, "kg/m^3"),
+    "contact.stiffness": lambda k, v: _positive(k, v, "N/m"),
+    "contact.tangential_ratio": lambda k, v: _in_range(k, v, 0.0, 1.0),
+    "contact.youngs_modulus": lambda k, v: _positive(k, v, "Pa"),
+    "contact.poisson": lambda k, v: _in_range(k, v, -1.0, 0.5, lo_open=True, hi_open=True),
+    "contact.restitution": lambda k, v: _in_range(k, v, 0.0, 1.0, lo_open=True),
+    "contact.friction": lambda k, v: _in_range(k, v, 0.0, 10.0),
+    "contact.wall_friction": lambda k, v: _in_range(k, v, 0.0, 10.0),
+    "drag.a": lambda k, v: _positive(k, v),
+    "drag.b": lambda k, v: _in_range(k, v, 0.0, 100.0),
+    "drag.c": lambda k, v: _in_range(k, v, -10.0, 10.0),
+    "drag.d": lambda k, v: _positive(k, v),
+    "drag.e": lambda k, v: _positive(k, v),
+    "gravity": _gravity,
+}
+
+
+def check_physical(key: str, value) -> None:
+    """Raise :class:`ConfigError` if the physical constant ``key`` is outside its range."""
+    PHYSICAL[key](key, value)
+
+
 def particle_radii_bounds(cfg: Config) -> Tuple[float, float]:
     p = cfg.particles
     if p.radii is not None:
@@ -367,6 +403,35 @@ def particle_radii_bounds(cfg: Config) -> Tuple[float, float]:
     if p.radius_range is not None:
         return tuple(p.radius_range)
     return p.radius, p.radius
+
+
+def smallest_particle(cfg: Config):
+    """(mass kg, radius m) of the smallest configured sphere."""
+    from .drag import sphere_volume
+
+    r_min, _ = particle_radii_bounds(cfg)
+    return cfg.particles.rho * sphere_volume(r_min), r_min
+
+
+def contact_time(cfg: Config) -> float:
+    """Duration of the shortest particle–particle contact (s): the linear law's, or Hertz's at
+    ``contact.impact_velocity`` (formulas in :mod:`cfddem_jax.dem`)."""
+    from . import dem
+
+    m, r = smallest_particle(cfg)
+    c = cfg.contact
+    if c.model == "linear":
+        return dem.linear_contact_time(0.5 * m, c.stiffness, c.restitution)
+    e_star, _ = dem.effective_moduli(c.youngs_modulus, c.poisson)
+    return dem.hertz_contact_time(0.5 * m, 0.5 * r, e_star, c.impact_velocity)
+
+
+def drag_relaxation_time(cfg: Config) -> float:
+    """Stokes response time of the smallest particle (s)."""
+    from . import dem
+
+    m, r = smallest_particle(cfg)
+    return dem.drag_relaxation_time(m, r, cfg.fluid.mu)
 
 
 def particle_count(cfg: Config) -> int:
@@ -395,17 +460,15 @@ def validate(cfg: Config) -> Config:
     if "inlet" in kinds and "outlet" not in kinds:
         raise ConfigError("domain.inlet_velocity", d.inlet_velocity,
                           "an inlet needs an outlet face somewhere to let the fluid out")
-    _in_range("domain.inlet_velocity", d.inlet_velocity, -1e3, 1e3)
-    _in_range("domain.outlet_pressure", d.outlet_pressure, -1e12, 1e12)
-    _in_range("domain.pressure_difference", d.pressure_difference, -1e12, 1e12)
+    for key in PHYSICAL:
+        section, _, name = key.partition(".")
+        check_physical(key, getattr(getattr(cfg, section), name) if name else getattr(cfg, section))
     if d.pressure_difference != 0.0 and not d.periodic[2]:
         raise ConfigError("domain.pressure_difference", d.pressure_difference,
                           "needs periodic z faces (domain.z_lo = domain.z_hi = periodic); use an inlet and an "
                           "outlet otherwise")
 
     f = cfg.fluid
-    _positive("fluid.rho", f.rho, "kg/m^3")
-    _positive("fluid.mu", f.mu, "Pa s")
     _choice("fluid.advection", f.advection, ADVECTION_SCHEMES)
     _in_range("fluid.cfl_max", f.cfl_max, 0.0, 1.0, lo_open=True)
     _in_range("fluid.cg_tol", f.cg_tol, 0.0, 1e-2, lo_open=True)
@@ -423,7 +486,6 @@ def validate(cfg: Config) -> Config:
             raise ConfigError("particles.radius_range", p.radius_range, "r_max must be >= r_min")
     else:
         _positive("particles.radius", p.radius, "m")
-    _positive("particles.rho", p.rho, "kg/m^3")
     if p.radii is not None:
         for r in p.radii:
             _positive("particles.radii", r, "m")
@@ -457,13 +519,6 @@ def validate(cfg: Config) -> Config:
 
     c = cfg.contact
     _choice("contact.model", c.model, CONTACT_MODELS)
-    _positive("contact.stiffness", c.stiffness, "N/m")
-    _in_range("contact.tangential_ratio", c.tangential_ratio, 0.0, 1.0)
-    _positive("contact.youngs_modulus", c.youngs_modulus, "Pa")
-    _in_range("contact.poisson", c.poisson, -1.0, 0.5, lo_open=True, hi_open=True)
-    _in_range("contact.restitution", c.restitution, 0.0, 1.0, lo_open=True)
-    _in_range("contact.friction", c.friction, 0.0, 10.0)
-    _in_range("contact.wall_friction", c.wall_friction, 0.0, 10.0)
     _in_range("contact.dt_factor", c.dt_factor, 1.0, 1e6)
     _positive("contact.impact_velocity", c.impact_velocity, "m/s")
     if c.skin is not None:
@@ -472,10 +527,6 @@ def validate(cfg: Config) -> Config:
     g = cfg.drag
     _choice("drag.law", g.law, DRAG_LAWS)
     _choice("drag.slip", g.slip, SLIP_CONVENTIONS)
-    for name in ("a", "d", "e"):
-        _positive(f"drag.{name}", getattr(g, name))
-    _in_range("drag.b", g.b, 0.0, 100.0)
-    _in_range("drag.c", g.c, -10.0, 10.0)
 
     k = cfg.coupling
     if not isinstance(k.two_way, bool):
@@ -494,7 +545,6 @@ def validate(cfg: Config) -> Config:
     _positive("output.interval", cfg.output.interval, "s")
     if not isinstance(cfg.output.path, str) or not cfg.output.path:
         raise ConfigError("output.path", cfg.output.path, "must be a file path")
-    _triple("gravity", cfg.gravity)
     _choice("precision", cfg.precision, PRECISIONS)
 
     _check_time_steps(cfg)
@@ -503,14 +553,14 @@ def validate(cfg: Config) -> Config:
 
 def _check_time_steps(cfg: Config) -> None:
     """Stability limits known before the run starts (the run checks CFL too)."""
-    from . import dem, fluid  # formulas live there
+    from . import fluid  # the formula lives there
 
     n = particle_count(cfg) if cfg.particles.packing == "random" else 1
     if n > 0 and not cfg.particles.fixed:  # a fixed bed has no contacts to resolve
-        limits = [(dem.contact_time(cfg) / cfg.contact.dt_factor,
+        limits = [(contact_time(cfg) / cfg.contact.dt_factor,
                    f"the contact-time limit t_c/{cfg.contact.dt_factor:g}")]
         if cfg.coupling.fluid_forces:
-            limits.append((dem.drag_relaxation_time(cfg), "the Stokes drag relaxation time of the smallest "
+            limits.append((drag_relaxation_time(cfg), "the Stokes drag relaxation time of the smallest "
                            "particle (explicit drag would be unstable)"))
         for limit, what in limits:
             if cfg.dt_dem > limit * (1 + 1e-12):
@@ -518,7 +568,7 @@ def _check_time_steps(cfg: Config) -> None:
                     "coupling.substeps", cfg.coupling.substeps,
                     f"DEM step time.dt/substeps = {cfg.dt_dem:.3g} s exceeds {what} = {limit:.3g} s; "
                     f"use substeps >= {math.ceil(cfg.time.dt / limit)} or a smaller time.dt")
-    dt_visc = fluid.viscous_time_step_limit(cfg)
+    dt_visc = fluid.viscous_time_step_limit(cfg.fluid.mu / cfg.fluid.rho, cfg.domain.spacing, cfg.coupling.eps_floor)
     if cfg.time.dt > dt_visc:
         raise ConfigError("time.dt", cfg.time.dt,
                           f"must be <= {dt_visc:.3g} s, the explicit viscous stability limit "

@@ -38,7 +38,25 @@ import jax.numpy as jnp
 from jax import lax
 
 from ._pytree import pytree_dataclass
-from .config import Config
+
+
+@pytree_dataclass
+class FluidParams:
+    """The fluid's constants (traced): density ``rho`` (kg/m^3), dynamic viscosity ``mu`` (Pa s)."""
+
+    rho: jax.Array
+    mu: jax.Array
+
+
+@pytree_dataclass
+class DomainParams:
+    """The boundaries' constants (traced): the normal fluid velocity at inlet faces
+    ``inlet_velocity`` (m/s, into the domain), the pressure at outlet faces ``outlet_pressure``
+    (Pa) and the mean pressure drop ``pressure_difference`` (Pa) imposed over a periodic z axis."""
+
+    inlet_velocity: jax.Array
+    outlet_pressure: jax.Array
+    pressure_difference: jax.Array
 
 
 @pytree_dataclass
@@ -52,14 +70,12 @@ class FluidState:
 
 @dataclasses.dataclass(frozen=True)
 class Layout:
-    """Static description of the grid and boundaries (hashable, closed over by jit)."""
+    """Static description of the grid and the boundary kinds (hashable, closed over by jit)."""
 
     shape: Tuple[int, int, int]
     spacing: Tuple[float, float, float]
     periodic: Tuple[bool, bool, bool]
     kinds: Tuple[Tuple[str, str], Tuple[str, str], Tuple[str, str]]
-    inlet_velocity: float
-    outlet_pressure: float
 
     @property
     def has_outlet(self) -> bool:
@@ -72,43 +88,14 @@ class Layout:
         return tuple(s)
 
 
-def layout(cfg: Config) -> Layout:
-    dom = cfg.domain
-    return Layout(
-        shape=tuple(dom.cells),
-        spacing=tuple(float(h) for h in dom.spacing),
-        periodic=dom.periodic,
-        kinds=tuple((dom.face(a, 0), dom.face(a, 1)) for a in range(3)),
-        inlet_velocity=float(dom.inlet_velocity),
-        outlet_pressure=float(dom.outlet_pressure),
-    )
-
-
-def jax_cfd_grid(cfg: Config):
-    """The jax-cfd ``Grid`` with the same cells and domain (geometry only)."""
-    from jax_cfd.base import grids
-
-    return grids.Grid(tuple(cfg.domain.cells), domain=tuple((0.0, float(s)) for s in cfg.domain.size))
-
-
-def cell_centres(cfg: Config, dtype=jnp.float32):
-    """Cell-centre coordinates, three arrays of shape ``cells`` (m)."""
-    return tuple(jnp.asarray(x, dtype) for x in jax_cfd_grid(cfg).mesh())
-
-
-# ---------------------------------------------------------------------------
-# host-side limits
-
-
-def viscous_time_step_limit(cfg: Config) -> float:
-    """Explicit stability limit of the eps-weighted viscous term (s).
+def viscous_time_step_limit(nu: float, spacing, eps_floor: float) -> float:
+    """Explicit stability limit of the eps-weighted viscous term (s), nu = mu / rho (m^2/s).
 
     Normal stresses carry 4/3 mu, and eps_edge/eps_face can reach 1/eps_floor,
     hence dt <= eps_floor / (2 * 4/3 * nu * sum 1/dx_i^2).
     """
-    nu = cfg.fluid.mu / cfg.fluid.rho
-    inv = sum(1.0 / h**2 for h in cfg.domain.spacing)
-    return cfg.coupling.eps_floor / (2.0 * (4.0 / 3.0) * nu * inv)
+    inv = sum(1.0 / h**2 for h in spacing)
+    return eps_floor / (2.0 * (4.0 / 3.0) * nu * inv)
 
 
 # ---------------------------------------------------------------------------
@@ -346,7 +333,7 @@ def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter):
     return phi
 
 
-def _boundary_momentum(lay: Layout, d, inner, eps_f_new):
+def _boundary_momentum(lay: Layout, d, inner, eps_f_new, inlet_velocity):
     """Q on the boundary faces of axis d: walls 0, inlets eps U_in, outlets copied."""
     if lay.periodic[d]:
         return inner
@@ -358,27 +345,28 @@ def _boundary_momentum(lay: Layout, d, inner, eps_f_new):
             v = jnp.zeros_like(_sl(inner, 0, 1, d))
         elif kind == "inlet":
             e = _sl(eps_f_new, 0, 1, d) if side == 0 else _sl(eps_f_new, n_f - 1, n_f, d)
-            v = e * (lay.inlet_velocity if side == 0 else -lay.inlet_velocity)
+            v = e * (inlet_velocity if side == 0 else -inlet_velocity)
         else:  # outlet
             v = _sl(inner, 0, 1, d) if side == 0 else _sl(inner, n_in - 1, n_in, d)
         vals.append(v)
     return _with_boundary_faces(inner, d, lay, vals[0], vals[1])
 
 
-def advance(lay: Layout, state: FluidState, eps_new, force, dt, rho, mu, gravity,
+def advance(lay: Layout, state: FluidState, eps_new, force, dt, fp: FluidParams, dp: DomainParams, gravity,
             scheme="upwind", cg_tol=1e-6, cg_maxiter=400):
     """One fluid step.
 
     ``force``: particle source f_pf on the faces (N/m^3), a 3-tuple of face
-    arrays. ``eps_new``: voidage at the end of the step. Returns the new state
-    and phi (the pressure increment over rho, m^2/s^2) for the particles'
-    pressure correction.
+    arrays. ``eps_new``: voidage at the end of the step. ``gravity``: the body
+    force per mass (3 values, m/s^2). Returns the new state and phi (the
+    pressure increment over rho, m^2/s^2) for the particles' pressure correction.
     """
-    nu = mu / rho
+    rho = fp.rho
+    nu = fp.mu / rho
     eps_f = face_voidage(lay, state.eps)
     eps_f_new = face_voidage(lay, eps_new)
     tend = momentum_tendency(lay, state.u, state.eps, eps_f, nu, scheme)
-    grad_p = gradient(lay, state.p, lay.outlet_pressure)
+    grad_p = gradient(lay, state.p, dp.outlet_pressure)
     q = []
     for d in range(3):
         e_in = interior_faces(eps_f[d], d, lay)
@@ -386,7 +374,7 @@ def advance(lay: Layout, state: FluidState, eps_new, force, dt, rho, mu, gravity
                  + dt * (tend[d] + e_in * gravity[d]
                          - e_in * interior_faces(grad_p[d], d, lay) / rho
                          + interior_faces(force[d], d, lay) / rho))
-        q.append(_boundary_momentum(lay, d, inner, eps_f_new[d]))
+        q.append(_boundary_momentum(lay, d, inner, eps_f_new[d], dp.inlet_velocity))
     rhs = (divergence(lay, q) + (eps_new - state.eps) / dt) / dt
     phi = solve_pressure(lay, eps_f_new, rhs, cg_tol, cg_maxiter)
     g_phi = gradient(lay, phi, 0.0)
@@ -403,44 +391,6 @@ def continuity_residual(lay: Layout, u_new, eps_old, eps_new, dt):
 def cfl_number(lay: Layout, u, dt):
     """dt * sum_d max|u_d| / dx_d."""
     return dt * sum(jnp.max(jnp.abs(u[d])) / lay.spacing[d] for d in range(3))
-
-
-# ---------------------------------------------------------------------------
-# initial state
-
-
-def hydrostatic_pressure(cfg: Config, dtype):
-    """p = rho_f g . (x - x_ref) along bounded axes: zero at the top of the box, or the outlet
-    pressure on the outlet. Along a periodic axis gravity is left to drive the flow
-    (a periodic pressure cannot balance it)."""
-    lay = layout(cfg)
-    xs = cell_centres(cfg, dtype)
-    p = jnp.zeros(lay.shape, dtype)
-    for d in range(3):
-        g = cfg.gravity[d]
-        if g == 0.0 or lay.periodic[d]:
-            continue
-        ref = cfg.domain.size[d] if g < 0 else 0.0
-        for side, kind in enumerate(lay.kinds[d]):
-            if kind == "outlet":
-                ref = 0.0 if side == 0 else cfg.domain.size[d]
-        p = p + cfg.fluid.rho * g * (xs[d] - ref)
-    if lay.has_outlet:
-        p = p + cfg.domain.outlet_pressure
-    return p
-
-
-def initial_velocity(cfg: Config, dtype):
-    """At rest, or plug flow at the inlet speed along the inlet's axis."""
-    lay = layout(cfg)
-    u = []
-    for d in range(3):
-        arr = jnp.zeros(lay.face_shape(d), dtype)
-        if "inlet" in lay.kinds[d]:
-            sign = 1.0 if lay.kinds[d][0] == "inlet" else -1.0
-            arr = arr + sign * lay.inlet_velocity
-        u.append(arr)
-    return tuple(u)
 
 
 def zero_faces(lay: Layout, dtype):

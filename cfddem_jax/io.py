@@ -323,7 +323,7 @@ def restore_state(path: str, cfg):
     """``(state, params)`` exactly as they were after the file's last frame."""
     import jax.numpy as jnp
 
-    from .step import init
+    from .setup import init
 
     with _open(path) as f:
         if "checkpoint" not in f:

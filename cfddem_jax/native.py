@@ -127,32 +127,31 @@ def threads() -> int:
         return os.cpu_count() or 1
 
 
-def _attributes(cm, damp: float, dt: float) -> dict:
-    """The law's constants as the kernels' attributes (64-bit: XLA passes them as typed scalars)."""
-    return dict(hertz=np.int64(cm.model == "hertz"), k_n=np.float64(cm.k_n), k_t=np.float64(cm.k_t),
-                damp=np.float64(damp), e_star=np.float64(cm.e_star), g_star=np.float64(cm.g_star),
-                dt=np.float64(dt), friction=np.float64(cm.friction), wall_friction=np.float64(cm.wall_friction),
-                size_x=np.float64(cm.size[0]), size_y=np.float64(cm.size[1]), size_z=np.float64(cm.size[2]),
-                periodic=periodic_mask(cm.periodic))
+def _attributes(box, hertz: bool, dt: float) -> dict:
+    """The kernels' static settings as attributes (64-bit: XLA passes them as typed scalars). The
+    law's constants are an input array, so that new constants reuse the compiled program."""
+    return dict(hertz=np.int64(hertz), dt=np.float64(dt), size_x=np.float64(box.size[0]),
+                size_y=np.float64(box.size[1]), size_z=np.float64(box.size[2]), periodic=periodic_mask(box.periodic))
 
 
 def _like(*arrays):
     return tuple(jax.ShapeDtypeStruct(a.shape, a.dtype) for a in arrays)
 
 
-def _kernel(attrs, position, velocity, omega, history, wall_history, radius, mass, idx):
+# Under jax.vmap (ensembles) each member's call runs in turn, on the member's own constants.
+def _kernel(attrs, position, velocity, omega, history, wall_history, radius, mass, idx, constants):
     call = jax.ffi.ffi_call(TARGETS["contact", np.dtype(position.dtype)][0],
                             _like(position, position, history, wall_history), vmap_method="sequential")
-    return call(position, velocity, omega, radius, mass, history, wall_history, idx.astype(jnp.int32),
+    return call(position, velocity, omega, radius, mass, history, wall_history, idx.astype(jnp.int32), constants,
                 threads=np.int64(threads()), **attrs)
 
 
-def _kernel_vjp(attrs, position, velocity, omega, history, wall_history, radius, mass, idx, *cotangents):
+def _kernel_vjp(attrs, position, velocity, omega, history, wall_history, radius, mass, idx, constants, *cotangents):
     call = jax.ffi.ffi_call(TARGETS["contact_vjp", np.dtype(position.dtype)][0],
                             _like(position, velocity, omega, history, wall_history, radius, mass),
                             vmap_method="sequential")
-    return call(position, velocity, omega, radius, mass, history, wall_history, idx.astype(jnp.int32), *cotangents,
-                **attrs)
+    return call(position, velocity, omega, radius, mass, history, wall_history, idx.astype(jnp.int32), constants,
+                *cotangents, **attrs)
 
 
 def usable(dtype, dt) -> bool:
@@ -160,21 +159,26 @@ def usable(dtype, dt) -> bool:
     return ("contact", np.dtype(dtype)) in TARGETS and not isinstance(dt, jax.core.Tracer) and enabled()
 
 
-def contact_forces(cm, damp: float, dt: float, reference, position, velocity, omega, history, wall_history, radius,
-                   mass, idx):
-    """``reference(position, ..., idx)`` (dem's JAX contact forces), evaluated by the kernels on the CPU.
+def contact_forces(box, hertz: bool, dt: float, reference, position, velocity, omega, history, wall_history,
+                   radius, mass, idx, constants):
+    """``reference(position, ..., idx, constants)`` (dem's JAX contact forces), evaluated by the
+    kernels on the CPU.
 
-    ``damp`` is the damping factor of ``cm``'s law (dem.damping_factor); ``dt`` a Python float (s).
+    ``constants``: the law's (k_n, k_t, damping factor, E*, G*, friction, wall friction), an array
+    of 7 (dem.LawConstants); ``hertz`` picks the law; ``dt`` a Python float (s).
     Returns (force (N, 3) N, torque (N, 3) N m, history (N, K, 3) m, wall_history (N, A, 3) m).
 
-    Reverse mode (``jax.grad``, ``jax.vjp``) runs the compiled backward pass (``contact_vjp``); it is
-    checked against the JAX version's. Each pair is evaluated once, from the history in the slot of
-    its smaller index, so that slot is where the history's cotangent goes (the JAX version splits it
-    between the two slots, which hold -xi and xi); derivatives of anything the simulation computes
-    are the same. Forward mode (``jax.jvp``, ``jax.jacfwd``) is not defined for it: set
-    ``CFDDEM_NATIVE=0`` for that.
+    Reverse mode (``jax.grad``, ``jax.vjp``) runs the compiled backward pass (``contact_vjp``) for
+    the particles' arrays; it is checked against the JAX version's. Each pair is evaluated once,
+    from the history in the slot of its smaller index, so that slot is where the history's
+    cotangent goes (the JAX version splits it between the two slots, which hold -xi and xi);
+    derivatives of anything the simulation computes are the same. The cotangent of the law's
+    constants comes from the JAX version's reverse mode: it costs a JAX evaluation of the law per
+    call, and only where a derivative with respect to a contact constant is asked for (otherwise
+    XLA drops it as unused). Forward mode (``jax.jvp``, ``jax.jacfwd``) is not defined for it:
+    set ``CFDDEM_NATIVE=0`` for that.
     """
-    attrs = _attributes(cm, damp, dt)
+    attrs = _attributes(box, hertz, dt)
 
     @jax.custom_vjp
     def forces(*args):
@@ -185,15 +189,17 @@ def contact_forces(cm, damp: float, dt: float, reference, position, velocity, om
 
     def forces_bwd(args, cotangents):
         def jax_vjp(*a):
-            *floats, idx_ = a[:8]
-            return jax.vjp(lambda *f: reference(*f, idx_), *floats)[1](tuple(a[8:]))
+            *floats, idx_, constants_ = a[:9]
+            return (*jax.vjp(lambda *f: reference(*f, idx_, constants_), *floats)[1](tuple(a[9:])),)
 
         grads = jax.lax.platform_dependent(*args, *cotangents, cpu=functools.partial(_kernel_vjp, attrs),
                                            default=jax_vjp)
-        return (*grads, None)
+        *floats, idx_, constants_ = args
+        constants_bar = jax.vjp(lambda k: reference(*floats, idx_, k), constants_)[1](cotangents)[0]
+        return (*grads, None, constants_bar)
 
     forces.defvjp(forces_fwd, forces_bwd)
-    return forces(position, velocity, omega, history, wall_history, radius, mass, idx)
+    return forces(position, velocity, omega, history, wall_history, radius, mass, idx, constants)
 
 
 def periodic_mask(periodic) -> np.int64:

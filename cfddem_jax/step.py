@@ -23,31 +23,40 @@ by :func:`rollout` and the command line.
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
+import functools
+from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
 from jax import lax
+import numpy as np
 
 from . import dem, exchange, fluid
 from ._pytree import pytree_dataclass
-from .config import Config, validate
 from .dem import ParticleState
-from .exchange import Params
+from .drag import sphere_volume
 from .fluid import FluidState
+from .params import Params
 
 
 class SimulationError(RuntimeError):
     """A run stopped by a check (CFL, NaN, eps floor, particles leaving the box)."""
 
 
-@pytree_dataclass
+@pytree_dataclass(meta=("cfl_max", "eps_floor", "on_eps_floor"))
 class Diagnostics:
+    """Runtime checks accumulated inside the jitted step; ``check`` raises on them at the edge
+    with the limits they carry (static: the configuration's ``fluid.cfl_max``,
+    ``coupling.eps_floor`` and ``coupling.on_eps_floor``)."""
+
     max_cfl: jax.Array  # largest fluid CFL number seen
     eps_clamped: jax.Array  # cell-steps in which eps was clamped at the floor
     nonfinite: jax.Array  # NaN/Inf seen in particles or fluid
     escaped: jax.Array  # a particle centre left a bounded side of the box
     overflow: jax.Array  # neighbour-list capacity exceeded
+    cfl_max: float = 0.5
+    eps_floor: float = 0.3
+    on_eps_floor: str = "warn"
 
 
 @pytree_dataclass
@@ -86,74 +95,81 @@ def frame_of(state: State) -> Frame:
                  u=state.fluid.u, p=state.fluid.p, eps=state.fluid.eps)
 
 
-def dtype_of(cfg: Config):
-    if cfg.precision == "float64":
-        if not jax.config.jax_enable_x64:
-            jax.config.update("jax_enable_x64", True)
-        return jnp.float64
-    return jnp.float32
+@dataclasses.dataclass(frozen=True)
+class Static:
+    """What decides the compiled program (hashable): the grid and boundary kinds, the DEM box and
+    neighbour settings, the fluid step ``dt`` (s) and its DEM ``substeps``, the coupling choices
+    and the solver settings. Every physical constant is in :class:`Params` instead."""
 
+    layout: fluid.Layout
+    box: dem.Box
+    dt: float
+    substeps: int
+    kernel: str = "trilinear"
+    eps_floor: float = 0.3
+    advection: str = "upwind"
+    cg_tol: float = 1e-6
+    cg_maxiter: int = 400
+    fluid_forces: bool = True
+    two_way: bool = True
+    fixed: bool = False
 
-# ---------------------------------------------------------------------------
-# pieces shared by init and step
+    @property
+    def dt_dem(self) -> float:
+        return self.dt / self.substeps
 
+    @property
+    def cell_volume(self) -> float:
+        dx, dy, dz = self.layout.spacing
+        return dx * dy * dz
 
-class _Static:
-    """Everything the step closes over, derived once from the configuration."""
-
-    def __init__(self, cfg: Config):
-        self.cfg = cfg
-        self.lay = fluid.layout(cfg)
-        self.cm = dem.contact_model(cfg)
-        self.law = exchange.drag_law(cfg.drag.law, cfg.drag.slip)
-        self.dt = float(cfg.time.dt)
-        self.n_sub = int(cfg.coupling.substeps)
-        self.dt_dem = self.dt / self.n_sub
-        self.rho = float(cfg.fluid.rho)
-        self.mu = float(cfg.fluid.mu)
-        self.gravity = tuple(float(g) for g in cfg.gravity)
-        self.dv = float(cfg.domain.cell_volume)
-        self.fluid_forces = bool(cfg.coupling.fluid_forces)
-        self.fixed = bool(cfg.particles.fixed)
-        # An imposed mean pressure drop along periodic z acts like extra gravity on the fluid
-        # (eps dp/L / rho_f) and as -V grad p_mean = V dp/L on the particles.
-        self.drive = float(cfg.domain.pressure_difference) / float(cfg.domain.size[2])
-        self.fluid_gravity = self.gravity[:2] + (self.gravity[2] + self.drive / self.rho,)
-        self.two_way = bool(cfg.coupling.two_way) and self.fluid_forces
+    @property
+    def length_z(self) -> float:
+        return self.layout.spacing[2] * self.layout.shape[2]
 
     def stencil(self, position):
-        lay = self.lay
-        return exchange.stencil(position, lay.shape, lay.spacing, lay.periodic, self.cfg.coupling.kernel)
+        lay = self.layout
+        return exchange.stencil(position, lay.shape, lay.spacing, lay.periodic, self.kernel)
 
     def cell_vector(self, faces):
         """A face vector field averaged to cell centres, shape cells + (3,)."""
-        lay = self.lay
+        lay = self.layout
         return jnp.stack([fluid.face_to_cell(faces[d], d, lay.periodic[d]) for d in range(3)], axis=-1)
 
-    def samples(self, fl: FluidState, st):
+    def samples(self, fl: FluidState, st, outlet_pressure):
         """Fluid velocity, voidage and pressure gradient at the particles.
 
         The cell velocity is the cell average of the superficial velocity eps u (continuous
         across a jump in eps) divided by the cell's eps: averaging u itself would give the first
         cells of a bed the mean of the clear-fluid and in-bed speeds.
         """
-        grad_p = fluid.gradient(self.lay, fl.p, self.lay.outlet_pressure, fixed_faces="extrapolate")
-        eps_f = fluid.face_voidage(self.lay, fl.eps)
+        lay = self.layout
+        grad_p = fluid.gradient(lay, fl.p, outlet_pressure, fixed_faces="extrapolate")
+        eps_f = fluid.face_voidage(lay, fl.eps)
         u_cell = self.cell_vector(tuple(eps_f[d] * fl.u[d] for d in range(3))) / fl.eps[..., None]
         return (exchange.interpolate(st, u_cell), exchange.interpolate(st, fl.eps),
                 exchange.interpolate(st, self.cell_vector(grad_p)))
 
     def voidage(self, st, volume):
         """Clamped voidage of particles with kernel ``st`` and the number of clamped cells."""
-        eps, clamped = exchange.voidage(st, volume, self.lay.shape, self.dv, self.cfg.coupling.eps_floor)
+        eps, clamped = exchange.voidage(st, volume, self.layout.shape, self.cell_volume, self.eps_floor)
         return eps, clamped.astype(jnp.int32)
 
+    def drive(self, params: Params):
+        """The imposed mean pressure gradient dp/L along periodic z (Pa/m)."""
+        return params.domain.pressure_difference / self.length_z
 
-def _escaped(cm: dem.ContactModel, ps: ParticleState):
+    def fluid_gravity(self, params: Params):
+        """Body force per mass on the fluid: gravity plus the imposed dp/L / rho_f along z (m/s^2)."""
+        return params.gravity + jnp.stack([0.0, 0.0, self.drive(params) / params.fluid.rho]).astype(
+            params.gravity.dtype)
+
+
+def _escaped(box: dem.Box, ps: ParticleState):
     out = jnp.zeros((), bool)
-    for axis, side in cm.wall_axes_sides:
+    for axis, side in box.wall_axes_sides:
         x = ps.position[:, axis]
-        out = out | jnp.any((x < 0.0) if side == 0 else (x > cm.size[axis]))
+        out = out | jnp.any((x < 0.0) if side == 0 else (x > box.size[axis]))
     return out
 
 
@@ -164,199 +180,310 @@ def _nonfinite(*arrays):
     return bad
 
 
-def _build_step(s: _Static):
-    lay = s.lay
-    g = s.gravity
-    g_fluid = s.fluid_gravity
+def with_mass(ps: ParticleState, params: Params) -> ParticleState:
+    """The particles with mass = rho_p V from the params (how the density enters the dynamics)."""
+    return dataclasses.replace(ps, mass=params.particles.rho * sphere_volume(ps.radius))
 
-    def step(state: State, params: Params) -> State:
-        fl, ps, nbrs = state.fluid, state.particles, state.neighbors
-        n = ps.position.shape[0]
-        dtype = fl.p.dtype
-        if n == 0:
-            zero = fluid.zero_faces(lay, dtype)
-            fl_new, _ = fluid.advance(lay, fl, fl.eps, zero, s.dt, s.rho, s.mu, g_fluid, s.cfg.fluid.advection,
-                                      s.cfg.fluid.cg_tol, s.cfg.fluid.cg_maxiter)
-            clamped = jnp.zeros((), jnp.int32)
+
+def cast_params(params: Params, dtype) -> Params:
+    """Floating leaves of ``params`` in ``dtype`` (a float64 constant with a float32 state, say)."""
+    def cast(x):
+        x = jnp.asarray(x)
+        return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) and x.dtype != dtype else x
+
+    return jax.tree_util.tree_map(cast, params)
+
+
+def _step_fn(s: Static, state: State, params: Params) -> State:
+    lay = s.layout
+    fl, ps, nbrs = state.fluid, state.particles, state.neighbors
+    n = ps.position.shape[0]
+    dtype = fl.p.dtype
+    params = cast_params(params, dtype)
+    fp, dp = params.fluid, params.domain
+    g_fluid = s.fluid_gravity(params)
+    if n == 0:
+        zero = fluid.zero_faces(lay, dtype)
+        fl_new, _ = fluid.advance(lay, fl, fl.eps, zero, s.dt, fp, dp, g_fluid, s.advection, s.cg_tol, s.cg_maxiter)
+        clamped = jnp.zeros((), jnp.int32)
+    else:
+        ps = with_mass(ps, params)
+        volume = sphere_volume(ps.radius)
+        st0 = s.stencil(ps.position)
+        drive = jnp.stack([0.0, 0.0, s.drive(params)]).astype(dtype)
+        constant = ps.mass[:, None] * params.gravity + volume[:, None] * drive
+        if s.fluid_forces:
+            u_p, eps_p, grad_p = s.samples(fl, st0, dp.outlet_pressure)
+            constant = constant - volume[:, None] * grad_p
+
+            def drag_fn(v):
+                return params.drag(u_p - v, eps_p, ps.radius, fp.rho, fp.mu)
         else:
-            volume = dem.sphere_volume(ps.radius)
-            st0 = s.stencil(ps.position)
-            constant = ps.mass[:, None] * jnp.asarray(g, dtype) + volume[:, None] * jnp.asarray((0, 0, s.drive), dtype)
-            if s.fluid_forces:
-                u_p, eps_p, grad_p = s.samples(fl, st0)
-                constant = constant - volume[:, None] * grad_p
+            def drag_fn(v):
+                return jnp.zeros_like(v)
 
-                def drag_fn(v):
-                    return s.law(u_p - v, eps_p, ps.radius, s.rho, s.mu, params)
-            else:
-                def drag_fn(v):
-                    return jnp.zeros_like(v)
+        def body(carry, _):
+            p_state, nb, impulse, f_prev = carry
+            p_state, nb, f_d = dem.substep(s.box, params.contact, p_state, nb, s.dt_dem, constant, drag_fn)
+            # The half kicks deliver the drag as dt/2 (F_start + F_end) per substep.
+            impulse = impulse + 0.5 * s.dt_dem * (f_prev + f_d)
+            return (p_state, nb, impulse, f_d), None
 
-            def body(carry, _):
-                p_state, nb, impulse, f_prev = carry
-                p_state, nb, f_d = dem.substep(s.cm, p_state, nb, s.dt_dem, constant, drag_fn)
-                # The half kicks deliver the drag as dt/2 (F_start + F_end) per substep.
-                impulse = impulse + 0.5 * s.dt_dem * (f_prev + f_d)
-                return (p_state, nb, impulse, f_d), None
+        if s.fixed:
+            # A fixed bed: no motion, the fluid feels the drag of particles at rest.
+            f_d = drag_fn(jnp.zeros_like(ps.velocity))
+            impulse = s.dt * f_d
+            ps = dataclasses.replace(ps, drag=f_d, force=f_d)
+        else:
+            init = (ps, nbrs, jnp.zeros_like(ps.velocity), ps.drag)
+            (ps, nbrs, impulse, _), _ = lax.scan(body, init, None, length=s.substeps)
 
-            if s.fixed:
-                # A fixed bed: no motion, the fluid feels the drag of particles at rest.
-                f_d = drag_fn(jnp.zeros_like(ps.velocity))
-                impulse = s.dt * f_d
-                ps = dataclasses.replace(ps, drag=f_d, force=f_d)
-            else:
-                init = (ps, nbrs, jnp.zeros_like(ps.velocity), ps.drag)
-                (ps, nbrs, impulse, _), _ = lax.scan(body, init, None, length=s.n_sub)
-
-            if s.two_way:
-                st1 = st0 if s.fixed else s.stencil(ps.position)
-                eps_new, clamped = s.voidage(st1, volume)
-                f_cell = -exchange.deposit(st0, impulse, lay.shape) / (s.dt * s.dv)
-                force = tuple(fluid.cell_to_face(f_cell[..., d], d, lay.periodic[d]) for d in range(3))
-                fl_new, phi = fluid.advance(lay, fl, eps_new, force, s.dt, s.rho, s.mu, g_fluid,
-                                            s.cfg.fluid.advection, s.cfg.fluid.cg_tol, s.cfg.fluid.cg_maxiter)
-                if not s.fixed:
-                    g_phi = fluid.gradient(lay, phi, 0.0, fixed_faces="extrapolate")
-                    kick = exchange.interpolate(st1, s.cell_vector(g_phi))
-                    dv = -s.dt * s.rho * volume[:, None] * kick / ps.mass[:, None]
-                    ps = dataclasses.replace(ps, velocity=ps.velocity + dv)
-            else:
-                fl_new = fl  # at rest, eps = 1, hydrostatic: the uncoupled fluid never changes
-                clamped = jnp.zeros((), jnp.int32)
-        d = state.diagnostics
-        overflow = d.overflow
-        if nbrs is not None:
-            overflow = overflow | (jnp.asarray(nbrs.did_buffer_overflow) != 0)
-        diag = Diagnostics(
-            max_cfl=jnp.maximum(d.max_cfl, fluid.cfl_number(lay, fl_new.u, s.dt)),
-            eps_clamped=d.eps_clamped + clamped,
-            nonfinite=d.nonfinite | _nonfinite(ps.position, ps.velocity, fl_new.p, *fl_new.u),
-            escaped=d.escaped | _escaped(s.cm, ps),
-            overflow=overflow)
-        steps = state.steps + 1
-        return State(fluid=fl_new, particles=ps, neighbors=nbrs, time=(steps * s.dt).astype(dtype), steps=steps,
-                     diagnostics=diag)
-
-    return step
+        if s.two_way:
+            st1 = st0 if s.fixed else s.stencil(ps.position)
+            eps_new, clamped = s.voidage(st1, volume)
+            f_cell = -exchange.deposit(st0, impulse, lay.shape) / (s.dt * s.cell_volume)
+            force = tuple(fluid.cell_to_face(f_cell[..., d], d, lay.periodic[d]) for d in range(3))
+            fl_new, phi = fluid.advance(lay, fl, eps_new, force, s.dt, fp, dp, g_fluid, s.advection, s.cg_tol,
+                                        s.cg_maxiter)
+            if not s.fixed:
+                g_phi = fluid.gradient(lay, phi, 0.0, fixed_faces="extrapolate")
+                kick = exchange.interpolate(st1, s.cell_vector(g_phi))
+                dv = -s.dt * fp.rho * volume[:, None] * kick / ps.mass[:, None]
+                ps = dataclasses.replace(ps, velocity=ps.velocity + dv)
+        else:
+            fl_new = fl  # at rest, eps = 1, hydrostatic: the uncoupled fluid never changes
+            clamped = jnp.zeros((), jnp.int32)
+    d = state.diagnostics
+    overflow = d.overflow
+    if nbrs is not None:
+        overflow = overflow | (jnp.asarray(nbrs.did_buffer_overflow) != 0)
+    diag = dataclasses.replace(
+        d, max_cfl=jnp.maximum(d.max_cfl, fluid.cfl_number(lay, fl_new.u, s.dt)),
+        eps_clamped=d.eps_clamped + clamped,
+        nonfinite=d.nonfinite | _nonfinite(ps.position, ps.velocity, fl_new.p, *fl_new.u),
+        escaped=d.escaped | _escaped(s.box, ps),
+        overflow=overflow)
+    steps = state.steps + 1
+    return State(fluid=fl_new, particles=ps, neighbors=nbrs, time=(steps * s.dt).astype(dtype), steps=steps,
+                 diagnostics=diag)
 
 
 class Step:
-    """``step(state, params) -> state``, jitted; built by :func:`make_step`."""
+    """``step(state, params) -> state``, jitted; built by :func:`cfddem_jax.make_step`.
 
-    def __init__(self, cfg: Config):
-        self.cfg = validate(cfg)
-        self.static = _Static(cfg)
-        self.raw = _build_step(self.static)
+    It closes over the :class:`Static` part only: calling it with other ``params`` (any constant,
+    any value) reuses the compiled program. ``step.raw`` is the pure function.
+    """
+
+    def __init__(self, static: Static):
+        self.static = static
+        self.raw = functools.partial(_step_fn, static)
         self._jitted = jax.jit(self.raw)
-        self._chunks = {}
 
     def __call__(self, state: State, params: Params) -> State:
         return self._jitted(state, params)
 
-    def chunk_fn(self, n_steps: int, checkpoint_steps: bool = False):
-        """Pure function advancing ``n_steps`` fluid steps (a scan); ``checkpoint_steps``: each
-        step under ``jax.checkpoint`` (reverse mode then keeps step states, not DEM residuals)."""
-        one = jax.checkpoint(self.raw) if checkpoint_steps else self.raw
+    def __hash__(self):
+        return hash(self.static)
 
-        def run(state, params):
-            return lax.scan(lambda s, _: (one(s, params), None), state, None, length=n_steps)[0]
-
-        return run
-
-    def chunk(self, n_steps: int):
-        """Jitted ``chunk_fn`` (cached)."""
-        if n_steps not in self._chunks:
-            self._chunks[n_steps] = jax.jit(self.chunk_fn(n_steps))
-        return self._chunks[n_steps]
-
-
-def make_step(cfg: Config) -> Step:
-    """Build the coupled, jitted step for ``cfg``."""
-    return Step(cfg)
-
-
-# ---------------------------------------------------------------------------
-# initial state
-
-
-def _initial_forces(s: _Static, ps: ParticleState, nbrs, fl: FluidState, params: Params) -> ParticleState:
-    """Contact and drag forces at t = 0, which start the first Verlet half kick."""
-    f_d = jnp.zeros_like(ps.velocity)
-    if s.fluid_forces:
-        u_p, eps_p, _ = s.samples(fl, s.stencil(ps.position))
-        f_d = s.law(u_p - ps.velocity, eps_p, ps.radius, s.rho, s.mu, params)
-    f_c, t_c, hist, whist = dem.contact_forces(s.cm, ps, nbrs, ps.velocity, ps.omega, 0.0)
-    return dataclasses.replace(ps, force=f_c + f_d, drag=f_d, torque=t_c, history=hist, wall_history=whist)
-
-
-def init(cfg: Config, capacity: Optional[int] = None):
-    """Initial ``(state, params)`` for a validated configuration (runs outside jit)."""
-    validate(cfg)
-    dtype = dtype_of(cfg)
-    s = _Static(cfg)
-    ps, nbrs = dem.initial_state(cfg, dtype, capacity)
-    params = exchange.params_from_config(cfg, dtype)
-
-    @jax.jit  # one compilation instead of many small eager ones
-    def fields_and_forces(ps, nbrs, params):
-        if ps.position.shape[0] and s.two_way:
-            eps, _ = s.voidage(s.stencil(ps.position), dem.sphere_volume(ps.radius))
-        else:
-            eps = jnp.ones(s.lay.shape, dtype)
-        fl = FluidState(u=fluid.initial_velocity(cfg, dtype), p=fluid.hydrostatic_pressure(cfg, dtype), eps=eps)
-        if ps.position.shape[0]:
-            ps = _initial_forces(s, ps, nbrs, fl, params)
-        return fl, ps
-
-    fl, ps = fields_and_forces(ps, nbrs, params)
-    diag = Diagnostics(max_cfl=jnp.zeros((), dtype), eps_clamped=jnp.zeros((), jnp.int32),
-                       nonfinite=jnp.zeros((), bool), escaped=jnp.zeros((), bool), overflow=jnp.zeros((), bool))
-    state = State(fluid=fl, particles=ps, neighbors=nbrs, time=jnp.zeros((), dtype), steps=jnp.zeros((), jnp.int32),
-                  diagnostics=diag)
-    return state, params
+    def __eq__(self, other):
+        return isinstance(other, Step) and other.static == self.static
 
 
 # ---------------------------------------------------------------------------
 # checks at the edge
 
 
-def check(state: State, cfg: Config) -> None:
-    """Raise :class:`SimulationError` for a failed runtime check (host side)."""
-    d = jax.device_get(state.diagnostics)
-    t = float(state.time)
-    if bool(d.nonfinite):
-        raise SimulationError(f"NaN detected by t = {t:.4g} s in the particles or the fluid; "
+def _host(tree):
+    """Host copies of ``tree``'s leaves, gathered from every process when they are spread over several."""
+    def get(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            from jax.experimental import multihost_utils
+
+            return multihost_utils.process_allgather(x, tiled=True)
+        return jax.device_get(x)
+
+    return jax.tree_util.tree_map(get, tree)
+
+
+def members(state: State) -> int:
+    """The number of ensemble members of a batched state (leading axis), 0 for a single run."""
+    return int(state.steps.shape[0]) if state.steps.ndim == 1 else 0
+
+
+def check(state: State, cfg=None) -> None:
+    """Raise :class:`SimulationError` for a failed runtime check (host side).
+
+    The limits are those the state's diagnostics carry (from its configuration); ``cfg``, if
+    given, supplies ``fluid.cfl_max`` and the ``coupling.eps_floor`` settings instead. For a
+    batched state (an ensemble) the message names the first member that failed.
+    """
+    d = _host(state.diagnostics)
+    times = np.atleast_1d(np.asarray(_host(state.time), float))
+    steps = np.atleast_1d(np.asarray(_host(state.steps), float))
+    cfl_max = cfg.fluid.cfl_max if cfg is not None else d.cfl_max
+    floor = cfg.coupling.eps_floor if cfg is not None else d.eps_floor
+    on_floor = cfg.coupling.on_eps_floor if cfg is not None else d.on_eps_floor
+    batched = np.ndim(d.max_cfl) == 1
+
+    def first(flags):
+        flags = np.atleast_1d(np.asarray(flags))
+        hit = np.flatnonzero(flags)
+        if not hit.size:
+            return None
+        m = int(hit[0])
+        who = f"member {m}: " if batched else ""
+        return m, who, times[m]
+
+    if (hit := first(d.nonfinite)) is not None:
+        m, who, t = hit
+        raise SimulationError(f"{who}NaN detected by t = {t:.4g} s in the particles or the fluid; "
                               f"reduce time.dt or raise coupling.substeps")
-    if float(d.max_cfl) > cfg.fluid.cfl_max:
-        raise SimulationError(f"CFL number {float(d.max_cfl):.3g} exceeded fluid.cfl_max = {cfg.fluid.cfl_max} "
-                              f"by t = {t:.4g} s; reduce time.dt (now {cfg.time.dt:g} s)")
-    if bool(d.escaped):
-        raise SimulationError(f"a particle left the domain by t = {t:.4g} s (through a wall); "
+    if (hit := first(np.asarray(d.max_cfl) > cfl_max)) is not None:
+        m, who, t = hit
+        dt = t / max(steps[m], 1.0)
+        raise SimulationError(f"{who}CFL number {float(np.atleast_1d(d.max_cfl)[m]):.3g} exceeded fluid.cfl_max = "
+                              f"{cfl_max} by t = {t:.4g} s; reduce time.dt (now {dt:.4g} s)")
+    if (hit := first(d.escaped)) is not None:
+        m, who, t = hit
+        raise SimulationError(f"{who}a particle left the domain by t = {t:.4g} s (through a wall); "
                               f"reduce time.dt/coupling.substeps or stiffen contact.stiffness")
-    if cfg.coupling.on_eps_floor == "error" and int(d.eps_clamped) > 0:
-        raise SimulationError(f"eps floor coupling.eps_floor = {cfg.coupling.eps_floor} reached in "
-                              f"{int(d.eps_clamped)} cell-steps by t = {t:.4g} s; coarsen the grid (domain.cells), "
-                              f"use coupling.kernel=trilinear or lower coupling.eps_floor (allowed (0, 1))")
+    if (hit := first(d.overflow)) is not None:
+        m, who, t = hit
+        raise SimulationError(f"{who}the neighbour list overflowed by t = {t:.4g} s, so contacts were dropped: "
+                              f"a rollout under jax.jit/jax.grad cannot grow the list; start from "
+                              f"cfddem_jax.init(cfg, capacity=K) with a larger K than "
+                              f"{neighbour_slots(state)} slots")
+    if on_floor == "error" and (hit := first(np.asarray(d.eps_clamped) > 0)) is not None:
+        m, who, t = hit
+        raise SimulationError(f"{who}eps floor coupling.eps_floor = {floor} reached in "
+                              f"{int(np.atleast_1d(d.eps_clamped)[m])} cell-steps by t = {t:.4g} s; coarsen the grid "
+                              f"(domain.cells), use coupling.kernel=trilinear or lower coupling.eps_floor "
+                              f"(allowed (0, 1))")
 
 
-def _grow_neighbours(step: Step, state: State) -> State:
+def neighbour_slots(state: State) -> int:
+    """Slots per particle of the state's neighbour list (0 without one)."""
+    return dem.neighbour_capacity(state.neighbors)
+
+
+# ---------------------------------------------------------------------------
+# rollouts
+
+
+def _member(tree, m):
+    return jax.tree_util.tree_map(lambda x: x[m], tree)
+
+
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def common_capacity(states):
+    """The states with neighbour lists of one capacity (the largest; empty slots padded), so that
+    they stack into one batched state."""
+    lists = [s.neighbors for s in states]
+    if lists[0] is None:
+        return list(states)
+    k = max(dem.neighbour_capacity(nb) for nb in lists)
+    cells = max((nb.cell_list_capacity or 0) for nb in lists) or None
+    out = []
+    for s in states:
+        nb, ps = s.neighbors, s.particles
+        pad = k - nb.idx.shape[1]
+        n = nb.idx.shape[0]
+        idx = jnp.concatenate([nb.idx, jnp.full((n, pad), n, nb.idx.dtype)], axis=1)
+        hist = jnp.concatenate([ps.history, jnp.zeros((n, pad, 3), ps.history.dtype)], axis=1)
+        # Every member's list was allocated on its own, each with its own (equal) cell-list
+        # functions: take the first's so that the lists stack into one pytree.
+        nb = dataclasses.replace(nb, idx=idx, max_occupancy=k, cell_list_capacity=cells,
+                                 cell_list_fn=lists[0].cell_list_fn)
+        out.append(dataclasses.replace(s, neighbors=nb, particles=dataclasses.replace(ps, history=hist)))
+    return out
+
+
+def _grow_neighbours(state: State) -> State:
     """Reallocate the neighbour list with more room (outside jit), histories carried over."""
-    nbrs = state.neighbors
-    ps = state.particles
-    cfg = step.cfg
+    if members(state):
+        grown = [_grow_neighbours(_member(state, m)) for m in range(members(state))]
+        return _put_members(_stack(common_capacity(grown)))
+    nbrs, ps = state.neighbors, state.particles
     # Room for the old capacity (at least 8 slots) on top of what the current packing needs.
-    new = dem.allocate_neighbours(cfg, ps.position, extra_capacity=max(8, dem.neighbour_capacity(nbrs)))
+    new = dem.reallocate_neighbours(nbrs, ps.position, extra_capacity=max(8, dem.neighbour_capacity(nbrs)))
     history = dem.remap_history(nbrs.idx, new.idx, ps.history, ps.position.shape[0])
     return dataclasses.replace(state, neighbors=new, particles=dataclasses.replace(ps, history=history))
 
 
-def advance_chunk(step: Step, state: State, params: Params, n_steps: int, max_regrow: int = 8) -> State:
+def _chunk_key(step):
+    return ("step", step.static) if isinstance(step, Step) else ("fn", step)
+
+
+def _pure(step):
+    return step.raw if isinstance(step, Step) else step
+
+
+def chunk_fn(step, n_steps: int, checkpoint_steps: bool = False):
+    """Pure function advancing ``n_steps`` fluid steps of ``step`` (a scan); ``checkpoint_steps``: each
+    step under ``jax.checkpoint`` (reverse mode then keeps step states, not DEM residuals)."""
+    one = jax.checkpoint(_pure(step)) if checkpoint_steps else _pure(step)
+
+    def run(state, params):
+        return lax.scan(lambda s, _: (one(s, params), None), state, None, length=n_steps)[0]
+
+    return run
+
+
+def member_mesh(n_members: int):
+    """A one-axis ``Mesh`` ("members") over as many of ``jax.devices()`` (every process's) as divide
+    the number of members evenly."""
+    import math
+
+    import numpy as np_
+
+    devices = jax.devices()
+    d = math.gcd(n_members, len(devices))
+    return jax.sharding.Mesh(np_.array(devices[:d]), ("members",))
+
+
+def _put_members(tree):
+    """A batched pytree placed with its member axis split over ``member_mesh`` (one slice per device)."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    if not leaves:
+        return tree
+    sharding = jax.sharding.NamedSharding(member_mesh(leaves[0].shape[0]), jax.sharding.PartitionSpec("members"))
+
+    def put(x):
+        x = np.asarray(_host(x))
+        return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+    return jax.tree_util.tree_map(put, tree)
+
+
+_CHUNKS: dict = {}
+
+
+def _chunk(step, n_steps: int, n_members: int):
+    """The jitted chunk (cached per step and length); for an ensemble, ``vmap`` over the members
+    inside ``shard_map``: each device advances its own members."""
+    key = (_chunk_key(step), n_steps, n_members)
+    if key not in _CHUNKS:
+        run = chunk_fn(step, n_steps)
+        if n_members:
+            spec = jax.sharding.PartitionSpec("members")
+            run = jax.shard_map(jax.vmap(run), mesh=member_mesh(n_members), in_specs=(spec, spec), out_specs=spec,
+                                check_vma=False)
+        _CHUNKS[key] = jax.jit(run)
+    return _CHUNKS[key]
+
+
+def advance_chunk(step, state: State, params: Params, n_steps: int, max_regrow: int = 8) -> State:
     """``n_steps`` jitted steps; on neighbour-list overflow reallocate and redo the chunk."""
+    n_members = members(state)
     for _ in range(max_regrow + 1):
-        new = step.chunk(n_steps)(state, params)
-        if new.neighbors is None or not bool(new.diagnostics.overflow):
+        new = _chunk(step, n_steps, n_members)(state, params)
+        if new.neighbors is None or not bool(np.any(_host(new.diagnostics.overflow))):
             return new
-        state = _grow_neighbours(step, state)
+        state = _grow_neighbours(state)
     raise SimulationError("neighbour list kept overflowing after reallocation; particles are packing "
                           "far denser than at the start (check contact.stiffness)")
 
@@ -365,12 +492,27 @@ def _traced(*trees) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
 
 
-def rollout(step: Step, state: State, params: Params, n_steps: int, save_every: Optional[int] = None,
-            callback=None, checkpoint_steps: bool = False):
-    """Run ``n_steps`` fluid steps; return ``(final_state, frames)``.
+def _traced_rollout(step, state, params, n_chunks, save_every, checkpoint_steps):
+    chunk = jax.checkpoint(chunk_fn(step, save_every, checkpoint_steps))
 
-    ``frames`` is a :class:`Frame` whose leaves have a leading axis of
+    def outer(s, _):
+        s = chunk(s, params)
+        return s, frame_of(s)
+
+    return lax.scan(outer, state, None, length=n_chunks)
+
+
+def rollout(step: Callable, state: State, params: Params, n_steps: int, save_every: Optional[int] = None,
+            callback=None, checkpoint_steps: bool = False):
+    """Run ``n_steps`` fluid steps of ``step(state, params) -> state``; return ``(final_state, frames)``.
+
+    ``step`` is what :func:`cfddem_jax.make_step` returns or any function of the same signature
+    (a user's wrapped step). ``frames`` is a :class:`Frame` whose leaves have a leading axis of
     ``n_steps // save_every`` (the state after every ``save_every`` steps).
+
+    A batched state and params (:func:`cfddem_jax.ensemble`: a leading member axis) run as one
+    compiled program, ``vmap`` over the members, with the members split over the devices
+    (``member_mesh``); frames then have the member axis first.
 
     Under a JAX transformation (``jax.grad``, ``jax.jit``) the rollout is a
     ``lax.scan`` over ``jax.checkpoint``-ed chunks of ``save_every`` steps, so
@@ -378,29 +520,29 @@ def rollout(step: Step, state: State, params: Params, n_steps: int, save_every: 
     steps. With ``checkpoint_steps`` each fluid step inside a chunk is checkpointed too, so the
     memory is about (chunks + ``save_every``) states plus one fluid step's DEM residuals, for one
     more forward pass (docs/performance.md: 1.4 GiB for 24,750 spheres x 10,080 substeps). Called on
-    concrete arrays it runs the same chunks from Python,
-    reallocating the neighbour list on overflow and raising
-    :class:`SimulationError` when a runtime check fails; ``callback(state)``
-    is then called after every chunk (progress bars, output).
+    concrete arrays it runs jitted chunks from Python (compiled once per step and chunk length:
+    new params reuse them), reallocating the neighbour list on overflow and raising
+    :class:`SimulationError` when a runtime check fails; ``callback(state)`` is then called after
+    every chunk (progress bars, output).
     """
     save_every = int(save_every or n_steps)
     if n_steps < 1 or save_every < 1 or n_steps % save_every:
         raise ValueError(f"n_steps = {n_steps} must be a positive multiple of save_every = {save_every}")
     n_chunks = n_steps // save_every
     if _traced(state, params):
-        chunk = jax.checkpoint(step.chunk_fn(save_every, checkpoint_steps))
-
-        def outer(s, _):
-            s = chunk(s, params)
-            return s, frame_of(s)
-
-        return lax.scan(outer, state, None, length=n_chunks)
+        if members(state):
+            return jax.vmap(lambda s, p: _traced_rollout(step, s, p, n_chunks, save_every, checkpoint_steps))(
+                state, params)
+        return _traced_rollout(step, state, params, n_chunks, save_every, checkpoint_steps)
+    if members(state):
+        state, params = _put_members((state, params))
     frames = []
     for _ in range(n_chunks):
         state = advance_chunk(step, state, params, save_every)
-        check(state, step.cfg)
+        check(state)
         frames.append(frame_of(state))
         if callback is not None:
             callback(state)
-    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *frames)
+    axis = 1 if members(state) else 0
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=axis), *frames)
     return state, stacked

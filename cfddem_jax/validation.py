@@ -83,7 +83,8 @@ class Section:
 
 def run_case(cfg: Config):
     """(final state, frames, summary) of one in-memory run."""
-    from .step import init, make_step, rollout
+    from .setup import init, make_step
+    from .step import rollout
 
     state, params = init(cfg)
     final, frames = rollout(make_step(cfg), state, params, n_steps=cfg.n_steps, save_every=cfg.save_every)
@@ -105,7 +106,7 @@ def mu_for_reynolds(cfg: Config, re: float) -> float:
     From v_t^2 = 4 g D (rho_p - rho_f) / (3 rho_f C_D(Re)) with Re = rho_f v_t D / mu fixed,
     C_D(Re) is known, hence v_t, hence mu = rho_f v_t D / Re.
     """
-    from .exchange import drag_coefficient
+    from .setup import drag_coefficient
 
     r, rho = cfg.particles.radius, cfg.fluid.rho
     g = math.sqrt(sum(x * x for x in cfg.gravity))
@@ -117,7 +118,7 @@ def mu_for_reynolds(cfg: Config, re: float) -> float:
 
 
 def single_sphere(quick: bool, log=None) -> Section:
-    from .exchange import terminal_velocity
+    from .setup import terminal_velocity
 
     targets = (0.1, 10.0, 1000.0) if quick else (0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
     base = cases.get("single-sphere")
@@ -169,10 +170,10 @@ def model_bed_drop(cfg: Config, superficial: float, voidage: float, length: floa
     The fluid's momentum balance in a fixed bed is eps dp/dz = n F, n = (1 - eps) / V_p spheres
     per volume, F the drag at interstitial slip U / eps: dp = L (1 - eps) F / (eps V_p).
     """
-    from .dem import sphere_volume
-    from .exchange import _drag_along_slip
+    from .drag import sphere_volume
+    from .setup import drag_along_slip
 
-    f = _drag_along_slip(cfg, superficial / voidage, voidage, None)
+    f = drag_along_slip(cfg, superficial / voidage, voidage)
     return length * (1.0 - voidage) * f / (voidage * sphere_volume(cfg.particles.radius))
 
 
@@ -271,7 +272,7 @@ def garside_al_dibouni_n(re: float) -> float:
 
 
 def hindered_settling(quick: bool, log=None) -> Section:
-    from .exchange import settling_velocity
+    from .setup import settling_velocity
 
     base = cases.get("hindered-settling")
     counts = (774, 332, 155) if quick else (7000, 5000, 3000, 1500, 700)

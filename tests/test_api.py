@@ -33,8 +33,8 @@ def test_grad_through_a_many_particle_rollout_is_finite():
         return jnp.mean(final.position[:, 2])
 
     g = jax.jit(jax.grad(height))(params)
-    leaves = [float(x) for x in jax.tree_util.tree_leaves(g)]
-    assert all(np.isfinite(leaves)) and any(x != 0.0 for x in leaves)
+    leaves = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(g)])
+    assert np.isfinite(leaves).all() and (leaves != 0.0).any()
 
 
 def test_step_is_pure_and_params_are_traced():

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cfddem_jax import bench, cli
-from cfddem_jax.dem import contact_time
+from cfddem_jax.config import contact_time
 
 
 def settle_csv(tmp_path, n_side=3, layers=2):

@@ -91,7 +91,7 @@ def test_synth_then_fit_recovers_the_constants(tmp_path, capsys):
     # The boxes settle at the uniform-suspension force balance of the same drag law (2-5% faster
     # measured: each sphere's own deposited drag reduces its slip in cells of 2.5 d).
     from cfddem_jax.config import DragConfig
-    from cfddem_jax.exchange import settling_velocity
+    from cfddem_jax.setup import settling_velocity
 
     for r in rows:
         balance = settling_velocity(cal.row_config(r, DragConfig(a=3.3, b=0.5)), r.voidage)

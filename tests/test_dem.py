@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import cfddem_jax as cd
-from cfddem_jax import dem
+from cfddem_jax import dem, setup
 from util import particles_only, run
 
 
@@ -145,7 +145,7 @@ def test_random_sequential_addition_packs_without_overlap():
     cfg = cd.validate(Config(domain=DomainConfig(size=(0.5, 0.5, 1.0), cells=(5, 5, 10)),
                              particles=ParticlesConfig(count=300, radius_range=(0.005, 0.025), packing="rsa",
                                                        region=region)))
-    pos, vel, rad = dem.initial_particles(cfg)
+    pos, vel, rad = setup.initial_particles(cfg)
     assert len(pos) == 300 and np.all(vel == 0)
     assert rad.min() >= 0.005 and rad.max() <= 0.025
     assert np.all(pos >= np.array(region[0]) - 1e-12) and np.all(pos <= np.array(region[1]) + 1e-12)

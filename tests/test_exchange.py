@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import cfddem_jax as cd
-from cfddem_jax import exchange, fluid
+from cfddem_jax import drag, exchange, fluid, setup
 from cfddem_jax.config import (Config, ContactConfig, CouplingConfig, DomainConfig, FluidConfig, ParticlesConfig,
                                TimeConfig)
 
@@ -64,7 +64,13 @@ def test_deposit_is_the_transpose_of_interpolate(kernel):
 # drag laws against the published formulas, written out here
 
 RHO, MU = 1000.0, 1e-3
-DEFAULT = exchange.Params(drag=exchange.DragParams(*(jnp.asarray(v) for v in (3.7, 0.65, 1.5, 0.63, 4.8))))
+DI_FELICE = tuple(jnp.asarray(v) for v in (3.7, 0.65, 1.5, 0.63, 4.8))  # Di Felice's (1994) constants
+
+
+def _law(name, slip_kind="superficial"):
+    if name == "di_felice":
+        return drag.DiFelice(*DI_FELICE, slip=slip_kind)
+    return drag.LAWS[name]()
 
 
 def _di_felice_reference(slip, eps, r, superficial):
@@ -105,13 +111,13 @@ CASES = [(np.array([0.001, -0.002, 0.0005]), 0.95), (np.array([0.05, 0.01, -0.2]
 @pytest.mark.parametrize("slip,eps", CASES)
 def test_drag_laws_match_published_formulas(slip, eps):
     r = 0.002
-    args = (jnp.asarray(slip[None]), jnp.asarray([eps]), jnp.asarray([r]), RHO, MU, DEFAULT)
+    args = (jnp.asarray(slip[None]), jnp.asarray([eps]), jnp.asarray([r]), RHO, MU)
     got = {
-        "di_felice_superficial": exchange.drag_law("di_felice", "superficial")(*args),
-        "di_felice_interstitial": exchange.drag_law("di_felice", "interstitial")(*args),
-        "stokes": exchange.drag_law("stokes")(*args),
-        "schiller_naumann": exchange.drag_law("schiller_naumann")(*args),
-        "gidaspow": exchange.drag_law("gidaspow")(*args),
+        "di_felice_superficial": _law("di_felice", "superficial")(*args),
+        "di_felice_interstitial": _law("di_felice", "interstitial")(*args),
+        "stokes": _law("stokes")(*args),
+        "schiller_naumann": _law("schiller_naumann")(*args),
+        "gidaspow": _law("gidaspow")(*args),
     }
     want = {
         "di_felice_superficial": _di_felice_reference(slip, eps, r, True),
@@ -129,14 +135,13 @@ def test_drag_laws_match_published_formulas(slip, eps):
                                            ("gidaspow", "superficial")])
 @pytest.mark.parametrize("eps", [0.6, 0.95])
 def test_drag_gradients_are_finite_at_zero_slip(law, slip_kind, eps):
-    f = exchange.drag_law(law, slip_kind)
-
-    def total(slip, params):
-        return jnp.sum(f(slip, jnp.asarray([eps]), jnp.asarray([0.002]), RHO, MU, params))
+    def total(slip, f, rho, mu):
+        return jnp.sum(f(slip, jnp.asarray([eps]), jnp.asarray([0.002]), rho, mu))
 
     zero = jnp.zeros((1, 3))
-    g_slip, g_params = jax.grad(total, argnums=(0, 1))(zero, DEFAULT)
-    for leaf in jax.tree_util.tree_leaves((g_slip, g_params, jax.jacfwd(total)(zero, DEFAULT))):
+    args = (zero, _law(law, slip_kind), jnp.asarray(RHO), jnp.asarray(MU))
+    grads = jax.grad(total, argnums=(0, 1, 2, 3))(*args)
+    for leaf in jax.tree_util.tree_leaves((grads, jax.jacfwd(total, argnums=(0, 2, 3))(*args))):
         assert np.all(np.isfinite(np.asarray(leaf)))
 
 
@@ -166,7 +171,7 @@ def _periodic_suspension(kernel, law="di_felice"):
 
 
 def _total_momentum(cfg, state):
-    lay = fluid.layout(cfg)
+    lay = setup.layout(cfg)
     p_f = fluid.fluid_momentum(lay, state.fluid, cfg.fluid.rho)
     p_p = jnp.sum(state.particles.mass[:, None] * state.particles.velocity, axis=0)
     scale = float(jnp.sum(state.particles.mass * jnp.linalg.norm(state.particles.velocity, axis=1)))
@@ -183,7 +188,7 @@ def test_fluid_plus_particle_momentum_is_conserved(kernel, law):
     final, _ = cd.rollout(cd.make_step(cfg), state, params, n_steps=15, save_every=5)
     p1, _ = _total_momentum(cfg, final)
     # The exchange really happened: the fluid picked up momentum of the particles' order.
-    p_fluid = np.asarray(fluid.fluid_momentum(fluid.layout(cfg), final.fluid, cfg.fluid.rho))
+    p_fluid = np.asarray(fluid.fluid_momentum(setup.layout(cfg), final.fluid, cfg.fluid.rho))
     assert np.abs(p_fluid).max() > 1e-3 * scale
     assert np.abs(p1 - p0).max() < 1e-10 * scale
     assert float(final.fluid.eps.min()) < 0.97  # a genuinely non-uniform voidage

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import cfddem_jax as cd
-from cfddem_jax import fluid
+from cfddem_jax import fluid, setup
 from cfddem_jax.config import Config, CouplingConfig, DomainConfig, FluidConfig, ParticlesConfig, TimeConfig
 
 
@@ -74,17 +74,18 @@ def test_projection_satisfies_eps_weighted_continuity():
     # Walls, an inlet and an outlet are all present so every boundary face kind is exercised.
     faces = ("wall", "wall", "periodic", "periodic", "inlet", "outlet")
     cfg = fluid_only((1.0, 1.0, 2.0), (6, 5, 8), faces, mu=0.01, inlet_velocity=0.3)
-    lay = fluid.layout(cfg)
+    lay = setup.layout(cfg)
     key = jax.random.PRNGKey(1)
-    xs = fluid.cell_centres(cfg, jnp.float64)
+    xs = setup.cell_centres(cfg, jnp.float64)
     eps_old = 0.7 + 0.2 * jnp.sin(3 * xs[0]) * jnp.cos(2 * xs[2])
     eps_new = eps_old + 0.05 * jnp.cos(4 * xs[1] + xs[2])
     u = _random_faces(lay, key)
     state = fluid.FluidState(u=u, p=jnp.zeros(lay.shape), eps=eps_old)
     force = _random_faces(lay, jax.random.PRNGKey(2), 10.0)
     dt = 1e-3
-    new, _ = fluid.advance(lay, state, eps_new, force, dt, 1000.0, 0.01, (0.0, 0.0, -9.81),
-                           cg_tol=1e-14, cg_maxiter=2000)
+    new, _ = fluid.advance(lay, state, eps_new, force, dt, fluid.FluidParams(1000.0, 0.01),
+                           fluid.DomainParams(0.3, 0.0, 0.0), jnp.asarray((0.0, 0.0, -9.81)), cg_tol=1e-14,
+                           cg_maxiter=2000)
     res = fluid.continuity_residual(lay, new.u, eps_old, eps_new, dt)
     u_scale = max(float(jnp.abs(c).max()) for c in new.u)
     assert float(jnp.abs(res).max()) * min(lay.spacing) / u_scale < 1e-8
@@ -116,7 +117,7 @@ def test_constant_eps_projection_matches_jax_cfd():
 
     n = (8, 6, 4)
     cfg = fluid_only((1.0, 0.75, 0.5), n, ("periodic",) * 6)
-    lay = fluid.layout(cfg)
+    lay = setup.layout(cfg)
     u = _random_faces(lay, jax.random.PRNGKey(4))
     ones = jnp.ones(n)
     q = u
@@ -125,7 +126,7 @@ def test_constant_eps_projection_matches_jax_cfd():
     g = fluid.gradient(lay, phi, 0.0)
     ours = tuple(q[d] - g[d] for d in range(3))
 
-    grid = fluid.jax_cfd_grid(cfg)
+    grid = setup.jax_cfd_grid(cfg)
     bc = boundaries.periodic_boundary_conditions(3)
     v = tuple(grids.GridVariable(grids.GridArray(jnp.roll(u[d], -1, d), grid.cell_faces[d], grid), bc)
               for d in range(3))
@@ -142,7 +143,7 @@ def test_float32_pressure_solve_of_a_tiny_right_hand_side(scale):
     # the Goldschmidt grid, gave 0.33 phi at s = 1e-15, NaN at 1e-19 and 0 at 1e-25 (its squared
     # residuals underflow); all three scales fail here without the rescaling.
     faces = ("wall", "wall", "periodic", "periodic", "inlet", "outlet")
-    lay = fluid.layout(fluid_only((0.015, 0.15, 0.45), (2, 6, 18), faces, mu=1e-5, inlet_velocity=1.0))
+    lay = setup.layout(fluid_only((0.015, 0.15, 0.45), (2, 6, 18), faces, mu=1e-5, inlet_velocity=1.0))
     eps_f = fluid.face_voidage(lay, jnp.full(lay.shape, 0.6, jnp.float32))
     rhs = jax.random.normal(jax.random.PRNGKey(0), lay.shape, jnp.float32)
     unit = fluid.solve_pressure(lay, eps_f, rhs, 1e-6, 400)

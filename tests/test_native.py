@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import cfddem_jax as cd
-from cfddem_jax import dem, native
+from cfddem_jax import dem, native, setup
 from util import particles_only, run
 
 HAVE_COMPILER = bool(os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++"))
@@ -52,7 +52,12 @@ def _contact_inputs(cfg, seed=0):
     rng = np.random.default_rng(seed)
     v = ps.velocity + jnp.asarray(rng.normal(0, 0.3, ps.velocity.shape), ps.velocity.dtype)
     w = ps.omega + jnp.asarray(rng.normal(0, 300, ps.velocity.shape), ps.velocity.dtype)
-    return dem.contact_model(cfg), ps, nb, v, w
+    return _geometry(cfg), ps, nb, v, w
+
+
+def _geometry(cfg):
+    """(box, contact law) of ``cfg``: what dem.contact_forces takes."""
+    return setup.box(cfg), setup.contact_law(cfg, setup.dtype_of(cfg))
 
 
 @needs_kernel
@@ -61,7 +66,7 @@ def _contact_inputs(cfg, seed=0):
 @pytest.mark.parametrize("precision,tol", [("float64", 1e-12), ("float32", 1e-5)])
 def test_kernel_gives_the_jax_contact_forces(model, periodic, precision, tol):
     cm, ps, nb, v, w = _contact_inputs(_pile(model, periodic, precision))
-    forces = jax.jit(lambda ps, nb, v, w, native_: dem.contact_forces(cm, ps, nb, v, w, 1e-4, native_),
+    forces = jax.jit(lambda ps, nb, v, w, native_: dem.contact_forces(*cm, ps, nb, v, w, 1e-4, native_),
                      static_argnums=4)
     assert "cfddem_contact" in forces.lower(ps, nb, v, w, True).as_text()  # the kernel is what runs
     fast, ref = forces(ps, nb, v, w, True), forces(ps, nb, v, w, False)
@@ -70,7 +75,8 @@ def test_kernel_gives_the_jax_contact_forces(model, periodic, precision, tol):
     # (without the limit the histories would differ).
     assert f_n > 0 and np.count_nonzero(np.abs(np.asarray(ref[2])).sum(-1)) >= 20
     assert np.count_nonzero(np.abs(np.asarray(ref[3])).sum(-1)) >= 5
-    stuck = dem.contact_forces(dataclasses.replace(cm, friction=1e9, wall_friction=1e9), ps, nb, v, w, 1e-4, False)
+    stuck = dem.contact_forces(cm[0], dataclasses.replace(cm[1], friction=1e9, wall_friction=1e9), ps, nb, v, w, 1e-4,
+                               False)
     assert np.abs(np.asarray(stuck[2]) - np.asarray(ref[2])).max() > 1e-3 * np.abs(np.asarray(ref[2])).max()
     for name, a, b in zip(("force", "torque", "history", "wall_history"), fast, ref):
         scale = np.abs(np.asarray(b)).max()
@@ -88,8 +94,8 @@ def test_kernel_split_over_threads_gives_the_jax_contact_forces():
                          **{"contact.model": "hertz", "contact.friction": 0.5, "contact.restitution": 0.5})
     final, _ = run(cfg, 1)
     ps, nb = final.particles, final.neighbors
-    cm = dem.contact_model(cfg)
-    forces = jax.jit(lambda ps, nb, native_: dem.contact_forces(cm, ps, nb, ps.velocity, ps.omega, 1e-4, native_),
+    cm = _geometry(cfg)
+    forces = jax.jit(lambda ps, nb, native_: dem.contact_forces(*cm, ps, nb, ps.velocity, ps.omega, 1e-4, native_),
                      static_argnums=2)
     fast, ref = forces(ps, nb, True), forces(ps, nb, False)
     assert np.count_nonzero(np.abs(np.asarray(ref[2])).sum(-1)) > 20000
@@ -148,14 +154,19 @@ def test_kernel_gradient_is_the_jax_gradient(model, periodic):
     weights = [jnp.asarray(rng.normal(size=a.shape)) for a in (v, v, ps.history, ps.wall_history)]
     scales = (1.0, 1e3, 1e4, 1e4)  # N, N m, m: comparable terms
 
-    def loss(x, v, w, h, wh, r, m, native_):
+    def loss(x, v, w, h, wh, r, m, law, native_):
         p = dataclasses.replace(ps, position=x, history=h, wall_history=wh, radius=r, mass=m)
-        outs = dem.contact_forces(cm, p, nb, v, w, 1e-4, native_)
+        outs = dem.contact_forces(cm[0], law, p, nb, v, w, 1e-4, native_)
         return sum(s * jnp.sum(o * c) for s, o, c in zip(scales, outs, weights))
 
-    args = (ps.position, v, w, ps.history, ps.wall_history, ps.radius, ps.mass)
-    grad = jax.jit(jax.grad(loss, argnums=tuple(range(7))), static_argnums=7)
+    args = (ps.position, v, w, ps.history, ps.wall_history, ps.radius, ps.mass, cm[1])
+    grad = jax.jit(jax.grad(loss, argnums=tuple(range(8))), static_argnums=8)
     assert "cfddem_contact_vjp" in grad.lower(*args, True).as_text()
+    # The law's constants (stiffness or modulus, restitution, friction ...): the same cotangents.
+    assert float(getattr(grad(*args, False)[7], "restitution")) != 0.0
+    for key in (f.name for f in dataclasses.fields(cm[1])):
+        a, b = getattr(grad(*args, True)[7], key), getattr(grad(*args, False)[7], key)
+        assert float(a) == pytest.approx(float(b), rel=1e-10, abs=1e-300), key
     fast, ref = grad(*args, True), grad(*args, False)
     # The kernel evaluates a pair from the history in the slot of its smaller index (the other slot
     # holds minus it); the JAX version reads both. So the history's cotangent goes to that slot, and
@@ -166,8 +177,8 @@ def test_kernel_gradient_is_the_jax_gradient(model, periodic):
     for i, s in zip(*np.nonzero((idx < n) & (idx > np.arange(n)[:, None]))):
         j = idx[i, s]
         folded[i, s] = h_ref[i, s] - h_ref[j, list(idx[j]).index(i)]
-    ref = (*ref[:3], folded, *ref[4:])
-    for name, a, b in zip(("position", "velocity", "omega", "history", "wall_history", "radius", "mass"), fast, ref):
+    ref = (*ref[:3], folded, *ref[4:7])
+    for name, a, b in zip(("position", "velocity", "omega", "history", "wall_history", "radius", "mass"), fast[:7], ref):
         scale = np.abs(np.asarray(b)).max()
         assert scale > 0 and np.abs(np.asarray(a) - np.asarray(b)).max() <= 1e-12 * scale, name
 
@@ -181,7 +192,7 @@ def test_kernel_gradient_against_finite_differences():
     u = jnp.asarray(rng.normal(size=v.shape))
 
     def loss(x, v):
-        f, t, _, _ = dem.contact_forces(cm, dataclasses.replace(ps, position=x), nb, v, w, 1e-4)
+        f, t, _, _ = dem.contact_forces(*cm, dataclasses.replace(ps, position=x), nb, v, w, 1e-4)
         return jnp.sum(f * u) + 1e3 * jnp.sum(t * u)
 
     g_x, g_v = jax.grad(loss, argnums=(0, 1))(ps.position, v)
@@ -203,7 +214,7 @@ def test_kernel_gradient_is_finite_at_zero_slip():
     ps = dataclasses.replace(ps, history=jnp.zeros_like(ps.history), wall_history=jnp.zeros_like(ps.wall_history))
 
     def loss(x, v, w):
-        f, t, h, wh = dem.contact_forces(cm, dataclasses.replace(ps, position=x), nb, v, w, 1e-4)
+        f, t, h, wh = dem.contact_forces(*cm, dataclasses.replace(ps, position=x), nb, v, w, 1e-4)
         return jnp.sum(f) + jnp.sum(t) + jnp.sum(h) + jnp.sum(wh)
 
     grads = jax.grad(loss, argnums=(0, 1, 2))(ps.position, jnp.zeros_like(v), jnp.zeros_like(w))

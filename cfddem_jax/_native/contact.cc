@@ -9,7 +9,9 @@
 // law for one contact and its derivative.
 //
 // Forward.  Inputs: position, velocity, omega (N, 3); radius, mass (N); history (N, K, 3);
-//   wall_history (N, A, 3); idx (N, K) int32, the dense neighbour list (idx >= N: empty).
+//   wall_history (N, A, 3); idx (N, K) int32, the dense neighbour list (idx >= N: empty); the law's
+//   constants (7: k_n, k_t, damping factor, E*, G*, friction, wall friction), an input so that new
+//   constants need no new compilation.
 //   Outputs: force, torque (N, 3); new history (N, K, 3); new wall_history (N, A, 3).
 // Backward. The same inputs, then the cotangents of the four outputs; returns the cotangents of
 //   position, velocity, omega, history, wall_history, radius, mass (in that order).
@@ -332,10 +334,13 @@ void contact_rows(const Problem<T>& p, int64_t n_threads, ffi::ThreadPool* pool)
 template <ffi::DataType D>
 ffi::Error setup(Problem<ffi::NativeType<D>>& p, ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w,
                  ffi::Buffer<D> radius, ffi::Buffer<D> mass, ffi::Buffer<D> hist, ffi::Buffer<D> whist,
-                 ffi::Buffer<ffi::S32> idx, int64_t hertz, double k_n, double k_t, double damp, double e_star,
-                 double g_star, double dt, double friction, double wall_friction, double size_x, double size_y,
-                 double size_z, int64_t periodic) {
+                 ffi::Buffer<ffi::S32> idx, ffi::Buffer<D> constants, int64_t hertz, double dt, double size_x,
+                 double size_y, double size_z, int64_t periodic) {
   using T = ffi::NativeType<D>;
+  if (constants.element_count() != 7)
+    return ffi::Error::InvalidArgument("contact: expected 7 law constants (k_n, k_t, damp, E*, G*, mu, mu_wall)");
+  const T* k = constants.typed_data();
+  double k_n = k[0], k_t = k[1], damp = k[2], e_star = k[3], g_star = k[4], friction = k[5], wall_friction = k[6];
   auto dims = hist.dimensions();
   auto wdims = whist.dimensions();
   if (x.dimensions().size() != 2 || dims.size() != 3 || wdims.size() != 3)
@@ -370,13 +375,13 @@ ffi::Error setup(Problem<ffi::NativeType<D>>& p, ffi::Buffer<D> x, ffi::Buffer<D
 template <ffi::DataType D>
 ffi::Error Contact(ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w, ffi::Buffer<D> radius,
                    ffi::Buffer<D> mass, ffi::Buffer<D> hist, ffi::Buffer<D> whist, ffi::Buffer<ffi::S32> idx,
-                   ffi::ResultBuffer<D> force, ffi::ResultBuffer<D> torque, ffi::ResultBuffer<D> hist_out,
-                   ffi::ResultBuffer<D> whist_out, int64_t hertz, double k_n, double k_t, double damp,
-                   double e_star, double g_star, double dt, double friction, double wall_friction, double size_x,
-                   double size_y, double size_z, int64_t periodic, int64_t threads, ffi::ThreadPool pool) {
+                   ffi::Buffer<D> constants, ffi::ResultBuffer<D> force, ffi::ResultBuffer<D> torque,
+                   ffi::ResultBuffer<D> hist_out, ffi::ResultBuffer<D> whist_out, int64_t hertz, double dt,
+                   double size_x, double size_y, double size_z, int64_t periodic, int64_t threads,
+                   ffi::ThreadPool pool) {
   Problem<ffi::NativeType<D>> p;
-  ffi::Error err = setup<D>(p, x, v, w, radius, mass, hist, whist, idx, hertz, k_n, k_t, damp, e_star, g_star, dt,
-                            friction, wall_friction, size_x, size_y, size_z, periodic);
+  ffi::Error err = setup<D>(p, x, v, w, radius, mass, hist, whist, idx, constants, hertz, dt, size_x, size_y, size_z,
+                            periodic);
   if (err.failure()) return err;
   p.force = force->typed_data();
   p.torque = torque->typed_data();
@@ -389,16 +394,15 @@ ffi::Error Contact(ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w, ffi::Bu
 template <ffi::DataType D>
 ffi::Error ContactVjp(ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w, ffi::Buffer<D> radius,
                       ffi::Buffer<D> mass, ffi::Buffer<D> hist, ffi::Buffer<D> whist, ffi::Buffer<ffi::S32> idx,
-                      ffi::Buffer<D> force_b, ffi::Buffer<D> torque_b, ffi::Buffer<D> hist_out_b,
-                      ffi::Buffer<D> whist_out_b, ffi::ResultBuffer<D> x_b, ffi::ResultBuffer<D> v_b,
-                      ffi::ResultBuffer<D> w_b, ffi::ResultBuffer<D> hist_b, ffi::ResultBuffer<D> whist_b,
-                      ffi::ResultBuffer<D> radius_b, ffi::ResultBuffer<D> mass_b, int64_t hertz, double k_n,
-                      double k_t, double damp, double e_star, double g_star, double dt, double friction,
-                      double wall_friction, double size_x, double size_y, double size_z, int64_t periodic) {
+                      ffi::Buffer<D> constants, ffi::Buffer<D> force_b, ffi::Buffer<D> torque_b,
+                      ffi::Buffer<D> hist_out_b, ffi::Buffer<D> whist_out_b, ffi::ResultBuffer<D> x_b,
+                      ffi::ResultBuffer<D> v_b, ffi::ResultBuffer<D> w_b, ffi::ResultBuffer<D> hist_b,
+                      ffi::ResultBuffer<D> whist_b, ffi::ResultBuffer<D> radius_b, ffi::ResultBuffer<D> mass_b,
+                      int64_t hertz, double dt, double size_x, double size_y, double size_z, int64_t periodic) {
   using T = ffi::NativeType<D>;
   Problem<T> p;
-  ffi::Error err = setup<D>(p, x, v, w, radius, mass, hist, whist, idx, hertz, k_n, k_t, damp, e_star, g_star, dt,
-                            friction, wall_friction, size_x, size_y, size_z, periodic);
+  ffi::Error err = setup<D>(p, x, v, w, radius, mass, hist, whist, idx, constants, hertz, dt, size_x, size_y, size_z,
+                            periodic);
   if (err.failure()) return err;
   Adjoint<T> g{force_b.typed_data(), torque_b.typed_data(), hist_out_b.typed_data(), whist_out_b.typed_data(),
                x_b->typed_data(), v_b->typed_data(), w_b->typed_data(), hist_b->typed_data(),
@@ -422,20 +426,14 @@ ffi::Error ContactVjp(ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w, ffi:
       .Arg<ffi::Buffer<D>>()  \
       .Arg<ffi::Buffer<D>>()  \
       .Arg<ffi::Buffer<D>>()  \
-      .Arg<ffi::Buffer<ffi::S32>>()
+      .Arg<ffi::Buffer<ffi::S32>>()  \
+      .Arg<ffi::Buffer<D>>()
 
 #define CFDDEM_FOUR(D) .Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>()
 
 #define CFDDEM_LAW_ATTRS  \
       .Attr<int64_t>("hertz")  \
-      .Attr<double>("k_n")  \
-      .Attr<double>("k_t")  \
-      .Attr<double>("damp")  \
-      .Attr<double>("e_star")  \
-      .Attr<double>("g_star")  \
       .Attr<double>("dt")  \
-      .Attr<double>("friction")  \
-      .Attr<double>("wall_friction")  \
       .Attr<double>("size_x")  \
       .Attr<double>("size_y")  \
       .Attr<double>("size_z")  \

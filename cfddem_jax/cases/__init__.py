@@ -209,7 +209,7 @@ def _single_sphere() -> Config:
 
 
 def _single_sphere_summary(cfg: Config, final, frames) -> dict:
-    from ..exchange import terminal_velocity
+    from ..setup import terminal_velocity
 
     v = np.asarray(final.particles.velocity)[0]
     speed = float(np.linalg.norm(v))
@@ -260,7 +260,7 @@ def hindered_settling_measurement(cfg: Config, frames) -> dict:
     (t >= 2.5 u_t0 / g', g' = g (1 - rho_f / rho_p)) and while the zone is at least 0.1 H0
     thick. The voidage is the fluid's eps averaged over the zone's cells in the same frames.
     """
-    from ..exchange import terminal_velocity
+    from ..setup import terminal_velocity
 
     z = np.asarray(frames.position)[:, :, 2]
     vz = np.asarray(frames.velocity)[:, :, 2]
@@ -289,7 +289,7 @@ def hindered_settling_measurement(cfg: Config, frames) -> dict:
 
 
 def _hindered_settling_summary(cfg: Config, final, frames) -> dict:
-    from ..exchange import settling_velocity, terminal_velocity
+    from ..setup import settling_velocity, terminal_velocity
 
     out = hindered_settling_measurement(cfg, frames)
     u0 = terminal_velocity(cfg)
@@ -376,7 +376,8 @@ def _packed_bed(pressure_difference=1.5, voidage=0.524, packing="relaxed") -> Co
 
 def _bed_summary(cfg: Config, final, bed_cells, pressure_drop) -> dict:
     """Ergun and Kozeny–Carman beside the measured flow through the cells ``bed_cells`` (z slice)."""
-    from ..fluid import face_voidage, layout
+    from ..fluid import face_voidage
+    from ..setup import layout
 
     lay = layout(cfg)
     eps = np.asarray(final.fluid.eps)
@@ -403,7 +404,7 @@ def _bed_summary(cfg: Config, final, bed_cells, pressure_drop) -> dict:
 
 def packed_solid_fraction(cfg: Config, final) -> float:
     """Volume of the spheres over the volume of the region they were packed in."""
-    from ..dem import sphere_volume
+    from ..drag import sphere_volume
 
     region = cfg.particles.region or ((0.0, 0.0, 0.0), cfg.domain.size)
     volume = float(np.prod(np.subtract(region[1], region[0])))
