@@ -1,4 +1,4 @@
-"""The ``cfddem`` command: ``cases``, ``run``, ``info``, ``plot``, ``reference``, ``validate``, ``bench``.
+"""The ``cfddem`` command: ``cases``, ``run``, ``sweep``, ``info``, ``plot``, ``reference``, ``validate``, ``bench``.
 
 Errors in what the user asked for print one line on stderr
 (``cfddem: error: KEY = VALUE: allowed range``) and exit with status 2; a
@@ -31,6 +31,19 @@ def _parser():
     run.add_argument("--json", action="store_true", help="print the summary as JSON on the last stdout line")
     run.add_argument("--force", action="store_true", help="replace an existing output file")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    sweep = sub.add_parser("sweep", help="run a case for every combination of values as one batched ensemble")
+    sweep.add_argument("case", help="built-in case")
+    sweep.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=V1,V2,...",
+                       help="values of a traced constant to sweep (or one value for all members); repeatable: "
+                            "the members are the cross product")
+    sweep.add_argument("--replicas", type=int, default=1, metavar="R",
+                       help="R members per combination with particles.seed = seed, seed+1, ... (default 1)")
+    sweep.add_argument("--out", default="cfddem-sweep", metavar="DIR",
+                       help="folder for member-NNN.h5/.xdmf and summary.json (default: cfddem-sweep)")
+    sweep.add_argument("--t-end", type=float, default=None, help="end time in seconds")
+    sweep.add_argument("--json", action="store_true", help="print the summaries as JSON on the last stdout line")
+    sweep.add_argument("--force", action="store_true", help="replace earlier results in DIR")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
     info = sub.add_parser("info", help="describe an output file")
     info.add_argument("file")
     plot = sub.add_parser("plot", help="side view of the particles over the fluid (PNG), or a movie")
@@ -113,7 +126,7 @@ def _prepare(args):
     from . import cases
     from .config import ConfigError, with_updates
     from .io import OutputError, Writer, read_config, restore_state
-    from .step import init
+    from .setup import init
 
     if args.restart is None:
         name = args.case or cases.DEFAULT
@@ -158,7 +171,8 @@ def cmd_run(args) -> int:
     import jax
     from tqdm import tqdm
 
-    from .step import SimulationError, advance_chunk, check, frame_of, make_step
+    from .setup import make_step
+    from .step import SimulationError, advance_chunk, check, frame_of
 
     step = make_step(cfg)
     frames = [frame_of(state)]
@@ -202,6 +216,162 @@ def cmd_run(args) -> int:
         for key, value in summary.items():
             print(f"  {key}: {value}")
     return 0
+
+
+def _split_values(text: str):
+    """``"0.01,0.02"`` -> ["0.01", "0.02"]; commas inside parentheses belong to a tuple value."""
+    out, depth, current = [], 0, ""
+    for ch in text:
+        depth += ch in "([" and 1 or (-1 if ch in ")]" else 0)
+        if ch == "," and depth == 0:
+            out.append(current.strip())
+            current = ""
+        else:
+            current += ch
+    out.append(current.strip())
+    return [v for v in out if v]
+
+
+def _sweep_members(args):
+    """(fixed updates, [{key: value} per member]) from --set KEY=V1,V2 and --replicas."""
+    import itertools
+
+    fixed, swept = [], []
+    for item in args.sets:
+        if "=" not in item:
+            raise _UsageError(f"--set {item!r}: expected KEY=V1,V2,..., e.g. --set fluid.mu=0.01,0.02")
+        key, text = (part.strip() for part in item.split("=", 1))
+        values = _split_values(text)
+        if not values:
+            raise _UsageError(f"--set {item!r}: no values")
+        if len(values) == 1:
+            fixed.append((key, values[0]))
+        else:
+            swept.append((key, values))
+    if args.replicas < 1:
+        raise _UsageError(f"--replicas {args.replicas}: must be >= 1")
+    members = [dict(zip([k for k, _ in swept], combo)) for combo in itertools.product(*[v for _, v in swept])]
+    if args.replicas > 1:
+        members = [{**m, "particles.seed": str(r)} for m in members for r in range(args.replicas)]
+    if args.t_end is not None:
+        fixed.append(("time.t_end", args.t_end))
+    return fixed, members
+
+
+def _check_sweep_folder(folder: str, force: bool):
+    from .io import OutputError
+
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise OutputError(f"--out {folder} is a file, not a folder")
+    earlier = [f for f in os.listdir(folder) if f.endswith((".h5", ".xdmf", ".json"))] if os.path.isdir(folder) else []
+    if earlier and not force:
+        raise OutputError(f"--out {folder} already holds results ({earlier[0]}, ...); pass --force to replace "
+                          f"them or --out to write elsewhere")
+    parent = os.path.dirname(os.path.abspath(folder))
+    if not os.path.isdir(parent):
+        raise OutputError(f"--out {folder}: the folder {parent} does not exist")
+    os.makedirs(folder, exist_ok=True)
+    if not os.access(folder, os.W_OK):
+        raise OutputError(f"--out {folder}: the folder cannot be written")
+
+
+def cmd_sweep(args) -> int:
+    from . import cases
+    from .config import ConfigError, with_updates
+    from .io import OutputError
+
+    wall0 = time.perf_counter()
+    try:
+        fixed, members = _sweep_members(args)
+        params_, fixed = cases.split_parameters(args.case, fixed)
+        base = with_updates(cases.get(args.case, params_), fixed)
+        configs = [with_updates(base, m) for m in members]
+        _check_sweep_folder(args.out, args.force)
+    except (ConfigError, OutputError, _UsageError, KeyError) as err:
+        return _fail(str(err).strip("'\""))
+
+    import jax
+    import numpy as np
+    from tqdm import tqdm
+
+    from .io import Writer
+    from .setup import ensemble, make_step
+    from .step import SimulationError, advance_chunk, check, frame_of, member_mesh
+
+    try:
+        state, params = ensemble(base, members)
+    except ConfigError as err:
+        return _fail(str(err))
+    step = make_step(base)
+    n_members = len(members)
+    devices = int(member_mesh(n_members).devices.size)
+    paths = [os.path.join(args.out, f"member-{m:03d}.h5") for m in range(n_members)]
+
+    def member(tree, m):
+        return jax.tree_util.tree_map(lambda x: np.asarray(x)[m], jax.device_get(tree))
+
+    writers = [Writer(p, c, member(state, m), force=args.force) for m, (p, c) in enumerate(zip(paths, configs))]
+    frames = [frame_of(state)]
+    for m, w in enumerate(writers):
+        w.append(member(state, m))
+    bar = tqdm(total=base.n_steps, unit="step", file=sys.stderr, disable=args.quiet, dynamic_ncols=True,
+               desc=f"{base.name} x{n_members} on {devices} device{'s' if devices > 1 else ''} (compiling)")
+    chunk_s = []
+    try:
+        for n in _chunks(base.n_steps, base.save_every):
+            t0 = time.perf_counter()
+            state = advance_chunk(step, state, params, n)
+            host = jax.device_get(state)
+            chunk_s.append(time.perf_counter() - t0)
+            for m, w in enumerate(writers):
+                w.append(member(host, m))
+            check(state, base)
+            frames.append(frame_of(state))
+            bar.set_description(f"{base.name} x{n_members} on {devices} device{'s' if devices > 1 else ''}")
+            bar.update(n)
+    except (SimulationError, KeyboardInterrupt) as err:
+        bar.close()
+        for w in writers:
+            w.close(complete=False)
+        stopped = isinstance(err, SimulationError)
+        print(f"cfddem: {'stopped: ' + str(err) if stopped else 'interrupted'}; {writers[0].frames} frames of each "
+              f"member kept in {args.out}", file=sys.stderr)
+        return 1 if stopped else 130
+    bar.close()
+    for w in writers:
+        w.close(complete=True)
+    wall = time.perf_counter() - wall0
+    stacked = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs], axis=1), *frames)
+    host = jax.device_get(state)
+    out = []
+    for m, (cfg, path) in enumerate(zip(configs, paths)):
+        summary = cases.summarize(cfg, member(host, m), member(stacked, m))
+        summary["output"] = path
+        out.append({"set": {k: _number(v) for k, v in members[m].items()}, "summary": _jsonable(summary)})
+    later = sorted(chunk_s[1:])
+    compile_s = chunk_s[0] - (later[len(later) // 2] * _chunks(base.n_steps, base.save_every)[0] / base.save_every
+                              if later else 0.0)
+    result = {"members": out, "devices": devices, "compile_s": max(compile_s, 0.0), "wall_s": wall}
+    with open(os.path.join(args.out, "summary.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    print(f"ran {n_members} members of {base.name} on {devices} device(s) in {wall:.1f} s wall; results in "
+          f"{args.out}/ (member-NNN.h5, summary.json)")
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for item in out:
+            print(f"  {item['set']}: " + ", ".join(f"{k}={v:.6g}" for k, v in item["summary"].items()
+                                                   if isinstance(v, float)))
+    return 0
+
+
+def _number(text):
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except (TypeError, ValueError):
+            continue
+    return text
 
 
 def _jsonable(obj):
@@ -334,7 +504,7 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    handler = {"cases": cmd_cases, "run": cmd_run, "info": cmd_info, "plot": cmd_plot,
+    handler = {"cases": cmd_cases, "run": cmd_run, "sweep": cmd_sweep, "info": cmd_info, "plot": cmd_plot,
                "reference": cmd_reference, "validate": cmd_validate, "bench": cmd_bench}[args.command]
     return handler(args)
 
