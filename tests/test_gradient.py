@@ -57,9 +57,9 @@ def test_grad_wrt_a_matches_central_difference(velocity):
 def test_all_drag_constant_gradients_finite_at_zero_slip():
     state, params = cd.init(_config((0.0, 0.0, 0.0)))
     grad = _functions()[1](params, state)
-    leaves = jax.tree_util.tree_leaves(grad)
+    leaves = jax.tree_util.tree_leaves(grad.drag)
     assert len(leaves) == 5
-    assert all(np.isfinite(float(x)) for x in leaves)
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(grad))
     assert float(grad.drag.e) != 0.0  # C_D's Stokes-regime constant acts from the first substep
 
 
@@ -74,8 +74,10 @@ def test_checkpointing_every_fluid_step_gives_the_same_gradient():
         final, _ = cd.rollout(step, state, p, n_steps=N_STEPS, save_every=5, checkpoint_steps=checkpoint_steps)
         return jnp.mean(final.position[:, 2])
 
-    stored = jax.tree_util.tree_leaves(jax.jit(jax.grad(lambda p: loss(p, False)))(params))
-    recomputed = jax.tree_util.tree_leaves(jax.jit(jax.grad(lambda p: loss(p, True)))(params))
-    assert any(float(x) != 0.0 for x in stored)
-    for a, b in zip(recomputed, stored):
-        assert float(a) == pytest.approx(float(b), rel=1e-10, abs=1e-300)
+    def flat(g):
+        return np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(g)])
+
+    stored = flat(jax.jit(jax.grad(lambda p: loss(p, False)))(params))
+    recomputed = flat(jax.jit(jax.grad(lambda p: loss(p, True)))(params))
+    assert (stored != 0.0).any()
+    np.testing.assert_allclose(recomputed, stored, rtol=1e-10, atol=1e-300)
