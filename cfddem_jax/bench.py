@@ -211,13 +211,18 @@ def value_and_grad_times(fn, arg, repeats: int):
     return compile_s, {k: statistics.median(v) for k, v in times.items()}
 
 
-def grad(substeps: int = 1000, particles: Optional[int] = None, repeats: int = 3, precision: str = "float32") -> dict:
+def grad(substeps: int = 1000, particles: Optional[int] = None, repeats: int = 3, precision: str = "float32",
+         wrt: str = "drag") -> dict:
     """Time of value + gradient over value for a coupled rollout of ``substeps`` DEM substeps.
 
     The rollout: the ``small-cloud`` case (150 spheres settling in water, two-way coupled),
     ``substeps // 50`` fluid steps of 50 DEM substeps; the value is the cloud's mean height at
-    the end, the gradient is with respect to all five drag constants.
+    the end, the gradient is with respect to the five drag constants (``wrt="drag"``, what the
+    calibration needs) or every constant of the params (``wrt="all"``: the contact constants'
+    derivative then also runs the JAX version of the contact law backwards, see native.py).
     """
+    import dataclasses
+
     import jax.numpy as jnp
 
     from . import cases
@@ -238,10 +243,16 @@ def grad(substeps: int = 1000, particles: Optional[int] = None, repeats: int = 3
         final, _ = rollout(step, state, p, n_steps=n_steps, save_every=1)
         return jnp.mean(final.particles.position[:, 2])
 
-    compile_s, medians = value_and_grad_times(height, params, repeats)
+    if wrt == "drag":
+        compile_s, medians = value_and_grad_times(lambda law: height(dataclasses.replace(params, drag=law)),
+                                                  params.drag, repeats)
+    elif wrt == "all":
+        compile_s, medians = value_and_grad_times(height, params, repeats)
+    else:
+        raise ValueError(f"--wrt {wrt}: must be drag or all")
     v, vg = medians["value"], medians["value_and_grad"]
     return dict(bench="grad", particles=int(state.particles.position.shape[0]),
                 substeps=n_steps * cfg.coupling.substeps,
                 value_s=v, value_and_grad_s=vg, ratio=vg / v, compile_value_s=compile_s["value"],
-                compile_value_and_grad_s=compile_s["value_and_grad"], repeats=repeats, precision=precision,
+                compile_value_and_grad_s=compile_s["value_and_grad"], repeats=repeats, precision=precision, wrt=wrt,
                 **machine())
