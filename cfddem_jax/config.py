@@ -1,10 +1,10 @@
 """Configuration: frozen dataclasses, validated once at the edge.
 
 Everything that changes array shapes or control flow (grid, boundary types,
-particle count, substeps, contact model, drag law) lives here and is closed
-over by :func:`cfddem_jax.step.make_step`. Everything a gradient may flow
-through (the drag constants) is copied into the traced ``Params`` pytree by
-:func:`cfddem_jax.init`.
+particle count, substeps, contact model, drag law) becomes the hashable
+``Static`` part that :func:`cfddem_jax.make_step` compiles; every physical
+constant (``PHYSICAL`` below lists them with their ranges) becomes the traced
+``Params`` pytree made by :func:`cfddem_jax.init` (see :mod:`cfddem_jax.setup`).
 
 All quantities are SI: metres, seconds, kilograms, pascals.
 

@@ -1,4 +1,4 @@
-"""Fluid–particle exchange: deposition, interpolation, drag laws, coupling forces.
+"""Fluid–particle exchange: deposition, interpolation, the suspension force balance.
 
 One cell-centred kernel serves both directions. ``deposit`` spreads a
 per-particle quantity onto cells with weights w_ic (sum_c w_ic = 1);

@@ -21,7 +21,7 @@ Every term is in flux form, so in a periodic box the fluid momentum changes
 only by the body force, the particle source and the pressure term, which
 :mod:`cfddem_jax.step` balances exactly with the particles.
 
-The geometry (cell centres, spacing) comes from ``jax_cfd.base.grids.Grid``;
+The cell centres come from ``jax_cfd.base.grids.Grid`` (``setup.cell_centres``);
 the operators are written here because jax-cfd has neither a
 variable-coefficient projection nor wall-bounded limiter advection
 (see docs/design.md).
