@@ -195,17 +195,31 @@ def _neighbour_fn(sides: tuple, cutoff: float, skin: float, capacity_multiplier:
         capacity_multiplier=capacity_multiplier, format=partition.Dense)
 
 
+_CELL_LIST_FNS: dict = {}
+
+
+def _shared_cell_list_fn(nbrs):
+    """The list with the cell-list functions of every earlier list of its settings.
+
+    jax-md makes new (equivalent) cell-list functions at each allocation; they are static fields
+    of the list's pytree, so without this every ``init`` would give a new tree structure and a new
+    compilation of the same step.
+    """
+    key = (nbrs.update_fn, nbrs.cell_size if nbrs.cell_size is None else float(nbrs.cell_size))
+    return dataclasses.replace(nbrs, cell_list_fn=_CELL_LIST_FNS.setdefault(key, nbrs.cell_list_fn))
+
+
 def allocate_neighbours(box: Box, position, extra_capacity: int = 0, capacity_multiplier: float = 1.5):
     """A jax-md dense neighbour list (outside jit); None for fewer than two particles."""
     if position.shape[0] < 2:
         return None
     nf = _neighbour_fn(box.sides(), box.cutoff, box.skin, capacity_multiplier)
-    return nf.allocate(position, extra_capacity=extra_capacity)
+    return _shared_cell_list_fn(nf.allocate(position, extra_capacity=extra_capacity))
 
 
 def reallocate_neighbours(nbrs, position, extra_capacity: int):
     """A new list from an existing one's own settings (outside jit), ``extra_capacity`` more slots."""
-    return nbrs.update_fn(position, None, extra_capacity=extra_capacity)
+    return _shared_cell_list_fn(nbrs.update_fn(position, None, extra_capacity=extra_capacity))
 
 
 def neighbour_capacity(nbrs) -> int:

@@ -394,10 +394,7 @@ def common_capacity(states):
         n = nb.idx.shape[0]
         idx = jnp.concatenate([nb.idx, jnp.full((n, pad), n, nb.idx.dtype)], axis=1)
         hist = jnp.concatenate([ps.history, jnp.zeros((n, pad, 3), ps.history.dtype)], axis=1)
-        # Every member's list was allocated on its own, each with its own (equal) cell-list
-        # functions: take the first's so that the lists stack into one pytree.
-        nb = dataclasses.replace(nb, idx=idx, max_occupancy=k, cell_list_capacity=cells,
-                                 cell_list_fn=lists[0].cell_list_fn)
+        nb = dataclasses.replace(nb, idx=idx, max_occupancy=k, cell_list_capacity=cells)
         out.append(dataclasses.replace(s, neighbors=nb, particles=dataclasses.replace(ps, history=hist)))
     return out
 

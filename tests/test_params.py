@@ -144,6 +144,7 @@ def test_new_params_do_not_recompile():
     step(state, params)
     other = cd.with_params(params, {"fluid.mu": 0.002, "contact.friction": 0.3, "contact.stiffness": 2e4,
                                     "particles.rho": 2600.0, "drag.a": 3.5, "gravity": (0.0, 0.0, -9.0)})
+    state, _ = cd.init(cfg)  # a new initial state of the same shapes needs nothing new either
     handler = _Compiles()
     logger = logging.getLogger("jax")
     logger.addHandler(handler)
