@@ -32,7 +32,7 @@ def main():
     v, vg = medians["value"], medians["value_and_grad"]
     result = dict(value_s=v, value_and_grad_s=vg, ratio=vg / v, repeats=args.repeats,
                   compile_value_s=compile_s["value"], compile_value_and_grad_s=compile_s["value_and_grad"],
-                  rows=len(rows), spheres=[int(s.particles.position.shape[0]) for s in prob.states],
+                  rows=len(rows), spheres=prob.spheres,
                   substeps_per_row=prob.configs[0].n_steps * prob.configs[0].coupling.substeps,
                   **machine())
     print(f"loss alone {v:.3f} s, loss + gradient {vg:.3f} s (medians of {args.repeats}): ratio {vg / v:.2f}")

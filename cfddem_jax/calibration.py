@@ -64,7 +64,10 @@ class DataRow:
 class SettlingBox:
     """Size and timing of each row's periodic box.
 
-    ``cells`` per side of ``cell_diameters`` particle diameters each; ``relaxation_times`` sets
+    ``spheres`` per box (every row: the rows then have one shape and run as one batched program),
+    so the cube's side follows from the row's voidage, L = (spheres V / (1 - eps))^(1/3): with 64
+    spheres, 4.4 diameters at eps = 0.6 and 6.9 at eps = 0.9; ``cells`` per side (2: cells of 2.2-3.5
+    diameters). ``relaxation_times`` sets
     the simulated time in units of u_ref / g' (u_ref the single-sphere terminal velocity with the
     default constants, g' = g (1 - rho_f / rho_p)), split into ``steps`` fluid steps of
     ``substeps`` DEM substeps, saved every ``save_every`` steps; the measurement averages the
@@ -74,8 +77,8 @@ class SettlingBox:
     (a NaN after it has converged to round-off), seen with 24 spheres at eps = 0.9.
     """
 
+    spheres: int = 64
     cells: int = 2
-    cell_diameters: float = 2.5
     relaxation_times: float = 8.0
     steps: int = 20
     substeps: int = 10
@@ -190,10 +193,7 @@ def row_config(row: DataRow, drag: DragConfig = DragConfig(), box: SettlingBox =
     from .config import contact_time
     from .drag import sphere_volume
 
-    d = 2.0 * row.radius
-    side_guess = box.cells * box.cell_diameters * d
-    count = max(1, round((1.0 - row.voidage) * side_guess**3 / sphere_volume(row.radius)))
-    side = (count * sphere_volume(row.radius) / (1.0 - row.voidage)) ** (1.0 / 3.0)  # exact voidage
+    side = (box.spheres * sphere_volume(row.radius) / (1.0 - row.voidage)) ** (1.0 / 3.0)  # exact voidage
     rho_mix = row.voidage * row.rho_f + (1.0 - row.voidage) * row.rho_p
     g_reduced = GRAVITY * (1.0 - row.rho_f / row.rho_p)
     t_end = box.relaxation_times * _reference_velocity(row) / g_reduced
@@ -219,8 +219,51 @@ def row_config(row: DataRow, drag: DragConfig = DragConfig(), box: SettlingBox =
     return validate(dataclasses.replace(cfg, contact=dataclasses.replace(cfg.contact, stiffness=k)))
 
 
-def settling_speed(cfg: Config, frames, start: int):
-    """Mean settling speed (m/s, positive down) relative to the zero-volume-flux frame, traced.
+@dataclass(frozen=True)
+class Units:
+    """A row's units: length ``L`` (m, the box side), time ``tau`` (s, the fluid step) and mass ``M``
+    (kg, rho_f L^3). In them every row's box is the unit cube stepped with dt = 1: one static part
+    for all rows, the rows' physics in the traced constants (and the radius, in the state)."""
+
+    L: float
+    tau: float
+    M: float
+
+    @property
+    def velocity(self) -> float:
+        return self.L / self.tau
+
+
+def dimensionless(cfg: Config):
+    """``cfg`` (a row's validated box) in its own units: ``(config, Units)``.
+
+    The box is the unit cube, dt = 1, rho_f = 1; the radius, the densities' ratio, mu, gravity, the
+    imposed pressure difference and the contact stiffness become dimensionless numbers. The
+    dynamics are the same (every term of the equations scales consistently), so speeds measured
+    in it times ``Units.velocity`` are the row's in m/s (tests/test_calibration.py checks a row
+    both ways).
+    """
+    L, tau = cfg.domain.size[0], cfg.time.dt
+    M = cfg.fluid.rho * L**3
+    pressure = M / (L * tau**2)
+    scaled = dataclasses.replace(
+        cfg,
+        domain=dataclasses.replace(cfg.domain, size=(1.0, 1.0, 1.0),
+                                   pressure_difference=cfg.domain.pressure_difference / pressure),
+        fluid=dataclasses.replace(cfg.fluid, rho=1.0, mu=cfg.fluid.mu * L * tau / M),
+        particles=dataclasses.replace(cfg.particles, radius=cfg.particles.radius / L,
+                                      rho=cfg.particles.rho / cfg.fluid.rho),
+        contact=dataclasses.replace(cfg.contact, stiffness=cfg.contact.stiffness * tau**2 / M, skin=None),
+        time=dataclasses.replace(cfg.time, dt=1.0, t_end=cfg.time.t_end / tau),
+        output=dataclasses.replace(cfg.output, interval=cfg.output.interval / tau),
+        gravity=tuple(g * tau**2 / L for g in cfg.gravity))
+    return validate(scaled), Units(L=L, tau=tau, M=M)
+
+
+def settling_speed(lay, radius, frames, start: int, box_volume=1.0):
+    """Mean settling speed (positive down, in the units of ``frames``) relative to the
+    zero-volume-flux frame, traced; ``lay``: the box's grid, ``radius``: (N,) of the state,
+    ``box_volume``: the box's volume (1 for a row in its own units).
 
     Per frame u = -(v_p - j): v_p the volume-weighted mean particle velocity, j the total
     volume flux per area (fluid: mean of eps u over the z faces; particles: sum V v / V_box);
@@ -231,15 +274,11 @@ def settling_speed(cfg: Config, frames, start: int):
 
     from .drag import sphere_volume
     from .fluid import face_voidage
-    from .setup import layout
 
-    lay = layout(cfg)
-    volume = sphere_volume(jnp.asarray(cfg.particles.radius, frames.velocity.dtype))
-    n = frames.velocity.shape[1]
-    v_p = jnp.mean(frames.velocity[:, :, 2], axis=1)
-    box = math.prod(cfg.domain.size)
+    volume = sphere_volume(radius)
+    v_p = jnp.sum(volume * frames.velocity[:, :, 2], axis=1) / jnp.sum(volume)
     fluid_flux = jax.vmap(lambda eps, uz: jnp.mean(face_voidage(lay, eps)[2] * uz))(frames.eps, frames.u[2])
-    j = fluid_flux + n * volume * v_p / box
+    j = fluid_flux + jnp.sum(volume) * v_p / box_volume
     return -jnp.mean((v_p - j)[start:])
 
 
@@ -258,16 +297,23 @@ def _to_law(values: Dict[str, float], dtype):
 
 @dataclass
 class Problem:
-    """Rows, their configurations and initial states, and which constants are fitted."""
+    """Rows, their configurations, and the batched simulation of all of them.
+
+    ``configs``: each row's box in SI (validated); ``scaled``: the same in the row's own units
+    (:func:`dimensionless`), which share one static part, so ``state`` and ``params`` hold every
+    row along a leading axis and one compiled rollout runs them all; ``units``: each row's.
+    """
 
     rows: Tuple[DataRow, ...]
     fit: Tuple[str, ...]
     fixed: Dict[str, float]
     box: SettlingBox
     configs: List[Config]
-    steps: list
-    states: list
-    params: list  # each row's own constants (fluid, particles, contacts); the drag law is replaced
+    scaled: List[Config]
+    units: List[Units]
+    step: object
+    state: object
+    params: object
 
     @property
     def dtype(self):
@@ -275,13 +321,21 @@ class Problem:
 
         return dtype_of(self.configs[0])
 
+    @property
+    def spheres(self) -> List[int]:
+        return [int(self.state.particles.position.shape[1])] * len(self.rows)
+
 
 def problem(rows: Sequence[DataRow], fit: Sequence[str] = ("a", "b"), init: Optional[Dict[str, float]] = None,
             box: SettlingBox = SettlingBox()) -> Problem:
     """Set up the rows' simulations; ``init`` gives starting (fitted) or held (others) constants."""
+    import jax
+    import jax.numpy as jnp
+
     from .config import ConfigError
     from .setup import init as init_state
-    from .setup import make_step
+    from .setup import static_of
+    from .step import Step, common_capacity
 
     for name in fit:
         if name not in CONSTANTS:
@@ -294,29 +348,37 @@ def problem(rows: Sequence[DataRow], fit: Sequence[str] = ("a", "b"), init: Opti
             raise ConfigError(f"drag.{k}", v, "must be positive (the constants are fitted as logarithms)")
         values[k] = float(v)
     configs = [row_config(r, DragConfig(**values), box) for r in rows]
-    states, steps, params = [], [], []
-    for cfg in configs:
-        state, p = init_state(cfg, capacity=24)
-        states.append(state)
-        params.append(p)
-        steps.append(make_step(cfg))
-    return Problem(tuple(rows), tuple(fit), values, box, configs, steps, states, params)
+    scaled, units = zip(*(dimensionless(c) for c in configs))
+    # One static part: the neighbour list of the largest spheres (in box units) and the skin of the smallest.
+    statics = [static_of(c) for c in scaled]
+    widest = max(statics, key=lambda s: s.box.cutoff)
+    static = dataclasses.replace(widest, box=dataclasses.replace(widest.box, skin=min(s.box.skin for s in statics)))
+    pairs = [init_state(c, capacity=24, static=static) for c in scaled]
+    states = common_capacity([s for s, _ in pairs])
+    state = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+    params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[p for _, p in pairs])
+    return Problem(tuple(rows), tuple(fit), values, box, configs, list(scaled), list(units), Step(static), state,
+                   params)
 
 
 def simulate(prob: Problem, law):
-    """Simulated settling speeds of every row with the drag ``law`` (traced; one rollout per row)
-    and their final states."""
+    """Simulated settling speeds (m/s) of every row with the drag ``law`` (traced; one batched
+    rollout of all rows) and the final (batched) state."""
+    import jax
     import jax.numpy as jnp
 
     from .step import rollout
 
-    speeds, finals = [], []
-    for cfg, step, state, params in zip(prob.configs, prob.steps, prob.states, prob.params):
-        params = dataclasses.replace(params, drag=law)
-        final, frames = rollout(step, state, params, n_steps=cfg.n_steps, save_every=cfg.save_every)
-        speeds.append(settling_speed(cfg, frames, start=frames.time.shape[0] // 2))
-        finals.append(final)
-    return jnp.stack(speeds), finals
+    n = len(prob.rows)
+    batched_law = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,)), law)
+    params = dataclasses.replace(prob.params, drag=batched_law)
+    cfg = prob.scaled[0]
+    final, frames = rollout(prob.step, prob.state, params, n_steps=cfg.n_steps, save_every=cfg.save_every)
+    start = cfg.n_steps // cfg.save_every // 2
+    speeds = jax.vmap(lambda r, f: settling_speed(prob.step.static.layout, r, f, start))(
+        prob.state.particles.radius, frames)
+    velocity = jnp.asarray([u.velocity for u in prob.units], speeds.dtype)
+    return speeds * velocity, final
 
 
 def loss_function(prob: Problem) -> Callable:
@@ -330,9 +392,9 @@ def loss_function(prob: Problem) -> Callable:
         values = dict(prob.fixed)
         for k, name in enumerate(prob.fit):
             values[name] = jnp.exp(theta[k])
-        speeds, finals = simulate(prob, _to_law(values, prob.dtype))
+        speeds, final = simulate(prob, _to_law(values, prob.dtype))
         err = (speeds - measured) / measured
-        return jnp.sum(weight * err**2) / jnp.sum(weight), (speeds, [f.diagnostics for f in finals])
+        return jnp.sum(weight * err**2) / jnp.sum(weight), (speeds, final.diagnostics)
 
     return loss
 
@@ -344,14 +406,23 @@ def theta_of(prob: Problem):
 
 
 def check_runs(prob: Problem, diagnostics) -> None:
-    """Raise SimulationError if any row's rollout failed a runtime check."""
-    import jax
+    """Raise SimulationError if any row's rollout failed a runtime check (the message names the row)."""
+    import jax.numpy as jnp
 
-    from .step import check
+    from .step import SimulationError, check
 
-    for cfg, state, diag in zip(prob.configs, prob.states, diagnostics):
-        check(dataclasses.replace(state, diagnostics=diag, time=jax.numpy.asarray(cfg.time.t_end),
-                                  steps=jax.numpy.asarray(cfg.n_steps)))
+    cfg = prob.scaled[0]
+    n = len(prob.rows)
+    final = dataclasses.replace(prob.state, diagnostics=diagnostics, time=jnp.full((n,), float(cfg.time.t_end)),
+                                steps=jnp.full((n,), cfg.n_steps))
+    try:
+        check(final)
+    except SimulationError as err:
+        text = str(err)
+        if text.startswith("member "):
+            m = int(text.split(":")[0].split()[1])
+            text = f"data row {m + 1} (voidage {prob.rows[m].voidage:g}): " + text.split(": ", 1)[1]
+        raise SimulationError(text) from None
 
 
 # ---------------------------------------------------------------------------
@@ -529,6 +600,6 @@ def synthesize(rows: Sequence[DataRow], values: Dict[str, float], box: SettlingB
     import jax
 
     prob = problem(rows, fit=(), init=values, box=box)
-    speeds, finals = jax.jit(lambda law: simulate(prob, law))(_to_law(prob.fixed, prob.dtype))
-    check_runs(prob, [f.diagnostics for f in finals])
+    speeds, final = jax.jit(lambda law: simulate(prob, law))(_to_law(prob.fixed, prob.dtype))
+    check_runs(prob, final.diagnostics)
     return tuple(dataclasses.replace(r, settling_velocity=float(s)) for r, s in zip(rows, np.asarray(speeds)))

@@ -302,15 +302,16 @@ def initial_velocity(cfg: Config, dtype):
     return tuple(u)
 
 
-def initial_particles_state(cfg: Config, dtype, capacity: Optional[int] = None):
-    """Particle state and neighbour list (outside jit). ``capacity`` forces a larger list."""
+def initial_particles_state(cfg: Config, dtype, capacity: Optional[int] = None, b: Optional[dem.Box] = None):
+    """Particle state and neighbour list (outside jit). ``capacity`` forces a larger list; ``b``
+    replaces the configuration's DEM box (its neighbour cutoff and skin)."""
     pos, vel, rad = initial_particles(cfg)
     n = len(pos)
     position = jnp.asarray(pos, dtype)
     radius = jnp.asarray(rad, dtype)
     nbrs = None
     if n >= 2 and not cfg.particles.fixed:  # a fixed bed needs no contact search
-        b = box(cfg)
+        b = b or box(cfg)
         nbrs = dem.allocate_neighbours(b, position)
         if capacity is not None and capacity > dem.neighbour_capacity(nbrs):
             nbrs = dem.allocate_neighbours(b, position, extra_capacity=capacity - dem.neighbour_capacity(nbrs))
@@ -347,13 +348,19 @@ def _fields_and_forces(s: Static, ps: ParticleState, nbrs, u, p, params: Params)
     return fl, ps
 
 
-def init(cfg: Config, capacity: Optional[int] = None):
-    """Initial ``(state, params)`` for a validated configuration (runs outside jit)."""
+def init(cfg: Config, capacity: Optional[int] = None, static: Optional[Static] = None):
+    """Initial ``(state, params)`` for a validated configuration (runs outside jit).
+
+    ``capacity``: neighbour slots per particle at least; ``static``: the static part to build the
+    state for instead of the configuration's own (members of one batch whose radii differ, and so
+    their neighbour cutoffs: they share the largest).
+    """
     validate(cfg)
     dtype = dtype_of(cfg)
-    ps, nbrs = initial_particles_state(cfg, dtype, capacity)
+    static = static or static_of(cfg)
+    ps, nbrs = initial_particles_state(cfg, dtype, capacity, static.box)
     params = params_of(cfg, dtype)
-    fl, ps = _fields_and_forces(static_of(cfg), ps, nbrs, initial_velocity(cfg, dtype), hydrostatic_pressure(cfg, dtype),
+    fl, ps = _fields_and_forces(static, ps, nbrs, initial_velocity(cfg, dtype), hydrostatic_pressure(cfg, dtype),
                                 params)
     diag = Diagnostics(max_cfl=jnp.zeros((), dtype), eps_clamped=jnp.zeros((), jnp.int32),
                        nonfinite=jnp.zeros((), bool), escaped=jnp.zeros((), bool), overflow=jnp.zeros((), bool),

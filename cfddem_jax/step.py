@@ -456,19 +456,32 @@ def _put_members(tree):
     return jax.tree_util.tree_map(put, tree)
 
 
+def over_members(fn):
+    """``fn(state, params)`` over a leading member axis, as one compiled body.
+
+    On the CPU the members run one after another (``lax.map``): under ``vmap`` the step's
+    conditionals (the neighbour-list rebuild, the history remap) become selects that run both
+    branches for every member, which made the calibration's batched loss 2.2x slower here.
+    Elsewhere (GPUs) ``vmap``, which runs the members side by side (not measured: no GPU here).
+    """
+    if jax.default_backend() == "cpu":
+        return lambda state, params: lax.map(lambda sp: fn(*sp), (state, params))
+    return jax.vmap(fn)
+
+
 _CHUNKS: dict = {}
 
 
 def _chunk(step, n_steps: int, n_members: int):
-    """The jitted chunk (cached per step and length); for an ensemble, ``vmap`` over the members
-    inside ``shard_map``: each device advances its own members."""
+    """The jitted chunk (cached per step and length); for an ensemble, ``over_members`` inside
+    ``shard_map``: each device advances its own members."""
     key = (_chunk_key(step), n_steps, n_members)
     if key not in _CHUNKS:
         run = chunk_fn(step, n_steps)
         if n_members:
             spec = jax.sharding.PartitionSpec("members")
-            run = jax.shard_map(jax.vmap(run), mesh=member_mesh(n_members), in_specs=(spec, spec), out_specs=spec,
-                                check_vma=False)
+            run = jax.shard_map(over_members(run), mesh=member_mesh(n_members), in_specs=(spec, spec),
+                                out_specs=spec, check_vma=False)
         _CHUNKS[key] = jax.jit(run)
     return _CHUNKS[key]
 
@@ -508,7 +521,7 @@ def rollout(step: Callable, state: State, params: Params, n_steps: int, save_eve
     ``n_steps // save_every`` (the state after every ``save_every`` steps).
 
     A batched state and params (:func:`cfddem_jax.ensemble`: a leading member axis) run as one
-    compiled program, ``vmap`` over the members, with the members split over the devices
+    compiled program (``over_members``), with the members split over the devices
     (``member_mesh``); frames then have the member axis first.
 
     Under a JAX transformation (``jax.grad``, ``jax.jit``) the rollout is a
@@ -528,7 +541,7 @@ def rollout(step: Callable, state: State, params: Params, n_steps: int, save_eve
     n_chunks = n_steps // save_every
     if _traced(state, params):
         if members(state):
-            return jax.vmap(lambda s, p: _traced_rollout(step, s, p, n_chunks, save_every, checkpoint_steps))(
+            return over_members(lambda s, p: _traced_rollout(step, s, p, n_chunks, save_every, checkpoint_steps))(
                 state, params)
         return _traced_rollout(step, state, params, n_chunks, save_every, checkpoint_steps)
     if members(state):

@@ -54,6 +54,25 @@ def test_missing_properties_are_named(tmp_path):
 FD_BOX = cal.SettlingBox(steps=20, substeps=10, save_every=4)  # 200 DEM substeps
 
 
+def test_a_row_in_its_own_units_settles_as_in_si():
+    # The batched rows run in box units (side, fluid step, rho_f L^3); the same row simulated in SI
+    # gives the same settling speed (the scaling is exact; the CG tolerance is relative).
+    import math
+
+    import cfddem_jax as cd
+    from cfddem_jax.setup import layout
+
+    row = cal.DataRow(voidage=0.7, settling_velocity=0.03, **ROW)
+    cfg = cal.row_config(row, box=FD_BOX)
+    state, params = cd.init(cfg)
+    _, frames = cd.rollout(cd.make_step(cfg), state, params, n_steps=cfg.n_steps, save_every=cfg.save_every)
+    si = float(cal.settling_speed(layout(cfg), state.particles.radius, frames, frames.time.shape[0] // 2,
+                                  math.prod(cfg.domain.size)))
+    prob = cal.problem([row], fit=(), box=FD_BOX)
+    scaled, _ = cal.simulate(prob, cal._to_law(prob.fixed, prob.dtype))
+    assert 0.0 < si < 0.2 and float(scaled[0]) == pytest.approx(si, rel=1e-8)
+
+
 def test_loss_gradient_matches_finite_differences_for_all_five_constants():
     # One row starting from rest (zero slip everywhere at t = 0): loss and gradient are finite,
     # and d loss / d log(K) matches central differences within 1e-4 relative for K = a..e.

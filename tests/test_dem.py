@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import cfddem_jax as cd
-from cfddem_jax import dem, setup
+from cfddem_jax import dem, setup, step
 from util import particles_only, run
 
 
@@ -118,6 +118,7 @@ def test_history_survives_neighbour_rebuild(monkeypatch):
     assert diff < 1e-10
     # Control: dropping the histories on rebuild changes the result by far more.
     monkeypatch.setattr(dem, "remap_history", lambda old, new, h, n: jnp.zeros(new.shape + (3,), h.dtype))
+    monkeypatch.setattr(step, "_CHUNKS", {})  # compiled chunks are shared by equal static parts: trace anew
     lost, _ = run(_pile(skin=1e-6), 20)
     assert np.abs(np.asarray(far.position) - np.asarray(lost.position)).max() > 1e3 * max(diff, 1e-14)
 
