@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
@@ -68,14 +69,20 @@ def _pairs(text: str, option: str) -> dict:
     return out
 
 
-def _refuse_existing(*paths, force=False):
-    for path in paths:
-        if path and os.path.exists(path) and not force:
-            raise FileExistsError(f"{path} exists; use --force to replace it")
+def _check_properties(props: dict) -> None:
+    """The command line's particle and fluid properties, checked before anything runs."""
+    units = {"radius": "m", "rho_p": "kg/m^3", "rho_f": "kg/m^3", "mu": "Pa s"}
+    for key, value in props.items():
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"--{key.replace('_', '-')} {value:g}: must be a finite number > 0 ({units[key]})")
+    if "rho_p" in props and "rho_f" in props and not props["rho_p"] > props["rho_f"]:
+        raise ValueError(f"--rho-p {props['rho_p']:g}: must exceed --rho-f {props['rho_f']:g} (the boxes measure "
+                         f"settling; particles lighter than the fluid rise, which they do not model)")
 
 
 def cmd_synth(args) -> int:
     from cfddem_jax import calibration as cal
+    from cfddem_jax.paths import check_output
 
     values = {}
     for item in args.sets:
@@ -83,32 +90,60 @@ def cmd_synth(args) -> int:
         name = key.strip().removeprefix("drag.")
         if name not in cal.CONSTANTS or not _:
             return _fail(f"--set {item!r}: expected drag.K=VALUE with K among {', '.join(cal.CONSTANTS)}")
-        values[name] = float(value)
+        try:
+            values[name] = float(value)
+        except ValueError:
+            return _fail(f"--set {item!r}: {value!r} is not a number")
     props = _properties(args)
+    _check_properties(props)
     missing = [k for k in cal.PROPERTIES if k not in props]
     if missing:
         # The defaults of the README's example: 1 mm glass spheres in a glycerol-water mixture.
         props = {**dict(radius=1e-3, rho_p=2500.0, rho_f=1000.0, mu=0.02), **props}
+        _check_properties(props)
     try:
         voidages = [float(v) for v in args.voidage.split(",") if v.strip()]
     except ValueError:
-        return _fail(f"--voidage {args.voidage!r}: expected numbers separated by commas")
+        voidages = []
+    if not voidages:
+        return _fail(f"--voidage {args.voidage!r}: expected numbers separated by commas, e.g. 0.6,0.7,0.8")
     box = cal.SettlingBox(precision=args.precision)
     for v in voidages:
         if not box.min_voidage <= v < 1.0:
             return _fail(f"--voidage {v:g}: must be in [{box.min_voidage:.3g}, 1)")
-    _refuse_existing(args.out, force=args.force)
+    out = check_output(args.out, force=args.force)
     rows = [cal.DataRow(voidage=v, settling_velocity=1.0, **props) for v in voidages]
+    print(f"cfddem-calibrate: simulating {len(rows)} rows as one batch (compiling first) ...", file=sys.stderr)
     data = cal.synthesize(rows, {**{k: getattr(cal.DragConfig(), k) for k in cal.CONSTANTS}, **values}, box)
     constants = ", ".join(f"{k}={v:g}" for k, v in sorted(values.items())) or "defaults"
-    cal.write_csv(args.out, data, [f"Synthetic: simulated by cfddem-calibrate synth with drag constants {constants}",
-                                   "Units: voidage -, settling_velocity m/s, radius m, rho_p/rho_f kg/m^3, mu Pa s"])
-    print(f"{args.out}: {len(data)} rows")
+    cal.write_csv(out, data, [f"Synthetic: simulated by cfddem-calibrate synth with drag constants {constants}",
+                              "Units: voidage -, settling_velocity m/s, radius m, rho_p/rho_f kg/m^3, mu Pa s"])
+    print(f"{out}: {len(data)} rows")
     return 0
+
+
+def _write_result(out: dict, path: str) -> str:
+    """Write the fit's JSON to ``path``; if that fails, to a file in the temporary folder (named in
+    the returned path) so that the result is never lost."""
+    import tempfile
+
+    from cfddem_jax.paths import write_text
+
+    text = json.dumps(out, indent=1)
+    try:
+        write_text(path, text)
+        return path
+    except OSError:
+        fd, fallback = tempfile.mkstemp(prefix="cfddem-fit-", suffix=".json")
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        return fallback
 
 
 def cmd_fit(args) -> int:
     from cfddem_jax import calibration as cal
+    from cfddem_jax.paths import check_output
+    from cfddem_jax.step import SimulationError
 
     if args.iterations < 1:
         return _fail(f"--iterations {args.iterations}: must be >= 1")
@@ -116,7 +151,9 @@ def cmd_fit(args) -> int:
         return _fail(f"--lr {args.lr:g}: must be positive")
     init = _pairs(args.init, "--init")
     names = tuple(x.strip() for x in args.fit.split(",") if x.strip())
-    _refuse_existing(args.out, args.plot, force=args.force)
+    _check_properties(_properties(args))
+    out_path = check_output(args.out, force=args.force)
+    plot_path = check_output(args.plot, force=args.force, option="--plot") if args.plot else None
     rows = cal.read_csv(args.data, _properties(args))
     box = cal.SettlingBox(precision=args.precision)
     prob = cal.problem(rows, fit=names, init=init, box=box)
@@ -124,27 +161,53 @@ def cmd_fit(args) -> int:
     if not args.quiet:
         from tqdm import tqdm
 
-        bar = tqdm(total=args.iterations, desc="fit", unit="it", file=sys.stderr)
+        bar = tqdm(total=args.iterations, desc="fit (compiling the loss and its gradient)", unit="it",
+                   file=sys.stderr)
+    best = {"loss": math.inf, "values": dict(prob.fixed), "iterations": 0}
 
     def progress(it, loss, values):
+        best["iterations"] = it
+        if loss < best["loss"]:
+            best.update(loss=loss, values=dict(values))
         if bar is not None:
+            bar.set_description("fit")
             bar.update(1)
             bar.set_postfix_str(f"loss {loss:.3e} " + " ".join(f"{k}={values[k]:.4g}" for k in names))
 
-    result = cal.fit(prob, iterations=args.iterations, method=args.optimizer, lr=args.lr, callback=progress)
+    def record(extra: dict) -> dict:
+        return {**extra, "fitted": list(names), "data": os.path.abspath(args.data),
+                "measured": [r.settling_velocity for r in rows], "voidage": [r.voidage for r in rows]}
+
+    try:
+        result = cal.fit(prob, iterations=args.iterations, method=args.optimizer, lr=args.lr, callback=progress)
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        if best["iterations"] == 0:
+            print("cfddem-calibrate: interrupted before the first iteration; nothing written", file=sys.stderr)
+            return 130
+        partial = record(dict(params=best["values"], loss=best["loss"], iterations=best["iterations"],
+                              converged=False, reason="interrupted", interrupted=True))
+        written = _write_result(partial, out_path)
+        print(f"cfddem-calibrate: interrupted after {best['iterations']} iterations; the best constants so far "
+              f"(loss {best['loss']:.3e}) are in {written}", file=sys.stderr)
+        return 130
+    except SimulationError as err:
+        if bar is not None:
+            bar.close()
+        print(f"cfddem-calibrate: stopped: {err}", file=sys.stderr)
+        return 1
     if bar is not None:
         bar.close()
-    out = result.to_json()
-    out.update(fitted=list(names), data=os.path.abspath(args.data),
-               measured=[r.settling_velocity for r in rows], voidage=[r.voidage for r in rows])
-    tmp = args.out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(out, f, indent=1)
-    os.replace(tmp, args.out)
-    if args.plot:
+    out = record(result.to_json())
+    written = _write_result(out, out_path)
+    if written != out_path:
+        print(f"cfddem-calibrate: error: cannot write {out_path}; the result is in {written}", file=sys.stderr)
+        return 1
+    if plot_path:
         from cfddem_jax.plot import calibration_fit
 
-        calibration_fit(out, args.plot)
+        calibration_fit(out, plot_path)
     print(json.dumps({k: out[k] for k in ("params", "loss", "iterations", "converged", "reason")}))
     return 0
 
@@ -155,13 +218,24 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    from cfddem_jax.calibration import DataError
-    from cfddem_jax.config import ConfigError
-
+    try:
+        from cfddem_jax.calibration import DataError
+        from cfddem_jax.config import ConfigError
+        from cfddem_jax.paths import OutputError
+        from cfddem_jax.step import SimulationError
+    except KeyboardInterrupt:
+        print("cfddem-calibrate: interrupted", file=sys.stderr)
+        return 130
     try:
         return {"fit": cmd_fit, "synth": cmd_synth}[args.command](args)
-    except (DataError, ConfigError, FileExistsError, ValueError) as exc:
+    except (DataError, ConfigError, OutputError, ValueError) as exc:
         return _fail(str(exc))
+    except SimulationError as exc:
+        print(f"cfddem-calibrate: stopped: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:  # while starting up or compiling
+        print("cfddem-calibrate: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -109,10 +109,14 @@ def read_csv(path, defaults: Optional[Dict[str, float]] = None, min_voidage: Opt
     defaults = dict(defaults or {})
     min_voidage = SettlingBox().min_voidage if min_voidage is None else min_voidage
     try:
-        with open(path, newline="") as f:
+        with open(path, newline="", encoding="utf-8") as f:
             lines = [(k + 1, line) for k, line in enumerate(f) if line.strip() and not line.lstrip().startswith("#")]
     except OSError as exc:
         raise DataError(path, None, None, f"cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise DataError(path, None, None, "not a text file (a CSV file in UTF-8 was expected)") from None
+    if any("\0" in line for _, line in lines):
+        raise DataError(path, None, None, "not a text file (it holds NUL bytes; a CSV file was expected)")
     if not lines:
         raise DataError(path, None, None, "no header row (and no data)")
     header_line, header = lines[0]
@@ -144,6 +148,9 @@ def read_csv(path, defaults: Optional[Dict[str, float]] = None, min_voidage: Opt
         rows.append(DataRow(**{k: values[k] for k in ("voidage", "settling_velocity", *PROPERTIES, "weight")}))
     if not rows:
         raise DataError(path, None, None, "no data rows after the header")
+    total = sum(r.weight for r in rows)
+    if not (total > 0.0 and math.isfinite(total)):
+        raise DataError(path, None, "weight", f"the weights add up to {total:g}: they must have a positive, finite sum")
     return tuple(rows)
 
 

@@ -53,6 +53,7 @@ def _parser():
     plot.add_argument("--color", default="radius", help="particle colour: radius | speed")
     plot.add_argument("--background", default="eps", help="fluid field behind: eps | speed")
     plot.add_argument("--movie", default=None, metavar="OUT.gif|OUT.mp4", help="write every frame as a movie")
+    plot.add_argument("--force", action="store_true", help="replace an existing picture or movie")
     sub.add_parser("reference", help="print the configuration reference (Markdown)")
     val = sub.add_parser("validate", help="run the validation cases and write a report with figures")
     val.add_argument("--quick", action="store_true", help="reduced sizes (a few minutes; what the tests run)")
@@ -126,17 +127,22 @@ def _chunks(n_steps: int, save_every: int):
 def _prepare(args):
     """(cfg, state, params, writer, n_steps) for a new run or a restart; raises on bad input."""
     from . import cases
-    from .config import ConfigError, with_updates
+    from .config import ConfigError, particle_count, with_updates
     from .io import OutputError, Writer, read_config, restore_state
+    from .paths import check_output
     from .setup import init
 
     if args.restart is None:
         name = args.case or cases.DEFAULT
         params, updates = cases.split_parameters(name, _updates(args))
         cfg = with_updates(cases.get(name, params), updates)
+        if particle_count(cfg) == 0 and cfg.particles.packing == "random":
+            raise ConfigError("particles.count", 0, "must be >= 1 for cfddem run (its output holds particles); "
+                              "a fluid-only run goes from a script: cfddem_jax.rollout")
         if os.path.exists(cfg.output.path) and not args.force:
             raise OutputError(f"output file {cfg.output.path} already exists; pass --force to replace it "
                               f"or --out to write elsewhere")
+        check_output(cfg.output.path, force=True, option="--out" if args.out else "output.path")
         state, params = init(cfg)
         writer = Writer(cfg.output.path, cfg, state, force=args.force)
         writer.append(state)
@@ -183,8 +189,8 @@ def cmd_run(args) -> int:
     try:
         for n in _chunks(n_steps, cfg.save_every):
             state = advance_chunk(step, state, params, n)
+            check(state, cfg)  # before writing: a frame that failed a check is not kept
             writer.append(state)
-            check(state, cfg)
             frames.append(frame_of(state))
             bar.update(n)
             bar.set_postfix_str(f"t={float(state.time):.3f} s", refresh=False)
@@ -198,6 +204,14 @@ def cmd_run(args) -> int:
         writer.close(complete=False)
         print(f"cfddem: interrupted; {writer.frames} frames kept in {writer.written_path}", file=sys.stderr)
         return 130
+    except OSError as err:
+        bar.close()
+        kept = writer.frames
+        try:
+            writer.close(complete=False)
+        except OSError:
+            pass
+        return _fail(f"writing {writer.written_path} failed: {err.strerror or err}; {kept} frames kept there", 1)
     bar.close()
     writer.close(complete=True)
     wall = time.perf_counter() - wall0
@@ -325,9 +339,9 @@ def cmd_sweep(args) -> int:
             state = advance_chunk(step, state, params, n)
             host = jax.device_get(state)
             chunk_s.append(time.perf_counter() - t0)
+            check(state, base)  # before writing: a frame that failed a check is not kept
             for m, w in enumerate(writers):
                 w.append(member(host, m))
-            check(state, base)
             frames.append(frame_of(state))
             bar.set_description(f"{base.name} x{n_members} on {devices} device{'s' if devices > 1 else ''}")
             bar.update(n)
@@ -416,12 +430,14 @@ def cmd_plot(args) -> int:
     from . import plot
     from .io import OutputError
 
+    from .paths import check_output
+
     try:
         if args.movie:
-            out = args.movie
+            out = check_output(args.movie, force=args.force, option="--movie")
             plot.movie(args.file, out, color=args.color, background=args.background)
         else:
-            out = args.out or os.path.splitext(args.file)[0] + ".png"
+            out = check_output(args.out or os.path.splitext(args.file)[0] + ".png", force=args.force)
             plot.side_view(args.file, time=args.time, color=args.color, background=args.background, out=out)
     except (OutputError, ValueError) as err:
         return _fail(str(err))
@@ -508,7 +524,11 @@ def main(argv=None) -> int:
         return 0
     handler = {"cases": cmd_cases, "run": cmd_run, "sweep": cmd_sweep, "info": cmd_info, "plot": cmd_plot,
                "reference": cmd_reference, "validate": cmd_validate, "bench": cmd_bench}[args.command]
-    return handler(args)
+    try:
+        return handler(args)
+    except KeyboardInterrupt:  # while starting up (imports, compiling) or anywhere not handled nearer
+        print("cfddem: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

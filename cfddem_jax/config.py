@@ -547,8 +547,25 @@ def validate(cfg: Config) -> Config:
         raise ConfigError("output.path", cfg.output.path, "must be a file path")
     _choice("precision", cfg.precision, PRECISIONS)
 
+    _check_cells(cfg)
     _check_time_steps(cfg)
     return cfg
+
+
+def _check_cells(cfg: Config) -> None:
+    """The unresolved method averages over cells: a particle wider than a cell would put more than a
+    cell's volume into it (eps below the floor, then NaN). Cells must be at least a diameter wide."""
+    if not cfg.coupling.fluid_forces or (particle_count(cfg) == 0 and cfg.particles.packing == "random"):
+        return
+    _, r_max = particle_radii_bounds(cfg)
+    d = 2.0 * r_max
+    for axis, (side, n) in enumerate(zip(cfg.domain.size, cfg.domain.cells)):
+        if side / n < d * (1 - 1e-9):
+            raise ConfigError("domain.cells", cfg.domain.cells,
+                              f"cells of {side / n:.3g} m along {'xyz'[axis]} are narrower than the largest particle "
+                              f"diameter {d:.3g} m; the unresolved method needs cells at least one diameter wide "
+                              f"(three or more for accurate drag): at most {max(1, int(side / d))} cells along "
+                              f"{'xyz'[axis]}, or smaller particles.radius")
 
 
 def _check_time_steps(cfg: Config) -> None:

@@ -45,8 +45,7 @@ SERIES = ("particles/position", "particles/velocity", "fluid/u_x", "fluid/u_y", 
           "fluid/eps", "display/u", "display/p", "display/eps")
 
 
-class OutputError(RuntimeError):
-    """An output path that cannot be used (exists without --force, not a result file, ...)."""
+from .paths import OutputError  # noqa: E402  (part of this module's interface)
 
 
 def config_json(cfg) -> str:
@@ -89,8 +88,6 @@ class Writer:
     """Append frames of a run to an HDF5 file (and keep its XDMF sidecar current)."""
 
     def __init__(self, path: str, cfg, state, force: bool = False, append: bool = False):
-        from . import __version__
-
         self.path = os.fspath(path)
         self.cfg = cfg
         self._periodic = cfg.domain.periodic
@@ -105,16 +102,25 @@ class Writer:
         if exists and not force:
             raise OutputError(f"output file {self.path} already exists; pass --force to replace it "
                               f"or --out to write elsewhere")
-        if exists and os.path.isdir(self.path):
-            raise OutputError(f"output path {self.path} is a directory")
-        parent = os.path.dirname(os.path.abspath(self.path))
-        if not os.path.isdir(parent):
-            raise OutputError(f"output directory {parent} does not exist")
+        from .paths import check_output
+
+        check_output(self.path, force=True, option="output.path")
         self._write_path = self.path + ".partial" if exists else self.path
         self.frames = 0
         # The default (earliest) file format: no "open for write" flag that would make a killed
         # run's file unreadable without h5clear.
         self._file = h5py.File(self._write_path, "w")
+        try:
+            self._create(cfg, state)
+        except BaseException:
+            self._file.close()
+            self._file = None
+            os.remove(self._write_path)  # no stub file that would block the next run
+            raise
+
+    def _create(self, cfg, state) -> None:
+        from . import __version__
+
         f = self._file
         f.attrs["case"] = cfg.name
         f.attrs["config"] = config_json(cfg)
@@ -276,12 +282,11 @@ def write_xdmf(f: h5py.File, xdmf_path: str, h5_name: str) -> None:
             att = ET.SubElement(grid, "Attribute", Name=name, AttributeType=kind, Center="Cell")
             _slab(att, h5_name, f"display/{name}", k, frames, shape, prec)
     ET.indent(root)
-    tmp = xdmf_path + ".tmp"
-    with open(tmp, "w") as out:
-        out.write('<?xml version="1.0" ?>\n<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n')
-        out.write(ET.tostring(root, encoding="unicode"))
-        out.write("\n")
-    os.replace(tmp, xdmf_path)  # never a half-written sidecar
+    from .paths import write_text
+
+    # Through a temporary file: never a half-written sidecar, and none left behind on a full disk.
+    write_text(xdmf_path, '<?xml version="1.0" ?>\n<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n'
+               + ET.tostring(root, encoding="unicode") + "\n")
 
 
 # ---------------------------------------------------------------------------
@@ -336,6 +341,12 @@ def restore_state(path: str, cfg):
             raise OutputError(f"{path}: checkpoint lacks {missing[0]} (written by another version?)")
         leaves = [jnp.asarray(g[n][()]) for n in names]
         attrs = dict(g.attrs)
+        t_last = float(f["time"][-1]) if f["time"].shape[0] else 0.0
+    bad = [n for n, leaf in zip(names, leaves) if jnp.issubdtype(leaf.dtype, jnp.floating)
+           and not bool(jnp.all(jnp.isfinite(leaf)))]
+    if bad:
+        raise OutputError(f"{path}: its last frame (t = {t_last:.6g} s) holds non-finite values ({bad[0]}): the run "
+                          f"stopped with a NaN, so there is nothing to continue from")
     treedef = jax.tree_util.tree_structure(template)
     state = jax.tree_util.tree_unflatten(treedef, leaves)
     if state.neighbors is not None:

@@ -48,12 +48,26 @@ def _load(path):
 
 
 def _frame_index(times, time):
+    """The frame nearest ``time`` (s; None: the last). A time more than half a frame interval
+    outside the frames is an error naming their range, not silently the first or last frame."""
+    times = np.asarray(times, np.float64)
     if time is None:
         return len(times) - 1
     time = float(time)
     if not np.isfinite(time):
-        raise ValueError(f"time = {time!r}: expected a finite time in s")
-    return int(np.argmin(np.abs(np.asarray(times, np.float64) - time)))
+        raise ValueError(f"--time {time!r}: expected a finite time in s")
+    half = 0.5 * (float(np.min(np.diff(times))) if len(times) > 1 else 0.0)
+    if not times[0] - half <= time <= times[-1] + half:
+        raise ValueError(f"--time {time:g}: outside the file's frames, t = {times[0]:.6g} to {times[-1]:.6g} s")
+    return int(np.argmin(np.abs(times - time)))
+
+
+def _finite_frame(path, data, k):
+    """Refuse a frame holding NaN/Inf (a run stopped by NaN): drawing it would show an empty box."""
+    for name in ("position", "velocity"):
+        if not np.all(np.isfinite(np.asarray(data[f"particles/{name}"][k]))):
+            raise ValueError(f"{path}: the frame at t = {float(data['time'][k]):.6g} s holds non-finite particle "
+                             f"{name}s (the run stopped with a NaN); draw an earlier frame with --time")
 
 
 def _background(data, k, background):
@@ -196,6 +210,7 @@ def side_view(path, time=None, color="radius", background="eps", out=None, ax=No
     _check("background", background, BACKGROUNDS)
     data = _load(path)
     k = _frame_index(data["time"], time)
+    _finite_frame(path, data, k)
     if ax is None:
         fig = _figure(data)
         ax = fig.add_subplot()

@@ -198,9 +198,10 @@ def initial_particles(cfg: Config):
     counts = [len(x) for x in axes]
     total = int(np.prod(counts)) if all(counts) else 0
     if total < n:
+        region = tuple(tuple(float(f"{v:.6g}") for v in corner) for corner in (lo, hi))
         raise ConfigError("particles.count", n,
-                          f"at most {total} spheres of radius {r_max:g} m fit in particles.region "
-                          f"{tuple(map(tuple, (lo, hi)))} without overlap")
+                          f"at most {total} spheres of radius {r_max:g} m fit in particles.region {region} "
+                          f"without overlap")
     # Draw site numbers without building the whole lattice (it can be huge for small spheres).
     flat = rng.choice(total, size=n, replace=False) if n else np.zeros(0, int)
     ijk = np.stack(np.unravel_index(flat, counts), -1) if n else np.zeros((0, 3), int)
@@ -365,7 +366,7 @@ def init(cfg: Config, capacity: Optional[int] = None, static: Optional[Static] =
     diag = Diagnostics(max_cfl=jnp.zeros((), dtype), eps_clamped=jnp.zeros((), jnp.int32),
                        nonfinite=jnp.zeros((), bool), escaped=jnp.zeros((), bool), overflow=jnp.zeros((), bool),
                        cfl_max=float(cfg.fluid.cfl_max), eps_floor=float(cfg.coupling.eps_floor),
-                       on_eps_floor=cfg.coupling.on_eps_floor)
+                       on_eps_floor=cfg.coupling.on_eps_floor, spacing=tuple(float(h) for h in cfg.domain.spacing))
     state = State(fluid=fl, particles=ps, neighbors=nbrs, time=jnp.zeros((), dtype), steps=jnp.zeros((), jnp.int32),
                   diagnostics=diag)
     return state, params

@@ -43,11 +43,11 @@ class SimulationError(RuntimeError):
     """A run stopped by a check (CFL, NaN, eps floor, particles leaving the box)."""
 
 
-@pytree_dataclass(meta=("cfl_max", "eps_floor", "on_eps_floor"))
+@pytree_dataclass(meta=("cfl_max", "eps_floor", "on_eps_floor", "spacing"))
 class Diagnostics:
     """Runtime checks accumulated inside the jitted step; ``check`` raises on them at the edge
     with the limits they carry (static: the configuration's ``fluid.cfl_max``,
-    ``coupling.eps_floor`` and ``coupling.on_eps_floor``)."""
+    ``coupling.eps_floor`` and ``coupling.on_eps_floor``; the cell ``spacing`` in m, to say where)."""
 
     max_cfl: jax.Array  # largest fluid CFL number seen
     eps_clamped: jax.Array  # cell-steps in which eps was clamped at the floor
@@ -57,6 +57,7 @@ class Diagnostics:
     cfl_max: float = 0.5
     eps_floor: float = 0.3
     on_eps_floor: str = "warn"
+    spacing: tuple = (1.0, 1.0, 1.0)
 
 
 @pytree_dataclass
@@ -337,8 +338,11 @@ def check(state: State, cfg=None) -> None:
 
     if (hit := first(d.nonfinite)) is not None:
         m, who, t = hit
-        raise SimulationError(f"{who}NaN detected by t = {t:.4g} s in the particles or the fluid; "
-                              f"reduce time.dt or raise coupling.substeps")
+        where, at_floor = _where_nonfinite(_member(state, m) if batched else state, floor)
+        advice = ("the voidage there is at coupling.eps_floor: the particles crowd the cells (coarsen "
+                  "domain.cells or use smaller particles)" if at_floor else
+                  "reduce time.dt or raise coupling.substeps")
+        raise SimulationError(f"{who}NaN detected by t = {t:.4g} s, first in {where}; {advice}")
     if (hit := first(np.asarray(d.max_cfl) > cfl_max)) is not None:
         m, who, t = hit
         dt = t / max(steps[m], 1.0)
@@ -360,6 +364,34 @@ def check(state: State, cfg=None) -> None:
                               f"{int(np.atleast_1d(d.eps_clamped)[m])} cell-steps by t = {t:.4g} s; coarsen the grid "
                               f"(domain.cells), use coupling.kernel=trilinear or lower coupling.eps_floor "
                               f"(allowed (0, 1))")
+
+
+def _where_nonfinite(state: State, eps_floor: float):
+    """Which field went non-finite first (particles before the fluid), where, and the voidage there;
+    and whether that voidage is at the floor (host side)."""
+    ps, fl = _host(state.particles), _host(state.fluid)
+    eps = np.asarray(fl.eps)
+    # Velocities first: a NaN force or velocity reaches the position one substep later.
+    for name in ("force", "velocity", "omega", "position"):
+        bad = np.flatnonzero((~np.isfinite(np.asarray(getattr(ps, name)))).any(axis=-1))
+        if bad.size:
+            i = int(bad[0])
+            x = np.asarray(ps.position)[i]
+            if np.all(np.isfinite(x)) and eps.size:
+                # The particle's cell (positions are in [0, size] of a box starting at the origin).
+                cell = tuple(int(c) for c in np.clip(np.floor(x / np.asarray(state.diagnostics.spacing)), 0, np.asarray(eps.shape) - 1))
+                e = float(eps[cell])
+                return (f"particle {i}'s {name} ({int(bad.size)} particles in all), in cell {cell} of voidage "
+                        f"{e:.3g}"), e <= eps_floor * (1 + 1e-6)
+            return f"particle {i}'s {name} ({int(bad.size)} particles in all)", False
+    for name, field in (("pressure", fl.p), *((f"velocity u_{'xyz'[d]}", fl.u[d]) for d in range(3)),
+                        ("voidage", fl.eps)):
+        bad = np.argwhere(~np.isfinite(np.asarray(field)))  # (cells, 3) indices
+        if bad.size:
+            cell = tuple(int(c) for c in np.minimum(bad[0], np.asarray(eps.shape) - 1))
+            e = float(eps[cell])
+            return f"the fluid {name} at cell {cell} (voidage {e:.3g} there)", e <= eps_floor * (1 + 1e-6)
+    return "the particles or the fluid", False
 
 
 def neighbour_slots(state: State) -> int:

@@ -97,13 +97,20 @@ def test_color_and_background_speed(result, tmp_path):
     assert plot.side_view(path, color="speed", out=tmp_path / "speed.png") == str(tmp_path / "speed.png")
 
 
-@pytest.mark.parametrize("time,frame", [(None, 2), (1e3, 2), (-5.0, 0), (0.021, 1)])
+@pytest.mark.parametrize("time,frame", [(None, 2), (0.0, 0), (0.021, 1)])
 def test_nearest_frame(result, time, frame):
     path, data = result
     ax = _main_axes(plot.side_view(path, time=time))
     x, _, z = data["particles/position"][frame, 0]
     np.testing.assert_allclose(ax.collections[0].get_offsets(), [[x, z]])
     assert ax.get_title() == f"single-sphere: t = {data['time'][frame]:.3f} s"
+
+
+@pytest.mark.parametrize("time", [1e3, -5.0])
+def test_time_outside_the_frames_is_refused(result, time):
+    path, data = result
+    with pytest.raises(ValueError, match=rf"--time {time:g}: outside the file's frames, t = 0 to "):
+        plot.side_view(path, time=time)
 
 
 def test_draws_into_a_given_axes(result):

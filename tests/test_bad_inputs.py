@@ -1,0 +1,215 @@
+"""Bad input, interruptions and failing disks: each gives one line naming the key, file, line or
+path, exit status 2 (1 for a run stopped or unable to write, 130 for Ctrl-C), and no finished
+work is lost and no existing file changed."""
+
+import dataclasses
+import json
+import os
+
+import jax.numpy as jnp
+import pytest
+
+import cfddem_jax as cd
+from calibrate import cli as calibrate_cli
+from cfddem_jax import calibration as cal
+from cfddem_jax import cli, io, paths
+
+MISSING = "/nonexistent-folder"
+
+
+def one_line(err):
+    lines = [line for line in err.strip().splitlines() if line.strip()]
+    return len(lines) == 1 and "Traceback" not in err
+
+
+def _cal(args, capsys):
+    code = calibrate_cli.main(args)
+    return code, capsys.readouterr().err
+
+
+def _cfddem(args, capsys):
+    code = cli.main(args)
+    return code, capsys.readouterr().err
+
+
+def _data(tmp_path, text, name="data.csv"):
+    path = tmp_path / name
+    path.write_text(text) if isinstance(text, str) else path.write_bytes(text)
+    return str(path)
+
+
+PROPS = ["--radius", "1e-3", "--rho-p", "2500", "--rho-f", "1000", "--mu", "0.02"]
+
+
+@pytest.mark.parametrize("args,words", [
+    (["fit", "--data", "DATA", *PROPS, "--out", f"{MISSING}/fit.json"], f"--out {MISSING}/fit.json"),
+    (["fit", "--data", "DATA", *PROPS, "--plot", f"{MISSING}/fit.png"], f"--plot {MISSING}/fit.png"),
+    (["synth", "--voidage", "0.7", "--out", f"{MISSING}/s.csv"], f"--out {MISSING}/s.csv"),
+    (["synth", "--voidage", "", "--out", "OUT"], "--voidage ''"),
+    (["synth", "--voidage", "0.7", "--radius", "-1", "--out", "OUT"], "--radius -1: must be a finite number > 0"),
+    (["synth", "--voidage", "0.7", "--rho-p", "500", "--rho-f", "1000", "--out", "OUT"], "--rho-p 500: must exceed"),
+    (["synth", "--voidage", "0.7", "--set", "drag.a=fast", "--out", "OUT"], "drag.a=fast"),
+    (["fit", "--data", "BINARY", *PROPS], "BINARY: not a text file"),
+    (["fit", "--data", "ZERO_WEIGHTS", *PROPS], "column 'weight': the weights add up to 0"),
+    (["fit", "--data", "HUGE_WEIGHTS", *PROPS], "column 'weight': the weights add up to inf"),
+])
+def test_calibration_refuses_before_computing(tmp_path, capsys, monkeypatch, args, words):
+    monkeypatch.chdir(tmp_path)
+    files = {"DATA": _data(tmp_path, "voidage,settling_velocity\n0.7,0.03\n"),
+             "BINARY": _data(tmp_path, bytes(range(256)) * 4, "binary.csv"),
+             "ZERO_WEIGHTS": _data(tmp_path, "voidage,settling_velocity,weight\n0.7,0.03,0\n0.8,0.04,0\n", "z.csv"),
+             "HUGE_WEIGHTS": _data(tmp_path, "voidage,settling_velocity,weight\n0.7,0.03,1e308\n0.8,0.04,1e308\n",
+                                   "h.csv"),
+             "OUT": str(tmp_path / "out.csv")}
+    args = [files.get(a, a) for a in args]
+    words = words.replace("BINARY", files["BINARY"])
+    monkeypatch.setattr(cal, "problem", lambda *a, **k: pytest.fail("computing started"))
+    code, err = _cal(args, capsys)
+    assert code == 2 and one_line(err) and words in err, err
+    assert not os.path.exists(files["OUT"]) and not os.path.exists("fit.json")
+
+
+def _stub_fit(iterations_done, then=None):
+    """cal.fit replaced by one that reports ``iterations_done`` iterations, then raises ``then``."""
+    def fit(prob, iterations=200, method="lbfgs", lr=0.05, callback=None, **kw):
+        for it in range(1, iterations_done + 1):
+            callback(it, 1.0 / it, {**prob.fixed, "a": 3.7 - 0.1 * it})
+        if then is not None:
+            raise then
+        return cal.FitResult(params={**prob.fixed, "a": 3.5}, loss=0.5, history=[1.0, 0.5], iterations=2,
+                             converged=True, speeds=[0.03])
+    return fit
+
+
+def test_interrupted_fit_writes_the_best_constants(tmp_path, capsys, monkeypatch):
+    data = _data(tmp_path, "voidage,settling_velocity\n0.7,0.03\n")
+    out = tmp_path / "fit.json"
+    monkeypatch.setattr(cal, "fit", _stub_fit(3, KeyboardInterrupt()))
+    code, err = _cal(["fit", "--data", data, *PROPS, "--out", str(out), "--quiet"], capsys)
+    assert code == 130 and one_line(err) and "interrupted after 3 iterations" in err and str(out) in err
+    saved = json.loads(out.read_text())
+    assert saved["interrupted"] and saved["iterations"] == 3
+    assert saved["loss"] == pytest.approx(1.0 / 3) and saved["params"]["a"] == pytest.approx(3.4)
+
+
+def test_fit_that_cannot_write_its_result_keeps_it(tmp_path, capsys, monkeypatch):
+    data = _data(tmp_path, "voidage,settling_velocity\n0.7,0.03\n")
+    out = tmp_path / "fit.json"
+    monkeypatch.setattr(cal, "fit", _stub_fit(2))
+
+    def full_disk(path, text):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(paths, "write_text", full_disk)
+    code, err = _cal(["fit", "--data", data, *PROPS, "--out", str(out), "--quiet"], capsys)
+    assert code == 1 and one_line(err) and f"cannot write {out}" in err
+    fallback = err.strip().rsplit(" ", 1)[1]
+    assert json.loads(open(fallback).read())["params"]["a"] == 3.5
+    os.remove(fallback)
+
+
+def _short(*sets):
+    args = ["run", "single-sphere", "--set", "time.t_end=0.02", "--quiet"]
+    for s in sets:
+        args += ["--set", s]
+    return args
+
+
+@pytest.mark.parametrize("sets,key", [
+    (["particles.count=0"], "particles.count"),
+    (["particles.radius=0.06", "particles.count=5"], "domain.cells"),
+])
+def test_run_refuses_by_name_and_writes_nothing(tmp_path, capsys, sets, key):
+    out = tmp_path / "r.h5"
+    args = ["run", "small-cloud", "--out", str(out), "--quiet"] + [x for s in sets for x in ("--set", s)]
+    code, err = _cfddem(args, capsys)
+    assert code == 2 and one_line(err) and err.startswith(f"cfddem: error: {key}"), err
+    assert not out.exists()
+
+
+def test_too_many_particles_message_has_plain_numbers(capsys):
+    code, err = _cfddem(["run", "small-cloud", "--set", "particles.count=10000000", "--quiet"], capsys)
+    assert code == 2 and one_line(err) and "np.float64" not in err and "particles.count" in err
+
+
+def test_unwritable_folder_is_refused_before_the_run(tmp_path, capsys, monkeypatch):
+    # (CI runs as root, for whom every folder is writable: the check itself is what is tested.)
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: False if str(p) == str(tmp_path) else real(p, mode))
+    monkeypatch.setattr(cd, "init", lambda *a, **k: pytest.fail("computing started"))
+    code, err = _cfddem(["run", "single-sphere", "--out", str(tmp_path / "r.h5"), "--quiet"], capsys)
+    assert code == 2 and one_line(err) and "cannot be written" in err
+    code, err = _cfddem(["run", "single-sphere", "--out", f"{MISSING}/r.h5", "--quiet"], capsys)
+    assert code == 2 and one_line(err) and "does not exist" in err
+
+
+def test_full_disk_keeps_the_frames_written(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "r.h5"
+    real, calls = io.Writer.append, []
+
+    def append(self, state):
+        calls.append(1)
+        if len(calls) == 3:
+            raise OSError(28, "No space left on device")
+        real(self, state)
+
+    monkeypatch.setattr(io.Writer, "append", append)
+    code, err = _cfddem(_short("output.interval=0.004") + ["--out", str(out)], capsys)
+    assert code == 1 and one_line(err) and "No space left on device" in err and "2 frames kept" in err
+    assert len(io.read(str(out))["time"]) == 2
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+
+
+def test_interrupt_while_starting_is_one_line(capsys, monkeypatch):
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "cmd_run", interrupted)
+    code, err = _cfddem(["run"], capsys)
+    assert code == 130 and one_line(err) and "interrupted" in err
+    monkeypatch.setattr(calibrate_cli, "cmd_fit", interrupted)
+    code, err = _cal(["fit", "--data", "x.csv"], capsys)
+    assert code == 130 and one_line(err)
+
+
+@pytest.fixture(scope="module")
+def nan_file(tmp_path_factory):
+    """A result file whose second frame holds a NaN (as older versions wrote them)."""
+    path = str(tmp_path_factory.mktemp("nan") / "nan.h5")
+    cfg = cd.with_updates(cd.cases.get("single-sphere"), {"output.path": path})
+    state, _ = cd.init(cfg)
+    bad = dataclasses.replace(state, time=state.time + 0.01, particles=dataclasses.replace(
+        state.particles, velocity=state.particles.velocity.at[0, 2].set(jnp.nan)))
+    with io.Writer(path, cfg, state) as w:
+        w.append(state)
+        w.append(bad)
+    return path
+
+
+def test_plot_refuses_nan_frames_and_times_outside_the_file(nan_file, tmp_path, capsys):
+    code, err = _cfddem(["plot", nan_file, "--out", str(tmp_path / "a.png")], capsys)
+    assert code == 2 and one_line(err) and "non-finite" in err and not (tmp_path / "a.png").exists()
+    code, err = _cfddem(["plot", nan_file, "--time", "99", "--out", str(tmp_path / "b.png")], capsys)
+    assert code == 2 and one_line(err) and "--time 99: outside the file's frames" in err
+    code, err = _cfddem(["plot", nan_file, "--time", "0", "--out", f"{MISSING}/c.png"], capsys)
+    assert code == 2 and one_line(err) and f"{MISSING}/c.png" in err
+    code, _ = _cfddem(["plot", nan_file, "--time", "0", "--out", str(tmp_path / "d.png")], capsys)
+    assert code == 0 and (tmp_path / "d.png").exists()
+    before = (tmp_path / "d.png").stat().st_mtime_ns
+    code, err = _cfddem(["plot", nan_file, "--time", "0", "--out", str(tmp_path / "d.png")], capsys)
+    assert code == 2 and "--force" in err and (tmp_path / "d.png").stat().st_mtime_ns == before
+
+
+def test_restart_from_a_nan_frame_is_refused(nan_file, capsys):
+    size = os.path.getsize(nan_file)
+    code, err = _cfddem(["run", "--restart", nan_file, "--t-end", "0.1", "--quiet"], capsys)
+    assert code == 2 and one_line(err) and "non-finite" in err and os.path.getsize(nan_file) == size
+
+
+def test_nan_message_says_where():
+    cfg = cd.with_updates(cd.cases.get("small-cloud"), {"particles.count": 20})
+    state, params = cd.init(cfg)
+    bad = dataclasses.replace(state, particles=dataclasses.replace(
+        state.particles, velocity=state.particles.velocity.at[7, 2].set(jnp.nan)))
+    with pytest.raises(cd.SimulationError, match=r"NaN detected .* first in particle 7's (velocity|force) "):
+        cd.rollout(cd.make_step(cfg), bad, params, n_steps=1)
