@@ -7,7 +7,7 @@ see the same machine. Then ``bench fluid``, ``bench grad``, and the DEM cost per
 from 5,000 to 160,000 spheres (a PNG). Medians and ratios go to the Markdown report with the
 machine (CPU, cores, jax version); the raw figures to a JSON file beside it.
 
-    python benchmarks/compare.py [--peers ../shared/peers] [--rounds 3] [--out docs/performance.md]
+    python benchmarks/compare.py [--peers benchmarks/peers] [--rounds 3] [--out docs/performance.md]
         [--scaling 5000,10000,20000,40000,80000,160000] [--from-json docs/performance.json]
 """
 
@@ -60,7 +60,7 @@ def median(rows, key):
 def settle_csv(peers, n, folder):
     prefix = os.path.join(folder, f"settle{n}")
     if not os.path.exists(prefix + ".csv"):
-        run([sys.executable, os.path.join(peers, "make_settle_data.py"), str(n), prefix])
+        run([sys.executable, os.path.join(peers, "settle_data.py"), str(n), prefix])
     return prefix + ".csv"
 
 
@@ -86,8 +86,8 @@ def main():
     from cfddem_jax.bench import peers_file
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--peers", default=peers_file(), help="the peers' folder (default: $CFDDEM_PEERS or "
-                    "../shared/peers, as cfddem bench finds it)")
+    ap.add_argument("--peers", default=peers_file(), help="the peers' scripts (default: $CFDDEM_PEERS or "
+                    "benchmarks/peers)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--dem-n", type=int, default=20000)
     ap.add_argument("--dem-steps", type=int, default=1000)
@@ -113,14 +113,12 @@ def main():
     started = time.time()
     data = settle_csv(peers, args.dem_n, work)
     rows = {"ours_dem": [], "liggghts": [], "ours_goldschmidt": [], "dpmfoam": []}
-    positions = os.path.join(peers, "openfoam", "goldschmidt_positions.csv")
     for k in range(args.rounds):
         print(f"round {k + 1}/{args.rounds}", file=sys.stderr, flush=True)
         rows["ours_dem"].append(ours("dem", "--data", data, "--steps", str(args.dem_steps), "--repeats", "2"))
         if have_liggghts:
             rows["liggghts"].append(liggghts(peers, args.dem_n, args.dem_steps))
-        rows["ours_goldschmidt"].append(ours("goldschmidt", "--positions", positions, "--t-end", str(args.t_end),
-                                             "--repeats", "2"))
+        rows["ours_goldschmidt"].append(ours("goldschmidt", "--t-end", str(args.t_end), "--repeats", "2"))
         if have_dpmfoam:
             rows["dpmfoam"].append(dpmfoam(peers, max(args.t_end, 0.004)))
     print("fluid, grad, scaling", file=sys.stderr, flush=True)

@@ -28,11 +28,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fluid-steps", type=int, default=840)
     ap.add_argument("--save-every", type=int, default=28)
-    ap.add_argument("--positions", default=bench.peers_file("openfoam", bench.GOLDSCHMIDT_POSITIONS),
-                    help="the tutorial's centres (default: found as by cfddem bench goldschmidt)")
+    ap.add_argument("--positions", default=None, help="centres CSV (default: the tutorial's lattice)")
     args = ap.parse_args()
-    if args.positions is None:
-        ap.error("--positions: goldschmidt_positions.csv not found (give the file or set CFDDEM_PEERS)")
     cfg = bench.goldschmidt_config(args.positions)
     cfg = cd.with_updates(cfg, {"drag.law": "di_felice", "time.t_end": args.fluid_steps * cfg.time.dt})
     state, params = cd.init(cfg)

@@ -4,10 +4,11 @@ Each function builds its problem, compiles (timed separately), then times whole 
 steps with ``block_until_ready``, so the figures are wall-clock throughput on the current JAX
 device, compile excluded. They return plain dicts (the ``--json`` objects).
 
-- ``dem``: the peers' DEM column (``../shared/peers/make_settle_data.py``): equal spheres
-  d = 5 mm, rho 2500, Hertz with tangential history, E = 5e6 Pa, nu = 0.45, e = 0.3,
-  friction 0.5 (walls too), dt = 1e-5 s, closed box, gravity; particles only.
-- ``goldschmidt``: OpenFOAM's DPMFoam "Goldschmidt" tutorial as the issue states it: 24,750
+- ``dem``: the DEM settling column (``settle_column``; LIGGGHTS runs the same one from
+  ``benchmarks/peers``): equal spheres d = 5 mm, rho 2500, Hertz with tangential history,
+  E = 5e6 Pa, nu = 0.45, e = 0.3, friction 0.5 (walls too), dt = 1e-5 s, closed box, gravity;
+  particles only.
+- ``goldschmidt``: OpenFOAM's DPMFoam "Goldschmidt" tutorial (``goldschmidt_positions``): 24,750
   spheres d = 2.5 mm, rho 2526, in air (rho 1.2, nu 1e-5) entering at 1.875 m/s through the
   bottom of a 15 x 150 x 450 mm column on 2 x 30 x 90 cells, pressure outlet on top, fluid
   dt 2e-5 s, 12 DEM substeps, Gidaspow (Ergun / Wen-Yu) drag, restitution 0.97. The contact
@@ -31,8 +32,8 @@ import numpy as np
 from .config import (Config, ContactConfig, CouplingConfig, DomainConfig, DragConfig, FluidConfig, OutputConfig,
                      ParticlesConfig, TimeConfig, validate)
 
-DEM_DT = 1.0e-5  # s, the peers' DEM step
-GOLDSCHMIDT_POSITIONS = "goldschmidt_positions.csv"
+DEM_DT = 1.0e-5  # s, the DEM step of the settling column (LIGGGHTS' too)
+SETTLE_DIAMETER, SETTLE_DENSITY, SETTLE_GAP, SETTLE_VMAX = 0.005, 2500.0, 0.00005, 0.05  # m, kg/m^3, m, m/s
 
 
 def machine() -> dict:
@@ -57,10 +58,10 @@ def machine() -> dict:
 
 
 def peers_file(*parts) -> Optional[str]:
-    """A file of the peers' folder (``../shared/peers``): under $CFDDEM_PEERS, else beside the
-    current directory's parent or the checkout's; None if none has it."""
-    roots = [os.environ.get("CFDDEM_PEERS"), os.path.join(os.getcwd(), "..", "shared", "peers"),
-             os.path.join(os.path.dirname(__file__), "..", "..", "shared", "peers")]
+    """A file of the peers' folder: under $CFDDEM_PEERS, else the checkout's ``benchmarks/peers``;
+    None if neither has it (an installed package has no benchmarks folder)."""
+    roots = [os.environ.get("CFDDEM_PEERS"),
+             os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "peers")]
     for root in filter(None, roots):
         path = os.path.join(root, *parts)
         if os.path.exists(path):
@@ -68,23 +69,56 @@ def peers_file(*parts) -> Optional[str]:
     return None
 
 
+def settle_column(n: int, seed: int = 12345):
+    """The settling column of about ``n`` spheres: ``(positions (N, 3), velocities (N, 3), box (3,))``.
+
+    Spheres of ``SETTLE_DIAMETER`` on a simple-cubic lattice of pitch d + 0.05 mm, a square column
+    about three times as tall as wide (whole layers, so N >= n), velocities uniform in +-0.05 m/s per
+    component from ``seed``, in a closed box 1.2 times the column's height.
+    """
+    pitch = SETTLE_DIAMETER + SETTLE_GAP
+    side = max(2, round((n / 3.0) ** (1.0 / 3.0)))
+    layers = math.ceil(n / side**2)
+    ijk = np.stack(np.meshgrid(np.arange(side), np.arange(side), np.arange(layers), indexing="ij"), -1).reshape(-1, 3)
+    pos = (ijk + 0.5) * pitch
+    vel = np.random.default_rng(seed).uniform(-SETTLE_VMAX, SETTLE_VMAX, pos.shape)
+    return pos, vel, np.array([side * pitch, side * pitch, 1.2 * layers * pitch])
+
+
+def write_settle_csv(path, pos, vel, box) -> None:
+    """The column as CSV (x,y,z,vx,vy,vz; the box, diameter and density in the first line)."""
+    np.savetxt(path, np.hstack([pos, vel]), delimiter=",", comments="# ",
+               header=f"box={box[0]:.6f},{box[1]:.6f},{box[2]:.6f} d={SETTLE_DIAMETER} rho={SETTLE_DENSITY}\n"
+                      "x,y,z,vx,vy,vz")
+
+
 def read_settle_csv(path):
-    """(positions, velocities, box size) of a ``make_settle_data.py`` CSV; SI units."""
+    """(positions, velocities, box size) of a settling-column CSV (``write_settle_csv``); SI units."""
     with open(path) as f:
         header = f.readline()
     if not header.startswith("# box="):
-        raise ValueError(f"{path}: not a make_settle_data.py CSV (first line should start with '# box=')")
+        raise ValueError(f"{path}: not a settling-column CSV (first line should start with '# box='; "
+                         f"benchmarks/peers/settle_data.py N PREFIX writes one)")
     fields = dict(item.split("=", 1) for item in header[2:].split())
     box = tuple(float(x) for x in fields["box"].split(","))
-    if float(fields.get("d", 0.005)) != 0.005 or float(fields.get("rho", 2500.0)) != 2500.0:
-        raise ValueError(f"{path}: expected d = 0.005, rho = 2500 (the peers' problem)")
+    if float(fields.get("d", SETTLE_DIAMETER)) != SETTLE_DIAMETER or float(fields.get("rho", 2500.0)) != 2500.0:
+        raise ValueError(f"{path}: expected d = 0.005, rho = 2500 (the settling column)")
     data = np.loadtxt(path, delimiter=",", comments="#", ndmin=2)
     return data[:, :3], data[:, 3:6], box
 
 
+def goldschmidt_positions():
+    """The tutorial's initial centres (m, domain x and y centred on 0): a lattice of pitch 3 mm,
+    5 x 50 x 99 = 24,750 sites from (-6, -73.5, 1.5) mm, the centres DPMFoam reads from the tutorial."""
+    x, y, z = -0.006 + 0.003 * np.arange(5), -0.0735 + 0.003 * np.arange(50), 0.0015 + 0.003 * np.arange(99)
+    # In the tutorial's order, x fastest, then y, then z (the order sets the memory locality).
+    return np.stack(np.meshgrid(z, y, x, indexing="ij"), -1).reshape(-1, 3)[:, ::-1].copy()
+
+
 def dem_config(path, substeps: int = 100, precision: str = "float32") -> Config:
-    """The DEM settling column of ``path``: particles only, DEM step 1e-5 s."""
-    pos, vel, box = read_settle_csv(path)
+    """The DEM settling column of ``path`` (a CSV, or a sphere count for ``settle_column``): particles
+    only, DEM step 1e-5 s."""
+    pos, vel, box = settle_column(path) if isinstance(path, int) else read_settle_csv(path)
     return validate(Config(
         name="bench-dem",
         domain=DomainConfig(size=box, cells=(2, 2, 2)),
@@ -98,13 +132,17 @@ def dem_config(path, substeps: int = 100, precision: str = "float32") -> Config:
         gravity=(0.0, 0.0, -9.81), precision=precision))
 
 
-def goldschmidt_config(positions_path, t_end: float = 0.004, precision: str = "float32") -> Config:
-    """The Goldschmidt column; positions from the tutorial's file (domain shifted to start at 0)."""
-    with open(positions_path) as f:
-        lines = [line for line in f if line.strip() and not line.startswith("#")]
-    if lines and lines[0].strip().lower().startswith("x"):
-        lines = lines[1:]  # the header x,y,z
-    pos = np.loadtxt(lines, delimiter=",", ndmin=2)[:, :3]
+def goldschmidt_config(positions_path=None, t_end: float = 0.004, precision: str = "float32") -> Config:
+    """The Goldschmidt column; positions from a CSV of centres (x,y,z, domain x and y centred on 0)
+    or, by default, the tutorial's lattice (``goldschmidt_positions``); the domain starts at 0."""
+    if positions_path is None:
+        pos = goldschmidt_positions()
+    else:
+        with open(positions_path) as f:
+            lines = [line for line in f if line.strip() and not line.startswith("#")]
+        if lines and lines[0].strip().lower().startswith("x"):
+            lines = lines[1:]  # the header x,y,z
+        pos = np.loadtxt(lines, delimiter=",", ndmin=2)[:, :3]
     pos = pos + np.array([0.0075, 0.075, 0.0])
     dt = 2.0e-5
     return validate(Config(
@@ -158,7 +196,8 @@ def _time_chunks(cfg: Config, fluid_steps: int, repeats: int):
 
 
 def dem(path, steps: int = 2000, repeats: int = 3, substeps: int = 100, precision: str = "float32") -> dict:
-    """Particle-steps per second of the DEM column in ``path`` (``steps`` DEM steps per timing)."""
+    """Particle-steps per second of the DEM column in ``path`` (a CSV or a sphere count; ``steps`` DEM
+    steps per timing)."""
     substeps = min(substeps, steps)
     cfg = dem_config(path, substeps, precision)
     fluid_steps = max(1, math.ceil(steps / substeps))
@@ -169,7 +208,7 @@ def dem(path, steps: int = 2000, repeats: int = 3, substeps: int = 100, precisio
                 particle_steps_per_s=n * dem_steps / wall, precision=precision, **machine())
 
 
-def goldschmidt(positions_path, t_end: float = 0.001, repeats: int = 2, precision: str = "float32") -> dict:
+def goldschmidt(positions_path=None, t_end: float = 0.001, repeats: int = 2, precision: str = "float32") -> dict:
     """Wall seconds per simulated second of the Goldschmidt column (``t_end`` simulated per timing)."""
     cfg = goldschmidt_config(positions_path, t_end, precision)
     fluid_steps = cfg.n_steps

@@ -21,7 +21,8 @@ def _parser():
     sub = p.add_subparsers(dest="command")
     sub.add_parser("cases", help="list the built-in cases")
     run = sub.add_parser("run", help="run a case and write HDF5 output (with an XDMF sidecar)")
-    run.add_argument("case", nargs="?", default=None, help="built-in case (default: small-cloud)")
+    run.add_argument("case", nargs="?", default=None,
+                     help="built-in case (default: small-cloud) or a case file FILE.toml (cfddem show CASE)")
     run.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config value, e.g. --set fluid.mu=0.01 (repeatable)")
     run.add_argument("--out", default=None, help="output file (default: cfddem-out.h5)")
@@ -31,6 +32,10 @@ def _parser():
     run.add_argument("--json", action="store_true", help="print the summary as JSON on the last stdout line")
     run.add_argument("--force", action="store_true", help="replace an existing output file")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    show = sub.add_parser("show", help="print a built-in case as a TOML case file (every key, units, ranges)")
+    show.add_argument("case", help="built-in case (cfddem cases)")
+    show.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                      help="override a config value first (repeatable)")
     sweep = sub.add_parser("sweep", help="run a case for every combination of values as one batched ensemble")
     sweep.add_argument("case", help="built-in case")
     sweep.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=V1,V2,...",
@@ -69,13 +74,16 @@ def _parser():
     common.add_argument("--repeats", type=int, default=3, help="timed repetitions after the warm-up (median)")
     common.add_argument("--precision", default="float32", choices=("float32", "float64"))
     b = kinds.add_parser("dem", parents=[common], help="the peers' DEM settling column: particle-steps/s")
-    b.add_argument("--data", required=True, help="CSV from ../shared/peers/make_settle_data.py N PREFIX")
+    src = b.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", help="the column as CSV (benchmarks/peers/settle_data.py N PREFIX writes it and "
+                     "LIGGGHTS' data file)")
+    src.add_argument("--particles", type=int, help="make the column of about N spheres in memory")
     b.add_argument("--steps", type=int, default=2000, help="DEM steps per timed repetition (default 2000)")
     b = kinds.add_parser("goldschmidt", parents=[common], help="the DPMFoam Goldschmidt column: wall s per "
                          "simulated s")
     b.add_argument("--t-end", type=float, default=0.001, help="simulated seconds per repetition (default 0.001)")
-    b.add_argument("--positions", default=None, help="initial centres CSV (default: the peers' "
-                   "openfoam/goldschmidt_positions.csv, found through $CFDDEM_PEERS or ../shared/peers)")
+    b.add_argument("--positions", default=None, help="initial centres CSV x,y,z (default: the tutorial's lattice "
+                   "of 24,750 sites, made in memory)")
     b = kinds.add_parser("fluid", parents=[common], help="the VANS step alone at 64^3: cell-steps/s")
     b.add_argument("--cells", type=int, default=64)
     b.add_argument("--steps", type=int, default=10)
@@ -109,6 +117,21 @@ def _updates(args):
     return updates
 
 
+def cmd_show(args) -> int:
+    from . import cases
+    from .casefile import to_toml
+    from .config import ConfigError, with_updates
+
+    try:
+        params, updates = cases.split_parameters(args.case, _updates(argparse.Namespace(sets=args.sets, t_end=None,
+                                                                                       out=None)))
+        cfg = with_updates(cases.get(args.case, params), updates)
+    except (ConfigError, _UsageError, KeyError) as err:
+        return _fail(str(err).strip("'\""))
+    sys.stdout.write(to_toml(cfg))
+    return 0
+
+
 def cmd_cases(args) -> int:
     from . import cases
 
@@ -133,9 +156,14 @@ def _prepare(args):
     from .setup import init
 
     if args.restart is None:
-        name = args.case or cases.DEFAULT
-        params, updates = cases.split_parameters(name, _updates(args))
-        cfg = with_updates(cases.get(name, params), updates)
+        if args.case and args.case.endswith(".toml"):
+            from .casefile import read_toml
+
+            cfg = with_updates(read_toml(args.case), _updates(args))
+        else:
+            name = args.case or cases.DEFAULT
+            params, updates = cases.split_parameters(name, _updates(args))
+            cfg = with_updates(cases.get(name, params), updates)
         if particle_count(cfg) == 0 and cfg.particles.packing == "random":
             raise ConfigError("particles.count", 0, "must be >= 1 for cfddem run (its output holds particles); "
                               "a fluid-only run goes from a script: cfddem_jax.rollout")
@@ -485,16 +513,19 @@ def cmd_bench(args) -> int:
         if args.bench == "dem":
             if args.steps < 1:
                 return _fail(f"--steps {args.steps}: must be >= 1")
-            if not os.path.exists(args.data):
-                return _fail(f"--data {args.data}: no such file (make one with make_settle_data.py N PREFIX)")
-            r = bench.dem(args.data, steps=args.steps, repeats=args.repeats, precision=args.precision)
+            if args.particles is not None and args.particles < 2:
+                return _fail(f"--particles {args.particles}: must be >= 2")
+            if args.data is not None and not os.path.exists(args.data):
+                return _fail(f"--data {args.data}: no such file (benchmarks/peers/settle_data.py N PREFIX writes "
+                             f"one, or give --particles N)")
+            column = args.data if args.data is not None else args.particles
+            r = bench.dem(column, steps=args.steps, repeats=args.repeats, precision=args.precision)
             line = (f"DEM column: {r['particles']} spheres, {r['steps']} steps: {r['particle_steps_per_s']:.3g} "
                     f"particle-steps/s (compile {r['compile_s']:.1f} s)")
         elif args.bench == "goldschmidt":
-            path = args.positions or bench.peers_file("openfoam", bench.GOLDSCHMIDT_POSITIONS)
-            if path is None or not os.path.exists(path):
-                return _fail("--positions: goldschmidt_positions.csv not found (give --positions FILE or set "
-                             "CFDDEM_PEERS to the peers folder)")
+            path = args.positions
+            if path is not None and not os.path.exists(path):
+                return _fail(f"--positions {path}: no such file (leave it out for the tutorial's lattice)")
             if not args.t_end > 0:
                 return _fail(f"--t-end {args.t_end:g}: must be positive")
             r = bench.goldschmidt(path, t_end=args.t_end, repeats=args.repeats, precision=args.precision)
@@ -522,7 +553,7 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    handler = {"cases": cmd_cases, "run": cmd_run, "sweep": cmd_sweep, "info": cmd_info, "plot": cmd_plot,
+    handler = {"cases": cmd_cases, "show": cmd_show, "run": cmd_run, "sweep": cmd_sweep, "info": cmd_info, "plot": cmd_plot,
                "reference": cmd_reference, "validate": cmd_validate, "bench": cmd_bench}[args.command]
     try:
         return handler(args)

@@ -629,21 +629,29 @@ def reference_markdown() -> str:
     """The configuration reference (docs/config-reference.md), generated from these dataclasses."""
     import inspect
 
+    from .casefile import KEYS
+
+    def row(key, value):
+        unit, allowed = KEYS[key]
+        return f"| `{key}` | `{value!r}` | {unit} | {allowed} |"
+
     lines = ["# Configuration reference", "",
              "Generated from `cfddem_jax/config.py` by `cfddem reference > docs/config-reference.md`;",
              "a test fails when this file and the dataclasses disagree. Every key can be set with",
-             "`cfddem run --set KEY=VALUE` or `cfddem_jax.with_updates(cfg, {KEY: VALUE})`. SI units.", ""]
+             "`cfddem run --set KEY=VALUE`, `cfddem_jax.with_updates(cfg, {KEY: VALUE})` or in a case file",
+             "(`cfddem show CASE > my.toml`, then `cfddem run my.toml`). SI units.", ""]
     cfg = Config()
     top = [f for f in dataclasses.fields(cfg) if not dataclasses.is_dataclass(getattr(cfg, f.name))]
-    lines += ["## Top level", "", "| key | default |", "| --- | --- |"]
-    lines += [f"| `{f.name}` | `{getattr(cfg, f.name)!r}` |" for f in top]
+    head = ["| key | default | unit | allowed |", "| --- | --- | --- | --- |"]
+    lines += ["## Top level", "", *head]
+    lines += [row(f.name, getattr(cfg, f.name)) for f in top]
     for f in dataclasses.fields(cfg):
         section = getattr(cfg, f.name)
         if not dataclasses.is_dataclass(section):
             continue
         doc = inspect.cleandoc(type(section).__doc__ or "")
-        lines += ["", f"## `{f.name}`", "", doc, "", "| key | default |", "| --- | --- |"]
-        lines += [f"| `{f.name}.{g.name}` | `{getattr(section, g.name)!r}` |" for g in dataclasses.fields(section)]
+        lines += ["", f"## `{f.name}`", "", doc, "", *head]
+        lines += [row(f"{f.name}.{g.name}", getattr(section, g.name)) for g in dataclasses.fields(section)]
     lines += ["", "Allowed values: boundary faces " + ", ".join(FACE_KINDS) + "; drag laws " + ", ".join(DRAG_LAWS)
               + "; slip conventions " + ", ".join(SLIP_CONVENTIONS) + "; contact models " + ", ".join(CONTACT_MODELS)
               + "; kernels " + ", ".join(KERNELS) + "; advection " + ", ".join(ADVECTION_SCHEMES)

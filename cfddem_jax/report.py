@@ -184,8 +184,8 @@ def write(sections: List[Section], out_dir: str, command: str, wall_s: float, qu
         "",
         f"Made by `{command}` in {wall_s / 60:.1f} min on {machine()}.",
         "",
-        f"**{passed} checks pass, {failed} fail**; rows marked *reported* are comparisons the issue asks "
-        "to show, not to judge. Errors are relative unless the tolerance is absolute.",
+        f"**{passed} checks pass, {failed} fail**; rows marked *reported* are comparisons "
+        "shown, not judged. Errors are relative unless the tolerance is absolute.",
         "",
         "| case | result | wall time |", "|---|---|---|",
     ]

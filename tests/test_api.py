@@ -64,7 +64,7 @@ def test_uncoupled_run_keeps_the_fluid_at_rest():
 
 
 def test_the_documented_set_keys_all_work():
-    # The --set names of issue #2, each with a valid value, applied to the default case.
+    # The --set names the README lists, each with a valid value, applied to the default case.
     good = {"fluid.rho": "998", "fluid.mu": "0.002", "particles.radius": "0.006", "particles.rho": "2600",
             "particles.count": "100", "drag.law": "gidaspow", "drag.slip": "interstitial", "drag.a": "3.5",
             "drag.b": "0.6", "drag.c": "1.4", "drag.d": "0.6", "drag.e": "4.5", "coupling.two_way": "false",
@@ -87,8 +87,8 @@ def test_import_is_fast_and_does_not_load_jax_md():
 
 def test_cloud_case_summary_by_size_class():
     # The paper's cloud at a tiny size: the summary splits the particles into the four radius
-    # classes of issue #3 and reports each class's mean settling speed (the coupled-versus-
-    # uncoupled criteria hold at full size only; see the validation issue's note).
+    # classes and reports each class's mean settling speed (the coupled-versus-uncoupled
+    # criteria hold at full size only; see docs/validation/report.md).
     cfg = cd.with_updates(cd.cases.get("cloud"), {
         "domain.size": (0.4, 0.4, 0.8), "domain.cells": (4, 4, 8), "particles.count": 60,
         "particles.region": ((0.1, 0.1, 0.5), (0.3, 0.3, 0.7)), "time.t_end": 0.1})

@@ -6,6 +6,7 @@ check what is run and what is printed.
 
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from cfddem_jax.config import contact_time
 
 
 def settle_csv(tmp_path, n_side=3, layers=2):
-    # The format of ../shared/peers/make_settle_data.py: d = 5 mm spheres, 0.05 mm lattice gap.
+    # The settling column's format, written here independently: d = 5 mm spheres, 0.05 mm lattice gap.
     a = 0.005 + 0.00005
     g = np.stack(np.meshgrid(np.arange(n_side), np.arange(n_side), np.arange(layers), indexing="ij"), -1)
     pos = (g.reshape(-1, 3) + 0.5) * a
@@ -25,6 +26,38 @@ def settle_csv(tmp_path, n_side=3, layers=2):
     np.savetxt(path, np.hstack([pos, vel]), delimiter=",", comments="# ",
                header=f"box={box[0]:.6f},{box[1]:.6f},{box[2]:.6f} d=0.005 rho=2500.0\nx,y,z,vx,vy,vz")
     return path, pos, vel, box
+
+
+def test_settle_column_in_memory_is_the_file_format(tmp_path):
+    # settle_column(18) is the 3 x 3 x 2 lattice above (velocities from its own seed); the CSV it
+    # writes reads back exactly, and the peers' script writes the same column for LIGGGHTS.
+    import subprocess
+    import sys
+
+    path, pos, _, box = settle_csv(tmp_path)
+    p, v, b = bench.settle_column(18)
+    np.testing.assert_allclose(p, pos, atol=1e-12)
+    np.testing.assert_allclose(b, box, atol=1e-6)
+    assert np.abs(v).max() <= 0.05
+    out = tmp_path / "again.csv"
+    bench.write_settle_csv(out, p, v, b)
+    p2, v2, b2 = bench.read_settle_csv(out)
+    np.testing.assert_allclose(p2, p, atol=1e-9)
+    np.testing.assert_allclose(v2, v, atol=1e-9)
+    script = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "peers", "settle_data.py")
+    subprocess.run([sys.executable, script, "18", str(tmp_path / "peer")], check=True, capture_output=True)
+    lines = (tmp_path / "peer.data").read_text().splitlines()
+    assert lines[2] == "18 atoms" and sum(1 for line in lines if line.endswith(" 0 0 0")) == 18
+    np.testing.assert_allclose(bench.read_settle_csv(tmp_path / "peer.csv")[0], p, atol=1e-9)
+
+
+def test_goldschmidt_lattice_is_the_tutorials():
+    # DPMFoam's tutorial starts from 24,750 centres on a 3 mm lattice: 5 x 50 x 99 sites from
+    # (-6, -73.5, 1.5) mm, all inside the 15 x 150 x 450 mm column (x, y centred on 0).
+    pos = bench.goldschmidt_positions()
+    assert pos.shape == (24750, 3)
+    np.testing.assert_allclose(pos.min(0), (-0.006, -0.0735, 0.0015))
+    np.testing.assert_allclose(pos.max(0), (0.006, 0.0735, 0.2955))
 
 
 def test_dem_problem_is_the_peers(tmp_path):
@@ -62,9 +95,9 @@ def test_bench_errors_name_the_argument(tmp_path, capsys):
     bad = tmp_path / "bad.csv"
     bad.write_text("x,y,z\n0,0,0\n")
     assert cli.main(["bench", "dem", "--data", str(bad)]) == 2
-    assert "make_settle_data.py" in capsys.readouterr().err
+    assert "settle_data.py" in capsys.readouterr().err
     assert cli.main(["bench", "goldschmidt", "--positions", str(tmp_path / "none.csv")]) == 2
-    assert "goldschmidt_positions.csv" in capsys.readouterr().err
+    assert "none.csv: no such file" in capsys.readouterr().err
 
 
 def test_goldschmidt_problem_is_the_tutorials(tmp_path):

@@ -128,4 +128,4 @@ def test_synth_then_fit_recovers_the_constants(tmp_path, capsys):
     before = out.read_bytes()
     capsys.readouterr()
     assert calibrate_cli.main(["fit", "--data", str(data), "--out", str(out), "--quiet"]) == 2
-    assert "exists; use --force" in capsys.readouterr().err and out.read_bytes() == before
+    assert "already exists; pass --force" in capsys.readouterr().err and out.read_bytes() == before

@@ -28,7 +28,7 @@ def run_case(name, params=None, updates=None):
 @pytest.mark.parametrize("dp,mu,tol", [(1.5, 1e-3, 0.05), (40.0, 1e-3, 0.10)], ids=["Re~1", "Re~20"])
 def test_periodic_bed_follows_ergun_with_gidaspow(dp, mu, tol):
     # Gidaspow's Ergun branch in model A reproduces Ergun exactly in a uniform bed; tolerances of
-    # issue #3 (5% for Re < 10, 10% up to Re = 100).
+    # the validation tolerance (5% for Re < 10, 10% up to Re = 100).
     cfg, final, s = run_case("packed-bed", {"pressure_difference": dp}, {"fluid.mu": mu})
     assert s["voidage"] == pytest.approx(0.524, abs=1e-4)
     expected = ergun_drop(s["superficial_velocity"], s["voidage"], s["bed_length"], mu)
@@ -75,7 +75,7 @@ def test_bcc_bed_has_the_solid_fraction_asked_for():
 
 @pytest.mark.parametrize("voidage,packing", [(0.35, "bcc"), (0.4, "relaxed"), (0.55, "relaxed")])
 def test_bed_with_inlet_follows_ergun(voidage, packing):
-    # Inlet U = 0.01 m/s (Re = 25): within 10% of Ergun across the bed (issue #3's band for Re < 100).
+    # Inlet U = 0.01 m/s (Re = 25): within 10% of Ergun across the bed (the validation band for Re < 100).
     # Measured ~3-4% low: at the bed's ends the face between a clear and a bed cell carries the
     # mean voidage, which underweights the end cells' pressure gradient (see docs/design.md).
     # Voidage 0.35 is denser than any random packing of equal spheres: a BCC lattice there.

@@ -22,7 +22,7 @@ def analytic_terminal_velocity(r, rho_p, rho_f, mu, g=9.81):
 
 @pytest.mark.parametrize("mu,t_end,re_target", [(0.073, 0.3, 1.0), (0.0185, 0.3, 10.0), (0.00357, 0.6, 100.0)])
 def test_terminal_velocity_within_three_percent(mu, t_end, re_target):
-    # Default precision (float32). Tolerance 3% (issue #2); the fluid stays at rest because the
+    # Default precision (float32). Tolerance 3% (the validation report's); the fluid stays at rest because the
     # sphere's force is spread evenly over the box's cross-section (dx = 40 r).
     cfg = cd.with_updates(cd.cases.get("single-sphere"), {"fluid.mu": mu, "time.t_end": t_end})
     assert cfg.precision == "float32"
@@ -39,8 +39,8 @@ def test_terminal_velocity_within_three_percent(mu, t_end, re_target):
 
 
 def test_hindered_settling_case_reports_its_keys():
-    # Reduced size; the validation against the model's force balance belongs to the validation
-    # issue. Here: the summary exists and is physical (hindered, so slower than one sphere).
+    # Reduced size; the comparison with the model's force balance is in tests/test_validation.py.
+    # Here: the summary exists and is physical (hindered, so slower than one sphere).
     cfg = cd.with_updates(cd.cases.get("hindered-settling"), {
         "domain.size": (0.5, 0.5, 1.0), "domain.cells": (5, 5, 10), "particles.count": 400, "time.t_end": 0.6})
     state, params = cd.init(cfg)

@@ -1,4 +1,4 @@
-"""Issue #3's tolerances at reduced size: `cfddem validate --quick`, run once, row by row.
+"""The validation tolerances at reduced size: `cfddem validate --quick`, run once, row by row.
 
 Every row of the quick report is a check against an outside reference (analytic, Ergun,
 Richardson–Zaki, the uncoupled run); here each section must pass, and the references that can
@@ -64,7 +64,7 @@ def test_cloud_rows_are_the_issue_criteria(quick):
 
 
 def test_garside_al_dibouni_at_the_papers_reynolds_number():
-    # Garside & Al-Dibouni (1977) at Re = 50: n = 3.25 (the value issue #3 quotes).
+    # Garside & Al-Dibouni (1977) at Re = 50: n = 3.25.
     assert validation.garside_al_dibouni_n(49.6) == pytest.approx(3.25, abs=0.01)
 
 

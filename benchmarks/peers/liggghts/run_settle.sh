@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# LIGGGHTS (Debian package liggghts) on the settling column of in.settle.
+# Usage: run_settle.sh [N=20000] [STEPS=2000] [RANKS=1]; prints particle-steps per second.
+set -euo pipefail
+n=${1:-20000}
+steps=${2:-2000}
+ranks=${3:-1}
+here=$(cd "$(dirname "$0")" && pwd)
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+command -v liggghts >/dev/null || { echo "run_settle.sh: liggghts not found (apt-get install liggghts)" >&2; exit 1; }
+python3 "$here/../settle_data.py" "$n" "$work/settle" >/dev/null
+cd "$work"
+if [ "$ranks" = 1 ]; then cmd=(liggghts); else cmd=(mpirun --allow-run-as-root -np "$ranks" liggghts); fi
+"${cmd[@]}" -in "$here/in.settle" -var data settle.data -var steps "$steps" -log none >out.txt 2>&1
+python3 - "$(grep 'Loop time' out.txt)" <<'PY'
+import re, sys
+t, procs, steps, atoms = re.search(r"Loop time of ([0-9.e+-]+) on (\d+) procs for (\d+) steps with (\d+) atoms",
+                                   sys.argv[1]).groups()
+rate = int(atoms) * int(steps) / float(t)
+print(f"LIGGGHTS settle: {atoms} spheres, {steps} steps, {procs} ranks, {float(t):.2f} s, {rate:.3g} particle-steps/s")
+PY
