@@ -87,3 +87,33 @@ def test_notebook_executes(path, tmp_path, python3_kernel):
     for cell in nb.cells:
         if cell.cell_type == "code":
             assert not [o for o in cell.outputs if o.output_type == "error"], path.name
+    # The numbers the committed outputs show are the ones a fresh run prints (a stale output, say
+    # of an older grid, fails here), to 2% (or 1e-6 absolute), wall-clock seconds left out.
+    committed = nbformat.read(path, as_version=4)
+    fresh_cells = [c for c in nb.cells if c.cell_type == "code"]
+    for k, (old, new) in enumerate(zip([c for c in committed.cells if c.cell_type == "code"], fresh_cells)):
+        want, got = printed_numbers(old), printed_numbers(new)
+        assert len(want) == len(got), f"{path.name}, code cell {k}: prints {len(got)} numbers, committed {len(want)}"
+        for a, b in zip(want, got):
+            assert b == pytest.approx(a, rel=0.02, abs=1e-6), f"{path.name}, code cell {k}: {a} committed, {b} now"
+
+
+# Lines that report progress or wall-clock time (they differ from run to run); and seconds after
+# a colon or parenthesis ("N = 774:  18.4 s", "( 14.7 s)").
+_TIMING_LINE = re.compile(r"iteration\s+\d+|evaluations|first call|rollout:|jax\.grad:|synthesized in|\bin [\d.]+ s\b")
+_SECONDS = re.compile(r"[:(]\s*[\d.]+ s\b")
+_NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
+
+
+def printed_numbers(cell):
+    """The numbers in a code cell's text outputs, in order, without timings."""
+    out = []
+    for o in cell.outputs:
+        text = o.get("text", "") + o.get("data", {}).get("text/plain", "")
+        if "<Figure" in text:
+            continue
+        for line in ANSI.sub("", text).splitlines():
+            if _TIMING_LINE.search(line):
+                continue
+            out += [float(x) for x in _NUMBER.findall(_SECONDS.sub("", line))]
+    return out

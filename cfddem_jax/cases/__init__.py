@@ -105,7 +105,7 @@ def common_summary(cfg: Config, final, frames) -> dict:
         "time": float(final.time),
         "fluid_steps": int(round(float(final.time) / cfg.time.dt)),
         "dem_substeps_per_fluid_step": cfg.coupling.substeps,
-        "mean_settling_velocity": float(-vel[:, 2].mean()) if len(vel) else 0.0,
+        "final_fall_velocity": float(-vel[:, 2].mean()) if len(vel) else 0.0,
         "max_fluid_speed": float(max(np.abs(np.asarray(u)).max() for u in final.fluid.u)),
         "eps_min": float(eps.min()),
         "eps_floor_hits": int(d.eps_clamped),
@@ -117,23 +117,25 @@ def common_summary(cfg: Config, final, frames) -> dict:
 # small-cloud: the default case
 
 
-def _water_cloud(name, domain, particles) -> Config:
-    """Glass spheres released as a cloud in water: linear contacts, two-way coupled, 1 s."""
+def _water_cloud(name, domain, particles, t_end=1.0) -> Config:
+    """Glass spheres released as a cloud in water: linear contacts, two-way coupled, ``t_end`` s."""
     return Config(
         name=name, domain=domain, particles=particles,
         fluid=FluidConfig(rho=1000.0, mu=1.0e-3),
         contact=ContactConfig(model="linear", stiffness=1.0e4, restitution=0.5, friction=0.5),
         coupling=CouplingConfig(two_way=True, substeps=50),
-        time=TimeConfig(dt=2.0e-3, t_end=1.0),
+        time=TimeConfig(dt=2.0e-3, t_end=t_end),
         output=OutputConfig(interval=0.05),
     )
 
 
 def _small_cloud() -> Config:
+    # 0.5 s: the run (and its plot's last frame) ends with the cloud in mid-fall, about 0.3 m above
+    # the floor; at 1 s every sphere lies on it.
     return _water_cloud(
         "small-cloud", DomainConfig(size=(0.4, 0.4, 0.8), cells=(8, 8, 16)),
         ParticlesConfig(count=150, radius_range=(0.005, 0.010), rho=2500.0,
-                        region=((0.12, 0.12, 0.52), (0.28, 0.28, 0.68)), seed=1))
+                        region=((0.12, 0.12, 0.52), (0.28, 0.28, 0.68)), seed=1), t_end=0.5)
 
 
 def _cloud_summary(cfg: Config, final, frames) -> dict:
