@@ -113,8 +113,19 @@ def cmd_synth(args) -> int:
             return _fail(f"--voidage {v:g}: must be in [{box.min_voidage:.3g}, 1)")
     out = check_output(args.out, force=args.force)
     rows = [cal.DataRow(voidage=v, settling_velocity=1.0, **props) for v in voidages]
-    print(f"cfddem-calibrate: simulating {len(rows)} rows as one batch (compiling first) ...", file=sys.stderr)
-    data = cal.synthesize(rows, {**{k: getattr(cal.DragConfig(), k) for k in cal.CONSTANTS}, **values}, box)
+    from tqdm import tqdm
+
+    bar = tqdm(total=box.steps, unit="step", file=sys.stderr, desc=f"synth, {len(rows)} rows (compiling)")
+
+    def progress(state):
+        bar.set_description(f"synth, {len(rows)} rows")
+        bar.update(box.save_every)
+
+    try:
+        data = cal.synthesize(rows, {**{k: getattr(cal.DragConfig(), k) for k in cal.CONSTANTS}, **values}, box,
+                              callback=progress)
+    finally:
+        bar.close()
     constants = ", ".join(f"{k}={v:g}" for k, v in sorted(values.items())) or "defaults"
     cal.write_csv(out, data, [f"Synthetic: simulated by cfddem-calibrate synth with drag constants {constants}",
                               "Units: voidage -, settling_velocity m/s, radius m, rho_p/rho_f kg/m^3, mu Pa s"])

@@ -368,9 +368,10 @@ def problem(rows: Sequence[DataRow], fit: Sequence[str] = ("a", "b"), init: Opti
                    params)
 
 
-def simulate(prob: Problem, law):
-    """Simulated settling speeds (m/s) of every row with the drag ``law`` (traced; one batched
-    rollout of all rows) and the final (batched) state."""
+def simulate(prob: Problem, law, callback=None):
+    """Simulated settling speeds (m/s) of every row with the drag ``law`` (one batched rollout of all
+    rows; traced under jit/grad) and the final (batched) state. ``callback(state)`` after every saved
+    chunk, when ``law`` is concrete (progress bars)."""
     import jax
     import jax.numpy as jnp
 
@@ -380,7 +381,8 @@ def simulate(prob: Problem, law):
     batched_law = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,)), law)
     params = dataclasses.replace(prob.params, drag=batched_law)
     cfg = prob.scaled[0]
-    final, frames = rollout(prob.step, prob.state, params, n_steps=cfg.n_steps, save_every=cfg.save_every)
+    final, frames = rollout(prob.step, prob.state, params, n_steps=cfg.n_steps, save_every=cfg.save_every,
+                            callback=callback)
     start = cfg.n_steps // cfg.save_every // 2
     speeds = jax.vmap(lambda r, f: settling_speed(prob.step.static.layout, r, f, start))(
         prob.state.particles.radius, frames)
@@ -601,12 +603,11 @@ def _values(prob: Problem, theta) -> Dict[str, float]:
     return out
 
 
-def synthesize(rows: Sequence[DataRow], values: Dict[str, float], box: SettlingBox = SettlingBox()
-               ) -> Tuple[DataRow, ...]:
-    """The rows with ``settling_velocity`` replaced by the simulator's, at constants ``values``."""
-    import jax
-
+def synthesize(rows: Sequence[DataRow], values: Dict[str, float], box: SettlingBox = SettlingBox(),
+               callback: Optional[Callable] = None) -> Tuple[DataRow, ...]:
+    """The rows with ``settling_velocity`` replaced by the simulator's, at constants ``values``;
+    ``callback(state)`` after each of the ``box.steps // box.save_every`` saved chunks."""
     prob = problem(rows, fit=(), init=values, box=box)
-    speeds, final = jax.jit(lambda law: simulate(prob, law))(_to_law(prob.fixed, prob.dtype))
+    speeds, final = simulate(prob, _to_law(prob.fixed, prob.dtype), callback=callback)
     check_runs(prob, final.diagnostics)
     return tuple(dataclasses.replace(r, settling_velocity=float(s)) for r, s in zip(rows, np.asarray(speeds)))
