@@ -127,8 +127,19 @@ def cmd_synth(args) -> int:
     finally:
         bar.close()
     constants = ", ".join(f"{k}={v:g}" for k, v in sorted(values.items())) or "defaults"
-    cal.write_csv(out, data, [f"Synthetic: simulated by cfddem-calibrate synth with drag constants {constants}",
-                              "Units: voidage -, settling_velocity m/s, radius m, rho_p/rho_f kg/m^3, mu Pa s"])
+    comments = [f"Synthetic: simulated by cfddem-calibrate synth with drag constants {constants}",
+                "Units: voidage -, settling_velocity m/s, radius m, rho_p/rho_f kg/m^3, mu Pa s"]
+    try:
+        cal.write_csv(out, data, comments)
+    except OSError as err:
+        import tempfile
+
+        fd, fallback = tempfile.mkstemp(prefix="cfddem-synth-", suffix=".csv")
+        os.close(fd)
+        cal.write_csv(fallback, data, comments)
+        print(f"cfddem-calibrate: error: cannot write {out} ({err.strerror or err}); the rows are in {fallback}",
+              file=sys.stderr)
+        return 1
     print(f"{out}: {len(data)} rows")
     return 0
 

@@ -101,7 +101,7 @@ def read_settle_csv(path):
                          f"benchmarks/peers/settle_data.py N PREFIX writes one)")
     fields = dict(item.split("=", 1) for item in header[2:].split())
     box = tuple(float(x) for x in fields["box"].split(","))
-    if float(fields.get("d", SETTLE_DIAMETER)) != SETTLE_DIAMETER or float(fields.get("rho", 2500.0)) != 2500.0:
+    if float(fields.get("d", SETTLE_DIAMETER)) != SETTLE_DIAMETER or float(fields.get("rho", SETTLE_DENSITY)) != SETTLE_DENSITY:
         raise ValueError(f"{path}: expected d = 0.005, rho = 2500 (the settling column)")
     data = np.loadtxt(path, delimiter=",", comments="#", ndmin=2)
     return data[:, :3], data[:, 3:6], box

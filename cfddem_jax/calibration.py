@@ -25,7 +25,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-import os
 from dataclasses import dataclass
 from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
@@ -170,16 +169,20 @@ def _check_row(path, line, v, min_voidage):
 
 
 def write_csv(path, rows: Sequence[DataRow], comments: Iterable[str] = ()) -> None:
-    """Write rows in the format ``read_csv`` reads (all columns), atomically."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "w", newline="") as f:
-        for c in comments:
-            f.write(f"# {c}\n")
-        w = csv.writer(f)
-        w.writerow(("voidage", "settling_velocity", *PROPERTIES, "weight"))
-        for r in rows:
-            w.writerow([repr(float(getattr(r, k))) for k in ("voidage", "settling_velocity", *PROPERTIES, "weight")])
-    os.replace(tmp, path)
+    """Write rows in the format ``read_csv`` reads (all columns), atomically (no file left half-written
+    or a temporary one behind)."""
+    import io
+
+    from .paths import write_text
+
+    buffer = io.StringIO()
+    for c in comments:
+        buffer.write(f"# {c}\n")
+    w = csv.writer(buffer, lineterminator="\n")
+    w.writerow(("voidage", "settling_velocity", *PROPERTIES, "weight"))
+    for r in rows:
+        w.writerow([repr(float(getattr(r, k))) for k in ("voidage", "settling_velocity", *PROPERTIES, "weight")])
+    write_text(path, buffer.getvalue())
 
 
 # ---------------------------------------------------------------------------
@@ -250,6 +253,19 @@ def dimensionless(cfg: Config):
     in it times ``Units.velocity`` are the row's in m/s (tests/test_calibration.py checks a row
     both ways).
     """
+    unscaled = [key for key, value in (("contact.model", cfg.contact.model != "linear"),
+                                       ("domain.inlet_velocity", cfg.domain.inlet_velocity),
+                                       ("domain.outlet_pressure", cfg.domain.outlet_pressure),
+                                       ("particles.region", cfg.particles.region),
+                                       ("particles.positions", cfg.particles.positions),
+                                       ("particles.radius_range", cfg.particles.radius_range),
+                                       ("contact.skin", cfg.contact.skin)) if value]
+    if unscaled or len(set(cfg.domain.size)) != 1:
+        from .config import ConfigError
+
+        key = unscaled[0] if unscaled else "domain.size"
+        raise ConfigError(key, _get_key(cfg, key), "not scaled by calibration.dimensionless, which takes the "
+                          "calibration's periodic cube of equal spheres with linear contacts")
     L, tau = cfg.domain.size[0], cfg.time.dt
     M = cfg.fluid.rho * L**3
     pressure = M / (L * tau**2)
@@ -260,11 +276,16 @@ def dimensionless(cfg: Config):
         fluid=dataclasses.replace(cfg.fluid, rho=1.0, mu=cfg.fluid.mu * L * tau / M),
         particles=dataclasses.replace(cfg.particles, radius=cfg.particles.radius / L,
                                       rho=cfg.particles.rho / cfg.fluid.rho),
-        contact=dataclasses.replace(cfg.contact, stiffness=cfg.contact.stiffness * tau**2 / M, skin=None),
+        contact=dataclasses.replace(cfg.contact, stiffness=cfg.contact.stiffness * tau**2 / M),
         time=dataclasses.replace(cfg.time, dt=1.0, t_end=cfg.time.t_end / tau),
         output=dataclasses.replace(cfg.output, interval=cfg.output.interval / tau),
         gravity=tuple(g * tau**2 / L for g in cfg.gravity))
     return validate(scaled), Units(L=L, tau=tau, M=M)
+
+
+def _get_key(cfg: Config, key: str):
+    section, _, name = key.partition(".")
+    return getattr(getattr(cfg, section), name)
 
 
 def settling_speed(lay, radius, frames, start: int, box_volume=1.0):
@@ -336,13 +357,10 @@ class Problem:
 def problem(rows: Sequence[DataRow], fit: Sequence[str] = ("a", "b"), init: Optional[Dict[str, float]] = None,
             box: SettlingBox = SettlingBox()) -> Problem:
     """Set up the rows' simulations; ``init`` gives starting (fitted) or held (others) constants."""
-    import jax
-    import jax.numpy as jnp
-
     from .config import ConfigError
     from .setup import init as init_state
     from .setup import static_of
-    from .step import Step, common_capacity
+    from .step import Step, stack_states
 
     for name in fit:
         if name not in CONSTANTS:
@@ -360,10 +378,7 @@ def problem(rows: Sequence[DataRow], fit: Sequence[str] = ("a", "b"), init: Opti
     statics = [static_of(c) for c in scaled]
     widest = max(statics, key=lambda s: s.box.cutoff)
     static = dataclasses.replace(widest, box=dataclasses.replace(widest.box, skin=min(s.box.skin for s in statics)))
-    pairs = [init_state(c, capacity=24, static=static) for c in scaled]
-    states = common_capacity([s for s, _ in pairs])
-    state = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
-    params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[p for _, p in pairs])
+    state, params = stack_states([init_state(c, capacity=24, static=static) for c in scaled])
     return Problem(tuple(rows), tuple(fit), values, box, configs, list(scaled), list(units), Step(static), state,
                    params)
 
@@ -414,24 +429,40 @@ def theta_of(prob: Problem):
     return jnp.log(jnp.asarray([prob.fixed[k] for k in prob.fit], prob.dtype))
 
 
-def check_runs(prob: Problem, diagnostics) -> None:
-    """Raise SimulationError if any row's rollout failed a runtime check (the message names the row)."""
+def check_runs(prob: Problem, diagnostics, final=None) -> None:
+    """Raise SimulationError if any row's rollout failed a runtime check; the message names the data
+    row and gives times in s (``final``, the batched final state, lets it say where a NaN arose)."""
     import jax.numpy as jnp
 
     from .step import SimulationError, check
 
     cfg = prob.scaled[0]
     n = len(prob.rows)
-    final = dataclasses.replace(prob.state, diagnostics=diagnostics, time=jnp.full((n,), float(cfg.time.t_end)),
+    state = final if final is not None else prob.state
+    state = dataclasses.replace(state, diagnostics=diagnostics, time=jnp.full((n,), float(cfg.time.t_end)),
                                 steps=jnp.full((n,), cfg.n_steps))
     try:
-        check(final)
+        check(state)
     except SimulationError as err:
-        text = str(err)
-        if text.startswith("member "):
-            m = int(text.split(":")[0].split()[1])
-            text = f"data row {m + 1} (voidage {prob.rows[m].voidage:g}): " + text.split(": ", 1)[1]
-        raise SimulationError(text) from None
+        raise row_error(prob, err) from None
+
+
+def row_error(prob: Problem, err: Exception) -> Exception:
+    """A batched run's SimulationError ("member k: ... t = T ...", box units) in the data row's terms:
+    the row's number and voidage, times in s."""
+    import re
+
+    from .step import SimulationError
+
+    text = str(err)
+    match = re.match(r"member (\d+): (.*)", text, flags=re.S)
+    if not match:
+        return SimulationError(text)
+    m = int(match.group(1))
+    tau = prob.units[m].tau
+    body = re.sub(r"(t = |now )([-+0-9.eE]+)( s)", lambda g: f"{g.group(1)}{float(g.group(2)) * tau:.4g}{g.group(3)}",
+                  match.group(2))
+    return SimulationError(f"data row {m + 1} (voidage {prob.rows[m].voidage:g}): {body}")
 
 
 # ---------------------------------------------------------------------------
@@ -607,7 +638,12 @@ def synthesize(rows: Sequence[DataRow], values: Dict[str, float], box: SettlingB
                callback: Optional[Callable] = None) -> Tuple[DataRow, ...]:
     """The rows with ``settling_velocity`` replaced by the simulator's, at constants ``values``;
     ``callback(state)`` after each of the ``box.steps // box.save_every`` saved chunks."""
+    from .step import SimulationError
+
     prob = problem(rows, fit=(), init=values, box=box)
-    speeds, final = simulate(prob, _to_law(prob.fixed, prob.dtype), callback=callback)
-    check_runs(prob, final.diagnostics)
+    try:
+        speeds, final = simulate(prob, _to_law(prob.fixed, prob.dtype), callback=callback)
+    except SimulationError as err:
+        raise row_error(prob, err) from None
+    check_runs(prob, final.diagnostics, final)
     return tuple(dataclasses.replace(r, settling_velocity=float(s)) for r, s in zip(rows, np.asarray(speeds)))

@@ -42,7 +42,7 @@ def _parser():
                        help="values of a traced constant to sweep (or one value for all members); repeatable: "
                             "the members are the cross product")
     sweep.add_argument("--replicas", type=int, default=1, metavar="R",
-                       help="R members per combination with particles.seed = seed, seed+1, ... (default 1)")
+                       help="R members per combination, with particles.seed = 0, 1, ..., R-1 (default 1)")
     sweep.add_argument("--out", default="cfddem-sweep", metavar="DIR",
                        help="folder for member-NNN.h5/.xdmf and summary.json (default: cfddem-sweep)")
     sweep.add_argument("--t-end", type=float, default=None, help="end time in seconds")
@@ -203,6 +203,8 @@ def cmd_run(args) -> int:
         cfg, state, params, writer, n_steps = _prepare(args)
     except (ConfigError, OutputError, _UsageError) as err:
         return _fail(str(err))
+    except OSError as err:
+        return _fail(f"cannot write the output: {err.strerror or err} ({getattr(err, 'filename', None) or ''})")
 
     import jax
     from tqdm import tqdm
@@ -321,7 +323,7 @@ def _check_sweep_folder(folder: str, force: bool):
 
 def cmd_sweep(args) -> int:
     from . import cases
-    from .config import ConfigError, with_updates
+    from .config import ConfigError, particle_count, with_updates
     from .io import OutputError
 
     wall0 = time.perf_counter()
@@ -330,8 +332,10 @@ def cmd_sweep(args) -> int:
         params_, fixed = cases.split_parameters(args.case, fixed)
         base = with_updates(cases.get(args.case, params_), fixed)
         configs = [with_updates(base, m) for m in members]
+        if particle_count(base) == 0 and base.particles.packing == "random":
+            raise ConfigError("particles.count", 0, "must be >= 1 for cfddem sweep (its output holds particles)")
         _check_sweep_folder(args.out, args.force)
-    except (ConfigError, OutputError, _UsageError, KeyError) as err:
+    except (ConfigError, OutputError, _UsageError, KeyError, OSError) as err:
         return _fail(str(err).strip("'\""))
 
     import jax
@@ -354,10 +358,16 @@ def cmd_sweep(args) -> int:
     def member(tree, m):
         return jax.tree_util.tree_map(lambda x: np.asarray(x)[m], jax.device_get(tree))
 
-    writers = [Writer(p, c, member(state, m), force=args.force) for m, (p, c) in enumerate(zip(paths, configs))]
+    writers = []
+    try:
+        for m, (p, c) in enumerate(zip(paths, configs)):
+            writers.append(Writer(p, c, member(state, m), force=args.force))
+            writers[-1].append(member(state, m))
+    except (OSError, OutputError) as err:
+        for w in writers:
+            w.close(complete=False)
+        return _fail(f"cannot write the members' files in {args.out}: {getattr(err, 'strerror', None) or err}")
     frames = [frame_of(state)]
-    for m, w in enumerate(writers):
-        w.append(member(state, m))
     bar = tqdm(total=base.n_steps, unit="step", file=sys.stderr, disable=args.quiet, dynamic_ncols=True,
                desc=f"{base.name} x{n_members} on {devices} device{'s' if devices > 1 else ''} (compiling)")
     chunk_s = []
@@ -373,10 +383,16 @@ def cmd_sweep(args) -> int:
             frames.append(frame_of(state))
             bar.set_description(f"{base.name} x{n_members} on {devices} device{'s' if devices > 1 else ''}")
             bar.update(n)
-    except (SimulationError, KeyboardInterrupt) as err:
+    except (SimulationError, KeyboardInterrupt, OSError) as err:
         bar.close()
         for w in writers:
-            w.close(complete=False)
+            try:
+                w.close(complete=False)
+            except OSError:
+                pass
+        if isinstance(err, OSError):
+            return _fail(f"writing the members' files in {args.out} failed: {err.strerror or err}; "
+                         f"{writers[0].frames} frames of each member kept there", 1)
         stopped = isinstance(err, SimulationError)
         print(f"cfddem: {'stopped: ' + str(err) if stopped else 'interrupted'}; {writers[0].frames} frames of each "
               f"member kept in {args.out}", file=sys.stderr)
@@ -396,8 +412,15 @@ def cmd_sweep(args) -> int:
     compile_s = chunk_s[0] - (later[len(later) // 2] * _chunks(base.n_steps, base.save_every)[0] / base.save_every
                               if later else 0.0)
     result = {"members": out, "devices": devices, "compile_s": max(compile_s, 0.0), "wall_s": wall}
-    with open(os.path.join(args.out, "summary.json"), "w") as f:
-        json.dump(result, f, indent=1)
+    from .paths import write_text
+
+    try:
+        write_text(os.path.join(args.out, "summary.json"), json.dumps(result, indent=1))
+    except OSError as err:
+        print(f"cfddem: error: cannot write {args.out}/summary.json ({err.strerror or err}); the summaries follow "
+              f"on stdout", file=sys.stderr)
+        print(json.dumps(result))
+        return 1
     print(f"ran {n_members} members of {base.name} on {devices} device(s) in {wall:.1f} s wall; results in "
           f"{args.out}/ (member-NNN.h5, summary.json)")
     if args.json:

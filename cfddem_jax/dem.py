@@ -132,12 +132,13 @@ LAWS = {"linear": LinearContact, "hertz": HertzContact}
 
 
 # ---------------------------------------------------------------------------
-# time limits (host side, plain numbers)
+# time limits (host side: Python floats in, a float out)
 
 
 def linear_contact_time(m_eff: float, stiffness: float, restitution: float) -> float:
     """Duration of a linear contact (s): pi / sqrt(k/m* - (g/2m*)^2)."""
-    g = 2.0 * math.sqrt(m_eff * stiffness) * float(damping_ratio(restitution))
+    ln_e = math.log(restitution)
+    g = 2.0 * math.sqrt(m_eff * stiffness) * (-ln_e) / math.sqrt(math.pi**2 + ln_e**2)  # damping_ratio, in float64
     return math.pi / math.sqrt(stiffness / m_eff - (g / (2.0 * m_eff)) ** 2)
 
 

@@ -6,8 +6,8 @@ A law is called as ``law(slip, eps, radius, rho, mu) -> force``: ``slip = u_flui
 scalars; the force (N, shape (N, 3)) acts on the particle. All of them are safe at zero slip:
 value and gradient are finite (the "double where" form of ``_safe``).
 
-A new law is a new class here with its constants as fields (and an entry in ``LAWS``): nothing
-else in the package lists constants. Non-traced choices (Di Felice's slip convention) are
+A new law is a new class here with its constants as fields, an entry in ``LAWS``, and its keys in
+the configuration (``DragConfig``, ``config.PHYSICAL``, ``casefile.KEYS``). Non-traced choices (Di Felice's slip convention) are
 static metadata of the law, so changing them recompiles, changing a constant does not.
 """
 

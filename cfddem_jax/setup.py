@@ -21,14 +21,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dem, drag, exchange, fluid
-from .config import (Config, ConfigError, check_physical, contact_time, drag_relaxation_time,  # noqa: F401
-                     particle_radii_bounds, validate, with_updates)
+from .config import Config, ConfigError, check_physical, particle_radii_bounds, validate, with_updates
 from .config import keys as config_keys
 from .dem import ParticleState
 from .drag import sphere_volume
 from .fluid import DomainParams, FluidParams, FluidState
 from .params import ParticleParams, Params, leaves_with_keys
-from .step import Diagnostics, State, Static, Step, cast_params, common_capacity, with_mass
+from .step import Diagnostics, State, Static, Step, common_capacity, stack_states, with_mass
 
 
 def dtype_of(cfg: Config):
@@ -120,8 +119,16 @@ def with_params(params: Params, updates, cfg: Optional[Config] = None) -> Params
 
     Keys that change what is compiled (``particles.count``, ``contact.model`` ...) are refused: they
     need ``with_updates`` and a new step. With ``cfg`` the updated configuration is also validated
-    as a whole (the time-step limits that depend on the constants, e.g. the contact time).
+    as a whole (the time-step limits that depend on the constants, e.g. the contact time). On
+    ensemble params a value applies to every member (or give one per member).
+
+    The state is not changed: its initial forces, hydrostatic pressure and inlet flow stay those
+    ``init`` computed from its configuration's constants, so the first step after a change of, say,
+    ``fluid.rho`` starts from the old pressure (the projection corrects it within that step). For
+    an initial state of the new constants, ``init(with_updates(cfg, updates))``.
     """
+    from .config import _parse_value
+
     items = dict(updates.items() if isinstance(updates, dict) else updates)
     known = dict(leaves_with_keys(params))
     for key, value in items.items():
@@ -129,19 +136,24 @@ def with_params(params: Params, updates, cfg: Optional[Config] = None) -> Params
             raise ConfigError(key, value, "not a traced constant of these params (changing it recompiles: use "
                               "cfddem_jax.with_updates and make_step); traced: " + ", ".join(known))
         if isinstance(value, str):
-            try:
-                value = float(value) if key != "gravity" else tuple(float(v) for v in value.strip("()").split(","))
-            except ValueError:
-                raise ConfigError(key, value, "must be a number" + (" triple" if key == "gravity" else "")) from None
+            value = _parse_value(key, value, (0.0, 0.0, 0.0) if key == "gravity" else 0.0)
         items[key] = value
-        if not isinstance(value, jax.core.Tracer):
-            check_physical(key, tuple(float(v) for v in np.ravel(value)) if key == "gravity" else float(value))
+        if isinstance(value, jax.core.Tracer):
+            continue  # a traced value cannot be checked here; the configuration's ranges still apply
+        try:
+            values = np.asarray(value, float)
+        except (TypeError, ValueError):
+            raise ConfigError(key, value, "must be a number" + (" triple" if key == "gravity" else "")) from None
+        # Ensemble params hold one value per member: each is checked.
+        for v in (values.reshape(-1, 3) if key == "gravity" else values.reshape(-1, 1)):
+            check_physical(key, tuple(float(x) for x in v) if key == "gravity" else float(v[0]))
     if cfg is not None:
         with_updates(cfg, {k: v for k, v in items.items() if not isinstance(v, jax.core.Tracer)})
 
     def replace_path(obj, parts, value):
         if not parts:
-            return jnp.asarray(value, jnp.asarray(obj).dtype)
+            old = jnp.asarray(obj)
+            return jnp.broadcast_to(jnp.asarray(value, old.dtype), old.shape)
         head, *rest = parts
         return dataclasses.replace(obj, **{head: replace_path(getattr(obj, head), rest, value)})
 
@@ -388,28 +400,21 @@ def ensemble(cfg: Config, updates: Sequence[Dict], capacity: Optional[int] = Non
     if not updates:
         raise ConfigError("ensemble", updates, "needs at least one member")
     configs = [with_updates(cfg, u) for u in updates]
-    allowed = member_keys()
-    for member, c in zip(updates, configs):
+    allowed = member_keys(configs[0])
+    for c in configs:
         for key in config_keys(c):
             if key not in allowed and _get(c, key) != _get(configs[0], key):
-                raise ConfigError(key, _get(c, key), "changes a shape or the compiled program, so it cannot differ "
-                                  "between ensemble members; members may differ in the traced constants ("
-                                  + ", ".join(sorted(allowed)) + ")")
-    pairs = [init(c, capacity) for c in configs]
-    states = common_capacity([s for s, _ in pairs])
-    stack = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
-    params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[p for _, p in pairs])
-    return stack, params
+                raise ConfigError(key, _get(c, key), "cannot differ between ensemble members (it changes a shape, the "
+                                  "compiled program, the run's length or output, or is not a constant of the "
+                                  "configured laws); members may differ in " + ", ".join(sorted(allowed)))
+    return stack_states([init(c, capacity) for c in configs])
 
 
-def member_keys() -> frozenset:
-    """The keys ensemble members may differ in: every law's constants, the other traced constants,
-    the random seed of the initial packing and the initial velocities."""
-    keys = {"fluid.rho", "fluid.mu", "particles.rho", "domain.inlet_velocity", "domain.outlet_pressure",
-            "domain.pressure_difference", "gravity", "particles.seed", "particles.velocities", "name"}
-    keys |= {f"contact.{f.name}" for law in dem.LAWS.values() for f in dataclasses.fields(law)}
-    keys |= {f"drag.{f.name}" for law in drag.LAWS.values() for f in dataclasses.fields(law) if f.name != "slip"}
-    return frozenset(keys)
+def member_keys(cfg: Config) -> frozenset:
+    """The keys ensemble members of ``cfg`` may differ in: the traced constants of its params (so
+    the configured laws' constants only), the random seed of the initial packing and the initial
+    velocities."""
+    return frozenset(param_keys(params_of(cfg)) + ["particles.seed", "particles.velocities", "name"])
 
 
 def _get(cfg: Config, key: str):

@@ -190,7 +190,7 @@ def cast_params(params: Params, dtype) -> Params:
     """Floating leaves of ``params`` in ``dtype`` (a float64 constant with a float32 state, say)."""
     def cast(x):
         x = jnp.asarray(x)
-        return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) and x.dtype != dtype else x
+        return x.astype(dtype) if x.dtype != dtype else x  # every constant is real (an int gravity too)
 
     return jax.tree_util.tree_map(cast, params)
 
@@ -411,6 +411,13 @@ def _stack(trees):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
+def stack_states(pairs):
+    """``[(state, params), ...]`` of one static part as one batched ``(state, params)``: a leading
+    member axis, the neighbour lists padded to one capacity (``common_capacity``)."""
+    states = common_capacity([s for s, _ in pairs])
+    return _stack(states), _stack([p for _, p in pairs])
+
+
 def common_capacity(states):
     """The states with neighbour lists of one capacity (the largest; empty slots padded), so that
     they stack into one batched state."""
@@ -467,11 +474,9 @@ def member_mesh(n_members: int):
     the number of members evenly."""
     import math
 
-    import numpy as np_
-
     devices = jax.devices()
     d = math.gcd(n_members, len(devices))
-    return jax.sharding.Mesh(np_.array(devices[:d]), ("members",))
+    return jax.sharding.Mesh(np.array(devices[:d]), ("members",))
 
 
 def _put_members(tree):
@@ -553,8 +558,9 @@ def rollout(step: Callable, state: State, params: Params, n_steps: int, save_eve
     ``n_steps // save_every`` (the state after every ``save_every`` steps).
 
     A batched state and params (:func:`cfddem_jax.ensemble`: a leading member axis) run as one
-    compiled program (``over_members``), with the members split over the devices
-    (``member_mesh``); frames then have the member axis first.
+    compiled program (``over_members``); called on concrete arrays the members are split over the
+    devices (``member_mesh``), under a transformation the caller's shardings apply. Frames then have
+    the member axis first.
 
     Under a JAX transformation (``jax.grad``, ``jax.jit``) the rollout is a
     ``lax.scan`` over ``jax.checkpoint``-ed chunks of ``save_every`` steps, so

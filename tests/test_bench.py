@@ -29,12 +29,13 @@ def settle_csv(tmp_path, n_side=3, layers=2):
 
 
 def test_settle_column_in_memory_is_the_file_format(tmp_path):
-    # settle_column(18) is the 3 x 3 x 2 lattice above (velocities from its own seed); the CSV it
-    # writes reads back exactly, and the peers' script writes the same column for LIGGGHTS.
+    # settle_column(18) is the 2 x 2 x 5 lattice of settle_csv (a square column about three times as
+    # tall as wide, whole layers: 20 spheres; velocities from its own seed); the CSV it writes reads
+    # back exactly, and the peers' script writes the same column for LIGGGHTS.
     import subprocess
     import sys
 
-    path, pos, _, box = settle_csv(tmp_path)
+    path, pos, _, box = settle_csv(tmp_path, n_side=2, layers=5)
     p, v, b = bench.settle_column(18)
     np.testing.assert_allclose(p, pos, atol=1e-12)
     np.testing.assert_allclose(b, box, atol=1e-6)
@@ -45,9 +46,10 @@ def test_settle_column_in_memory_is_the_file_format(tmp_path):
     np.testing.assert_allclose(p2, p, atol=1e-9)
     np.testing.assert_allclose(v2, v, atol=1e-9)
     script = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "peers", "settle_data.py")
-    subprocess.run([sys.executable, script, "18", str(tmp_path / "peer")], check=True, capture_output=True)
+    subprocess.run([sys.executable, script, "18", str(tmp_path / "peer")], check=True, capture_output=True,
+                   env=dict(os.environ, PYTHONPATH=os.path.join(os.path.dirname(__file__), "..")))
     lines = (tmp_path / "peer.data").read_text().splitlines()
-    assert lines[2] == "18 atoms" and sum(1 for line in lines if line.endswith(" 0 0 0")) == 18
+    assert lines[2] == "20 atoms" and sum(1 for line in lines if line.endswith(" 0 0 0")) == 20
     np.testing.assert_allclose(bench.read_settle_csv(tmp_path / "peer.csv")[0], p, atol=1e-9)
 
 
