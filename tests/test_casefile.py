@@ -12,6 +12,12 @@ def test_every_key_has_a_unit_and_a_range():
     assert set(casefile.KEYS) == set(config.keys())
 
 
+def test_the_configuration_names_the_laws_the_physics_has():
+    from cfddem_jax import dem, drag
+
+    assert set(config.DRAG_LAWS) == set(drag.LAWS) and set(config.CONTACT_MODELS) == set(dem.LAWS)
+
+
 @pytest.mark.parametrize("case", cd.cases.names())
 def test_show_round_trips_every_case(case, tmp_path, capsys):
     assert cli.main(["show", case]) == 0
