@@ -213,3 +213,21 @@ def test_nan_message_says_where():
         state.particles, velocity=state.particles.velocity.at[7, 2].set(jnp.nan)))
     with pytest.raises(cd.SimulationError, match=r"NaN detected .* first in particle 7's (velocity|force) "):
         cd.rollout(cd.make_step(cfg), bad, params, n_steps=1)
+
+
+def test_a_frame_that_fails_a_check_is_not_written(tmp_path, capsys, monkeypatch):
+    from cfddem_jax import step
+
+    real, calls = step.check, []
+
+    def failing(state, cfg=None):
+        calls.append(1)
+        if len(calls) == 2:
+            raise cd.SimulationError("NaN detected by t = 0.008 s, first in particle 0's velocity")
+        real(state, cfg)
+
+    monkeypatch.setattr(step, "check", failing)
+    out = tmp_path / "r.h5"
+    code, err = _cfddem(_short("output.interval=0.004") + ["--out", str(out)], capsys)
+    assert code == 1 and one_line(err) and "2 frames kept" in err
+    assert len(io.read(str(out))["time"]) == 2  # the initial frame and the one that passed
