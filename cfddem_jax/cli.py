@@ -488,6 +488,7 @@ def cmd_plot(args) -> int:
             out = check_output(args.movie, force=args.force, option="--movie")
             plot.movie(args.file, out, color=args.color, background=args.background)
         else:
+            plot.check_time(args.file, args.time)  # the inputs first, then where the picture goes
             out = check_output(args.out or os.path.splitext(args.file)[0] + ".png", force=args.force)
             plot.side_view(args.file, time=args.time, color=args.color, background=args.background, out=out)
     except (OutputError, ValueError) as err:

@@ -62,6 +62,13 @@ def _frame_index(times, time):
     return int(np.argmin(np.abs(times - time)))
 
 
+def check_time(path, time) -> None:
+    """Raise ValueError if ``time`` (s) is outside the frames of the result file ``path`` or its frame
+    holds NaN (what ``side_view`` would refuse), without drawing."""
+    data = _load(path)
+    _finite_frame(path, data, _frame_index(data["time"], time))
+
+
 def _finite_frame(path, data, k):
     """Refuse a frame holding NaN/Inf (a run stopped by NaN): drawing it would show an empty box."""
     for name in ("position", "velocity"):

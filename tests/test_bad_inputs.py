@@ -127,8 +127,9 @@ def test_run_refuses_by_name_and_writes_nothing(tmp_path, capsys, sets, key):
     assert not out.exists()
 
 
-def test_too_many_particles_message_has_plain_numbers(capsys):
-    code, err = _cfddem(["run", "small-cloud", "--set", "particles.count=10000000", "--quiet"], capsys)
+def test_too_many_particles_message_has_plain_numbers(tmp_path, capsys):
+    code, err = _cfddem(["run", "small-cloud", "--set", "particles.count=10000000", "--quiet",
+                         "--out", str(tmp_path / "r.h5")], capsys)
     assert code == 2 and one_line(err) and "np.float64" not in err and "particles.count" in err
 
 
@@ -160,7 +161,8 @@ def test_full_disk_keeps_the_frames_written(tmp_path, capsys, monkeypatch):
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
 
 
-def test_interrupt_while_starting_is_one_line(capsys, monkeypatch):
+def test_interrupt_while_starting_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     def interrupted(args):
         raise KeyboardInterrupt
 
@@ -191,6 +193,9 @@ def test_plot_refuses_nan_frames_and_times_outside_the_file(nan_file, tmp_path, 
     assert code == 2 and one_line(err) and "non-finite" in err and not (tmp_path / "a.png").exists()
     code, err = _cfddem(["plot", nan_file, "--time", "99", "--out", str(tmp_path / "b.png")], capsys)
     assert code == 2 and one_line(err) and "--time 99: outside the file's frames" in err
+    (tmp_path / "b.png").write_bytes(b"an earlier picture")  # the bad time is named even then
+    code, err = _cfddem(["plot", nan_file, "--time", "99", "--out", str(tmp_path / "b.png")], capsys)
+    assert code == 2 and "--time 99: outside" in err and (tmp_path / "b.png").read_bytes() == b"an earlier picture"
     code, err = _cfddem(["plot", nan_file, "--time", "0", "--out", f"{MISSING}/c.png"], capsys)
     assert code == 2 and one_line(err) and f"{MISSING}/c.png" in err
     code, _ = _cfddem(["plot", nan_file, "--time", "0", "--out", str(tmp_path / "d.png")], capsys)

@@ -16,3 +16,6 @@ def test_readme_python_example_runs(capsys):
     assert final.position.shape == (1, 3) and saved.position.shape == (10, 1, 3)
     out = capsys.readouterr().out
     assert out.strip()  # it printed the positions and the gradient
+    g = namespace["g"]
+    assert float(g.contact.friction) < 0 and float(g.contact.wall_friction) < 0  # friction is at work
+    assert namespace["ends"].position.shape == (4, 8, 3)
