@@ -27,7 +27,7 @@ from .dem import ParticleState
 from .drag import sphere_volume
 from .fluid import DomainParams, FluidParams, FluidState
 from .params import ParticleParams, Params, leaves_with_keys
-from .step import Diagnostics, State, Static, Step, common_capacity, stack_states, with_mass
+from .step import Diagnostics, State, Static, Step, stack_states, with_mass
 
 
 def dtype_of(cfg: Config):

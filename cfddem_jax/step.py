@@ -28,8 +28,8 @@ from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 import numpy as np
+from jax import lax
 
 from . import dem, exchange, fluid
 from ._pytree import pytree_dataclass
