@@ -261,10 +261,10 @@ def dimensionless(cfg: Config):
                                        ("particles.radius_range", cfg.particles.radius_range),
                                        ("contact.skin", cfg.contact.skin)) if value]
     if unscaled or len(set(cfg.domain.size)) != 1:
-        from .config import ConfigError
+        from .config import ConfigError, get
 
         key = unscaled[0] if unscaled else "domain.size"
-        raise ConfigError(key, _get_key(cfg, key), "not scaled by calibration.dimensionless, which takes the "
+        raise ConfigError(key, get(cfg, key), "not scaled by calibration.dimensionless, which takes the "
                           "calibration's periodic cube of equal spheres with linear contacts")
     L, tau = cfg.domain.size[0], cfg.time.dt
     M = cfg.fluid.rho * L**3
@@ -281,11 +281,6 @@ def dimensionless(cfg: Config):
         output=dataclasses.replace(cfg.output, interval=cfg.output.interval / tau),
         gravity=tuple(g * tau**2 / L for g in cfg.gravity))
     return validate(scaled), Units(L=L, tau=tau, M=M)
-
-
-def _get_key(cfg: Config, key: str):
-    section, _, name = key.partition(".")
-    return getattr(getattr(cfg, section), name)
 
 
 def settling_speed(lay, radius, frames, start: int, box_volume=1.0):

@@ -247,6 +247,12 @@ def _sections(cfg: Config):
     return {f.name for f in dataclasses.fields(cfg) if dataclasses.is_dataclass(getattr(cfg, f.name))}
 
 
+def get(cfg: Config, key: str):
+    """The value of dotted ``key`` (``"fluid.mu"``, ``"gravity"``) in ``cfg``."""
+    section, _, name = key.partition(".")
+    return getattr(getattr(cfg, section), name) if name else getattr(cfg, section)
+
+
 def keys(cfg: Config | None = None):
     """All dotted keys, e.g. ``['name', 'domain.size', ..., 'fluid.mu', ...]``."""
     cfg = cfg or Config()
@@ -461,8 +467,7 @@ def validate(cfg: Config) -> Config:
         raise ConfigError("domain.inlet_velocity", d.inlet_velocity,
                           "an inlet needs an outlet face somewhere to let the fluid out")
     for key in PHYSICAL:
-        section, _, name = key.partition(".")
-        check_physical(key, getattr(getattr(cfg, section), name) if name else getattr(cfg, section))
+        check_physical(key, get(cfg, key))
     if d.pressure_difference != 0.0 and not d.periodic[2]:
         raise ConfigError("domain.pressure_difference", d.pressure_difference,
                           "needs periodic z faces (domain.z_lo = domain.z_hi = periodic); use an inlet and an "

@@ -22,6 +22,7 @@ import numpy as np
 
 from . import dem, drag, exchange, fluid
 from .config import Config, ConfigError, check_physical, particle_radii_bounds, validate, with_updates
+from .config import get as config_get
 from .config import keys as config_keys
 from .dem import ParticleState
 from .drag import sphere_volume
@@ -403,9 +404,9 @@ def ensemble(cfg: Config, updates: Sequence[Dict], capacity: Optional[int] = Non
     allowed = member_keys(configs[0])
     for c in configs:
         for key in config_keys(c):
-            if key not in allowed and _get(c, key) != _get(configs[0], key):
-                raise ConfigError(key, _get(c, key), "cannot differ between ensemble members (it changes a shape, the "
-                                  "compiled program, the run's length or output, or is not a constant of the "
+            if key not in allowed and config_get(c, key) != config_get(configs[0], key):
+                raise ConfigError(key, config_get(c, key), "cannot differ between ensemble members (it changes a shape, "
+                                  "the compiled program, the run's length or output, or is not a constant of the "
                                   "configured laws); members may differ in " + ", ".join(sorted(allowed)))
     return stack_states([init(c, capacity) for c in configs])
 
@@ -415,13 +416,6 @@ def member_keys(cfg: Config) -> frozenset:
     the configured laws' constants only), the random seed of the initial packing and the initial
     velocities."""
     return frozenset(param_keys(params_of(cfg)) + ["particles.seed", "particles.velocities", "name"])
-
-
-def _get(cfg: Config, key: str):
-    obj = cfg
-    for part in key.split("."):
-        obj = getattr(obj, part)
-    return obj
 
 
 # ---------------------------------------------------------------------------
