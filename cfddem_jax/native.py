@@ -188,14 +188,17 @@ def contact_forces(box, hertz: bool, dt: float, reference, position, velocity, o
         return forces(*args), args
 
     def forces_bwd(args, cotangents):
-        def jax_vjp(*a):
-            *floats, idx_, constants_ = a[:9]
-            return (*jax.vjp(lambda *f: reference(*f, idx_, constants_), *floats)[1](tuple(a[9:])),)
-
-        grads = jax.lax.platform_dependent(*args, *cotangents, cpu=functools.partial(_kernel_vjp, attrs),
-                                           default=jax_vjp)
         *floats, idx_, constants_ = args
-        constants_bar = jax.vjp(lambda k: reference(*floats, idx_, k), constants_)[1](cotangents)[0]
+
+        def kernel_vjp(*a):
+            # The particles' arrays from the compiled backward pass, the law's constants from JAX's.
+            constants_bar = jax.vjp(lambda k: reference(*floats, idx_, k), constants_)[1](cotangents)[0]
+            return (*_kernel_vjp(attrs, *a), constants_bar)
+
+        def jax_vjp(*a):
+            return jax.vjp(lambda *f: reference(*f[:7], idx_, f[7]), *floats, constants_)[1](cotangents)
+
+        *grads, constants_bar = jax.lax.platform_dependent(*args, *cotangents, cpu=kernel_vjp, default=jax_vjp)
         return (*grads, None, constants_bar)
 
     forces.defvjp(forces_fwd, forces_bwd)
