@@ -223,6 +223,18 @@ def read(path: str) -> dict:
     return out
 
 
+def read_times(path: str) -> np.ndarray:
+    """The times (s) of a file's complete frames."""
+    with _open(path) as f:
+        return f["time"][:]
+
+
+def read_frame(path: str, k: int) -> dict:
+    """Frame ``k`` of a file: its ``time`` and the arrays of ``SERIES`` at that frame."""
+    with _open(path) as f:
+        return {"time": f["time"][k], **{name: f[name][k] for name in SERIES}}
+
+
 # ---------------------------------------------------------------------------
 # XDMF
 

@@ -64,16 +64,22 @@ def _frame_index(times, time):
 
 def check_time(path, time) -> None:
     """Raise ValueError if ``time`` (s) is outside the frames of the result file ``path`` or its frame
-    holds NaN (what ``side_view`` would refuse), without drawing."""
-    data = _load(path)
-    _finite_frame(path, data, _frame_index(data["time"], time))
+    holds NaN (what ``side_view`` would refuse), without drawing: it reads the times and that frame."""
+    from .io import read_frame, read_times
+
+    path = os.fspath(path)
+    times = read_times(path)
+    if len(times) == 0:
+        raise OutputError(f"{path} has no complete frames to plot")
+    _finite_frame(path, read_frame(path, _frame_index(times, time)))
 
 
-def _finite_frame(path, data, k):
-    """Refuse a frame holding NaN/Inf (a run stopped by NaN): drawing it would show an empty box."""
+def _finite_frame(path, frame):
+    """Refuse a frame (its ``time`` and ``particles/...`` arrays) holding NaN/Inf, as a run stopped by
+    NaN leaves: drawing it would show an empty box."""
     for name in ("position", "velocity"):
-        if not np.all(np.isfinite(np.asarray(data[f"particles/{name}"][k]))):
-            raise ValueError(f"{path}: the frame at t = {float(data['time'][k]):.6g} s holds non-finite particle "
+        if not np.all(np.isfinite(np.asarray(frame[f"particles/{name}"]))):
+            raise ValueError(f"{path}: the frame at t = {float(frame['time']):.6g} s holds non-finite particle "
                              f"{name}s (the run stopped with a NaN); draw an earlier frame with --time")
 
 
@@ -217,7 +223,7 @@ def side_view(path, time=None, color="radius", background="eps", out=None, ax=No
     _check("background", background, BACKGROUNDS)
     data = _load(path)
     k = _frame_index(data["time"], time)
-    _finite_frame(path, data, k)
+    _finite_frame(path, {name: data[name][k] for name in ("time", "particles/position", "particles/velocity")})
     if ax is None:
         fig = _figure(data)
         ax = fig.add_subplot()
