@@ -210,12 +210,34 @@ def _shared_cell_list_fn(nbrs):
     return dataclasses.replace(nbrs, cell_list_fn=_CELL_LIST_FNS.setdefault(key, nbrs.cell_list_fn))
 
 
+_LAST_LISTS: dict = {}
+
+
+@jax.jit
+def _rebuilt(nbrs, position):
+    return nbrs.update(position)
+
+
 def allocate_neighbours(box: Box, position, extra_capacity: int = 0, capacity_multiplier: float = 1.5):
-    """A jax-md dense neighbour list (outside jit); None for fewer than two particles."""
+    """A jax-md dense neighbour list (outside jit); None for fewer than two particles.
+
+    The last list of the same settings and particle count is rebuilt for the new positions by its
+    jitted update where its capacity suffices (members of an ensemble, the rows of a calibration):
+    jax-md's allocation runs eagerly, op by op, at ~0.5 s a list.
+    """
     if position.shape[0] < 2:
         return None
+    key = (box.sides(), box.cutoff, box.skin, capacity_multiplier, position.shape, str(position.dtype),
+           extra_capacity)
+    last = _LAST_LISTS.get(key)
+    if last is not None:
+        nbrs = _rebuilt(last, position)
+        if not bool(nbrs.did_buffer_overflow):
+            return nbrs
     nf = _neighbour_fn(box.sides(), box.cutoff, box.skin, capacity_multiplier)
-    return _shared_cell_list_fn(nf.allocate(position, extra_capacity=extra_capacity))
+    nbrs = _shared_cell_list_fn(nf.allocate(position, extra_capacity=extra_capacity))
+    _LAST_LISTS[key] = nbrs
+    return nbrs
 
 
 def reallocate_neighbours(nbrs, position, extra_capacity: int):

@@ -122,3 +122,52 @@ def _relaxed_random(key, max_iterations, chunk):
     pos = np.where(free, np.mod(pos, sides), np.clip(pos, a, b))
     pos.setflags(write=False)  # cached: callers get scaled copies
     return pos
+
+
+def periodic_cube(count: int, side: float, seed: int, tolerance: float = 1e-4, max_iterations: int = 100000):
+    """Centres (count, 3), in diameters, of a random packing of equal spheres (diameter 1) in a
+    periodic cube of ``side`` diameters: the protocol of :func:`relaxed_random` (uniform centres,
+    then the harmonic overlap energy minimised) with all pairs by the minimum image and heavy-ball
+    gradient steps, compiled once per ``count`` and run for any side and seed. Small boxes (the
+    calibration's) only: the pair sum is count^2. Raises ConfigError if an overlap of more than
+    ``tolerance`` diameters remains after ``max_iterations`` steps.
+    """
+    import jax.numpy as jnp
+
+    x = np.random.default_rng(seed).uniform(0.0, side, size=(count, 3))
+    pos, worst = _cube_relaxer(count, tolerance, max_iterations)(jnp.asarray(x), jnp.asarray(float(side)))
+    if not float(worst) < tolerance:
+        raise ConfigError("particles.solid_fraction", count * math.pi / 6.0 / side**3,
+                          f"overlaps of {float(worst):.2g} diameters remain after {max_iterations} relaxation steps; "
+                          "a random packing needs a solid fraction below about 0.6")
+    return np.mod(np.asarray(pos, float), side)
+
+
+@functools.lru_cache(maxsize=None)
+def _cube_relaxer(count, tolerance, max_iterations):
+    import jax
+    import jax.numpy as jnp
+
+    def overlaps(x, side):
+        d = x[:, None, :] - x[None, :, :]
+        d = d - side * jnp.round(d / side)
+        r = jnp.sqrt(jnp.sum(d * d, axis=-1) + 4.0 * jnp.eye(count, dtype=x.dtype))  # no self-pair
+        return jnp.maximum(1.0 - r, 0.0)
+
+    force = jax.grad(lambda x, side: -0.25 * jnp.sum(overlaps(x, side) ** 2))
+
+    @jax.jit
+    def relax(x, side):
+        # Step 0.05 against stiffness 1 and at most ~12 contacts, momentum 0.8: stable and brisk.
+        def body(carry):
+            x, v, k, _ = carry
+            v = 0.8 * v + 0.05 * force(x, side)
+            return x + v, v, k + 1, jnp.max(overlaps(x + v, side))
+
+        def going(carry):
+            return (carry[3] >= tolerance) & (carry[2] < max_iterations)
+
+        x, _, _, worst = jax.lax.while_loop(going, body, (x, jnp.zeros_like(x), 0, jnp.max(overlaps(x, side))))
+        return x, worst
+
+    return relax
