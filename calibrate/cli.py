@@ -25,14 +25,22 @@ def _parser():
     props.add_argument("--precision", default="float64", choices=("float32", "float64"),
                        help="default float64: float32 CG can break down in the tiny periodic boxes")
     props.add_argument("--force", action="store_true", help="replace existing output files")
+    props.add_argument("--spheres", type=int, default=None,
+                       help=f"spheres per box (default {_box_default('spheres')}; fewer: faster, less accurate, "
+                       "see docs/calibration.md)")
+    props.add_argument("--replicas", type=int, default=None,
+                       help=f"boxes per data row, from different packings (default {_box_default('replicas')}): "
+                       "their scatter is part of each row's error bar")
     fit = sub.add_parser("fit", parents=[props], help="fit constants to a data file")
     fit.add_argument("--data", required=True, help="CSV file (see the README for the format)")
     fit.add_argument("--fit", default="a,b", help="constants to fit, among a,b,c,d,e (default: a,b)")
     fit.add_argument("--init", default="", help="starting values, e.g. a=3.7,b=0.65 (others: defaults)")
     fit.add_argument("--iterations", type=int, default=200, help="most iterations (default 200)")
-    fit.add_argument("--optimizer", default="lbfgs", choices=("lbfgs", "adam"),
-                     help="lbfgs (default): quasi-Newton steps with a line search; adam: optax.adam with a "
-                     "decaying learning rate (see README: adam is slow along the a-b valley)")
+    fit.add_argument("--optimizer", default="lm", choices=("lm", "lbfgs", "adam"),
+                     help="lm (default): Levenberg-Marquardt from --starts points as one batch; lbfgs: "
+                     "quasi-Newton steps with a line search; adam: optax.adam with a decaying learning rate "
+                     "(both from the first start; adam is slow along the a-b valley)")
+    fit.add_argument("--starts", type=int, default=3, help="starting points for lm, spread in log space (default 3)")
     fit.add_argument("--lr", type=float, default=0.05, help="adam's initial learning rate on the log-constants")
     fit.add_argument("--out", default="fit.json", help="result JSON (default: fit.json)")
     fit.add_argument("--plot", default=None, help="PNG of the loss history and data versus fitted model")
@@ -42,8 +50,31 @@ def _parser():
     synth.add_argument("--set", dest="sets", action="append", default=[], metavar="drag.K=VALUE",
                        help="constant for the synthetic data, e.g. --set drag.a=3.3 (repeatable)")
     synth.add_argument("--voidage", required=True, help="comma-separated voidages, e.g. 0.6,0.7,0.8,0.9")
+    synth.add_argument("--reference", default="box", choices=("box", "balance"),
+                       help="box (default): the simulated boxes, with their standard error as "
+                       "settling_velocity_err; balance: the law's uniform-suspension force balance (no box)")
     synth.add_argument("--out", required=True, help="CSV file to write")
     return p
+
+
+def _box_default(name: str):
+    from cfddem_jax.calibration import SettlingBox
+
+    return getattr(SettlingBox, name)
+
+
+def _box(args):
+    """The settling box of the command line's options (checked: a ConfigError names the option)."""
+    import dataclasses
+
+    from cfddem_jax import calibration as cal
+    from cfddem_jax.config import ConfigError
+
+    options = {k: v for k, v in (("spheres", args.spheres), ("replicas", args.replicas)) if v is not None}
+    try:
+        return dataclasses.replace(cal.SettlingBox(precision=args.precision), **options)
+    except ConfigError as err:
+        raise ConfigError(f"--{err.key.removeprefix('box.')}", err.value, err.allowed) from None
 
 
 def _fail(message: str) -> int:
@@ -107,27 +138,34 @@ def cmd_synth(args) -> int:
         voidages = []
     if not voidages:
         return _fail(f"--voidage {args.voidage!r}: expected numbers separated by commas, e.g. 0.6,0.7,0.8")
-    box = cal.SettlingBox(precision=args.precision)
+    box = _box(args)
     for v in voidages:
         if not box.min_voidage <= v < 1.0:
             return _fail(f"--voidage {v:g}: must be in [{box.min_voidage:.3g}, 1)")
     out = check_output(args.out, force=args.force)
     rows = [cal.DataRow(voidage=v, settling_velocity=1.0, **props) for v in voidages]
-    from tqdm import tqdm
+    constants = {**{k: getattr(cal.DragConfig(), k) for k in cal.CONSTANTS}, **values}
+    named = ", ".join(f"{k}={v:g}" for k, v in sorted(values.items())) or "defaults"
+    if args.reference == "balance":
+        data = cal.balance_rows(rows, constants)
+        how = f"the uniform-suspension force balance of the Di Felice law with drag constants {named}"
+    else:
+        from tqdm import tqdm
 
-    bar = tqdm(total=box.steps, unit="step", file=sys.stderr, desc=f"synth, {len(rows)} rows (compiling)")
+        steps = max(cal.row_steps(r, box) for r in rows)
+        bar = tqdm(total=steps, unit="step", file=sys.stderr, desc=f"synth, {len(rows)} rows (compiling)")
 
-    def progress(state):
-        bar.set_description(f"synth, {len(rows)} rows")
-        bar.update(box.save_every)
+        def progress(state):
+            bar.set_description(f"synth, {len(rows)} rows x {box.replicas} replicas")
+            bar.update(box.save_every)
 
-    try:
-        data = cal.synthesize(rows, {**{k: getattr(cal.DragConfig(), k) for k in cal.CONSTANTS}, **values}, box,
-                              callback=progress)
-    finally:
-        bar.close()
-    constants = ", ".join(f"{k}={v:g}" for k, v in sorted(values.items())) or "defaults"
-    comments = [f"Synthetic: simulated by cfddem-calibrate synth with drag constants {constants}",
+        try:
+            data = cal.synthesize(rows, constants, box, callback=progress)
+        finally:
+            bar.close()
+        how = (f"simulated by cfddem-calibrate synth with drag constants {named} ({box.spheres} spheres, "
+               f"{box.replicas} replicas; settling_velocity_err: their standard error)")
+    comments = [f"Synthetic: {how}",
                 "Units: voidage -, settling_velocity m/s, radius m, rho_p/rho_f kg/m^3, mu Pa s"]
     try:
         cal.write_csv(out, data, comments)
@@ -171,13 +209,15 @@ def cmd_fit(args) -> int:
         return _fail(f"--iterations {args.iterations}: must be >= 1")
     if not args.lr > 0:
         return _fail(f"--lr {args.lr:g}: must be positive")
+    if args.starts < 1:
+        return _fail(f"--starts {args.starts}: must be >= 1")
     init = _pairs(args.init, "--init")
     names = tuple(x.strip() for x in args.fit.split(",") if x.strip())
     _check_properties(_properties(args))
     out_path = check_output(args.out, force=args.force)
     plot_path = check_output(args.plot, force=args.force, option="--plot") if args.plot else None
+    box = _box(args)
     rows = cal.read_csv(args.data, _properties(args))
-    box = cal.SettlingBox(precision=args.precision)
     prob = cal.problem(rows, fit=names, init=init, box=box)
     bar = None
     if not args.quiet:
@@ -201,7 +241,8 @@ def cmd_fit(args) -> int:
                 "measured": [r.settling_velocity for r in rows], "voidage": [r.voidage for r in rows]}
 
     try:
-        result = cal.fit(prob, iterations=args.iterations, method=args.optimizer, lr=args.lr, callback=progress)
+        result = cal.fit(prob, iterations=args.iterations, method=args.optimizer, starts=args.starts, lr=args.lr,
+                         callback=progress)
     except KeyboardInterrupt:
         if bar is not None:
             bar.close()
@@ -230,7 +271,15 @@ def cmd_fit(args) -> int:
         from cfddem_jax.plot import calibration_fit
 
         calibration_fit(out, plot_path)
-    print(json.dumps({k: out[k] for k in ("params", "loss", "iterations", "converged", "reason")}))
+    if out.get("undetermined"):
+        print(f"cfddem-calibrate: note: these data do not determine {', '.join(out['undetermined'])} (the "
+              f"Jacobian's smallest singular value is below 1e-3 of its largest): hold it with --init and leave "
+              f"it out of --fit, or add rows at other Reynolds numbers", file=sys.stderr)
+    if not out.get("consistent", True):
+        print("cfddem-calibrate: note: some rows remain outside 2 combined standard uncertainties "
+              "(\"consistent\": false; see row_residuals and row_uncertainty)", file=sys.stderr)
+    keys = ("params", "params_std", "loss", "consistent", "iterations", "converged", "reason")
+    print(json.dumps({k: out[k] for k in keys if k in out}))
     return 0
 
 

@@ -30,12 +30,14 @@ from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from .fitting import METHODS, FitResult  # noqa: F401  (the calibration's public names)
 from .config import (Config, ContactConfig, CouplingConfig, DomainConfig, DragConfig, FluidConfig, OutputConfig,
                      ParticlesConfig, TimeConfig, validate)
 
 CONSTANTS = ("a", "b", "c", "d", "e")
 PROPERTIES = ("radius", "rho_p", "rho_f", "mu")  # m, kg/m^3, kg/m^3, Pa s
 GRAVITY = 9.81
+FLUID_STEP_MARGIN = 0.5
 
 
 class DataError(ValueError):
@@ -57,23 +59,27 @@ class DataRow:
     rho_f: float
     mu: float
     weight: float = 1.0
+    settling_velocity_err: Optional[float] = None  # m/s, the measurement's standard uncertainty
 
 
 @dataclass(frozen=True)
 class SettlingBox:
-    """Size and timing of each row's periodic box.
+    """Size, timing and replicas of each row's periodic box.
 
     ``spheres`` per box (every row: the rows then have one shape and run as one batched program),
     so the cube's side follows from the row's voidage, L = (spheres V / (1 - eps))^(1/3): with 64
     spheres, 4.4 diameters at eps = 0.6 and 6.9 at eps = 0.9; ``cells`` per side (2: cells of 2.2-3.5
-    diameters). ``relaxation_times`` sets
-    the simulated time in units of u_ref / g' (u_ref the single-sphere terminal velocity with the
-    default constants, g' = g (1 - rho_f / rho_p)), split into ``steps`` fluid steps of
-    ``substeps`` DEM substeps, saved every ``save_every`` steps; the measurement averages the
-    frames of the second half. The contact stiffness is the largest the contact-time limit allows
-    at that DEM step (contacts are rare at these voidages; their overlap stays ~0.1 r).
-    float64 by default: in float32 the pressure CG on these 8-cell periodic grids can break down
-    (a NaN after it has converged to round-off), seen with 24 spheres at eps = 0.9.
+    diameters). ``relaxation_times`` sets the simulated time in units of u_ref / g' (u_ref the
+    single-sphere terminal velocity with the default constants, g' = g (1 - rho_f / rho_p)), in at
+    least ``steps`` fluid steps of ``substeps`` DEM substeps (more where the row's momentum
+    exchange needs a shorter fluid step: :func:`fluid_step_limit`), saved every ``save_every``
+    steps; the measurement is the time series of the second half. ``replicas`` boxes per row, from
+    packings of seeds ``seed`` to ``seed + replicas - 1``, give the measurement its error bar
+    (:func:`row_statistics`). The defaults come from the convergence study in docs/calibration.md.
+    The contact stiffness is the largest the contact-time limit allows at that DEM step (contacts
+    are rare at these voidages; their overlap stays ~0.1 r). float64 by default: in float32 the
+    pressure CG on these 8-cell periodic grids can break down (a NaN after it has converged to
+    round-off), seen with 24 spheres at eps = 0.9.
     """
 
     spheres: int = 64
@@ -81,10 +87,26 @@ class SettlingBox:
     relaxation_times: float = 8.0
     steps: int = 20
     substeps: int = 10
-    save_every: int = 4
+    save_every: int = 1
+    replicas: int = 2
+    tiled: bool = True
     seed: int = 0
     precision: str = "float64"
     cg_tol: float = 1e-12  # tight: finite-difference checks of the gradient need a converged pressure
+
+    def __post_init__(self):
+        from .config import ConfigError
+
+        for name, low in (("spheres", 2), ("cells", 2), ("steps", 2), ("substeps", 1), ("save_every", 1),
+                          ("replicas", 1)):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= low):
+                raise ConfigError(f"box.{name}", value, f"must be an integer >= {low}")
+        if self.tiled and self.spheres % self.cells**3:
+            raise ConfigError("box.spheres", self.spheres, f"must be a multiple of cells^3 = {self.cells**3} (one "
+                              "packing repeated in every cell)")
+        if not (self.relaxation_times > 0 and math.isfinite(self.relaxation_times)):
+            raise ConfigError("box.relaxation_times", self.relaxation_times, "must be a positive number")
 
     @property
     def min_voidage(self) -> float:
@@ -103,7 +125,8 @@ def read_csv(path, defaults: Optional[Dict[str, float]] = None, min_voidage: Opt
     """Rows of a data file. Lines starting with ``#`` are comments; the header names the columns.
 
     Required: ``voidage``, ``settling_velocity`` (m/s). ``radius``, ``rho_p``, ``rho_f``, ``mu``
-    (SI) come from columns or, for all rows, from ``defaults``; ``weight`` is optional (1).
+    (SI) come from columns or, for all rows, from ``defaults``; ``weight`` is optional (1), and
+    so is ``settling_velocity_err`` (m/s, the standard uncertainty of the measured speed, > 0).
     """
     defaults = dict(defaults or {})
     min_voidage = SettlingBox().min_voidage if min_voidage is None else min_voidage
@@ -127,7 +150,7 @@ def read_csv(path, defaults: Optional[Dict[str, float]] = None, min_voidage: Opt
         if name not in columns and name not in defaults:
             raise DataError(path, header_line, name, f"missing: give a column {name!r} or --{name.replace('_', '-')} "
                             "on the command line")
-    known = {"voidage", "settling_velocity", "weight", *PROPERTIES}
+    known = {"voidage", "settling_velocity", "weight", "settling_velocity_err", *PROPERTIES}
     unknown = [c for c in columns if c not in known]
     if unknown:
         raise DataError(path, header_line, unknown[0], "unknown column; known: " + ", ".join(sorted(known)))
@@ -144,7 +167,8 @@ def read_csv(path, defaults: Optional[Dict[str, float]] = None, min_voidage: Opt
                 raise DataError(path, number, name, f"{text!r} is not a number") from None
         values.setdefault("weight", 1.0)
         _check_row(path, number, values, min_voidage)
-        rows.append(DataRow(**{k: values[k] for k in ("voidage", "settling_velocity", *PROPERTIES, "weight")}))
+        rows.append(DataRow(**{k: values[k] for k in ("voidage", "settling_velocity", *PROPERTIES, "weight")},
+                            settling_velocity_err=values.get("settling_velocity_err")))
     if not rows:
         raise DataError(path, None, None, "no data rows after the header")
     total = sum(r.weight for r in rows)
@@ -166,6 +190,9 @@ def _check_row(path, line, v, min_voidage):
         bad("rho_p", f"must exceed rho_f = {v['rho_f']:g} (the spheres must settle)")
     if not (v["weight"] >= 0.0 and math.isfinite(v["weight"])):
         bad("weight", "must be >= 0")
+    if "settling_velocity_err" in v and not (v["settling_velocity_err"] > 0.0
+                                             and math.isfinite(v["settling_velocity_err"])):
+        bad("settling_velocity_err", "must be a positive uncertainty in m/s (leave the column out where none is known)")
 
 
 def write_csv(path, rows: Sequence[DataRow], comments: Iterable[str] = ()) -> None:
@@ -179,9 +206,14 @@ def write_csv(path, rows: Sequence[DataRow], comments: Iterable[str] = ()) -> No
     for c in comments:
         buffer.write(f"# {c}\n")
     w = csv.writer(buffer, lineterminator="\n")
-    w.writerow(("voidage", "settling_velocity", *PROPERTIES, "weight"))
+    columns = ("voidage", "settling_velocity", *PROPERTIES, "weight")
+    if any(r.settling_velocity_err is not None for r in rows):
+        if not all(r.settling_velocity_err is not None for r in rows):
+            raise ValueError("settling_velocity_err: given for some rows only; give it for all or none")
+        columns += ("settling_velocity_err",)
+    w.writerow(columns)
     for r in rows:
-        w.writerow([repr(float(getattr(r, k))) for k in ("voidage", "settling_velocity", *PROPERTIES, "weight")])
+        w.writerow([repr(float(getattr(r, k))) for k in columns])
     write_text(path, buffer.getvalue())
 
 
@@ -198,28 +230,75 @@ def _reference_velocity(row: DataRow) -> float:
     return terminal_velocity(probe)
 
 
-def row_config(row: DataRow, drag: DragConfig = DragConfig(), box: SettlingBox = SettlingBox()) -> Config:
-    """The validated periodic settling box of one data row (independent of the constants fitted)."""
+def fluid_step_limit(row: DataRow, drag: DragConfig = DragConfig()) -> float:
+    """The longest fluid step (s) at which the row's momentum exchange stays stable.
+
+    The drag reaction reaches the fluid once per fluid step, averaged over it: a disturbance delta
+    of the slip then comes back as delta (1 - phi (1 - exp(-dt / tau))), with phi = rho_p (1 - eps) /
+    (rho_f eps) the particles' mass over the fluid's and tau = m / (dF/dslip) the particles'
+    relaxation time at the uniform-suspension balance. Heavy suspensions (phi > 2) grow the
+    disturbance once dt is long enough; the limit keeps the factor in [-0, 1): dt <= tau ln(phi / (phi - 1)).
+    """
+    from .drag import DiFelice, sphere_volume
+    from .exchange import drag_along_slip, settling_velocity
+
+    law = DiFelice(*(getattr(drag, k) for k in CONSTANTS))
+    eps = row.voidage
+    slip = settling_velocity(law, row.radius, row.rho_p, row.rho_f, row.mu, GRAVITY, eps) / eps
+    h = 1e-4
+    slope = (drag_along_slip(law, slip * (1 + h), eps, row.radius, row.rho_f, row.mu)
+             - drag_along_slip(law, slip * (1 - h), eps, row.radius, row.rho_f, row.mu)) / (2 * h * slip)
+    tau = row.rho_p * sphere_volume(row.radius) / slope
+    phi = row.rho_p * (1.0 - eps) / (row.rho_f * eps)
+    return math.inf if phi <= 1.0 else FLUID_STEP_MARGIN * tau * math.log(phi / (phi - 1.0))
+
+
+def row_time(row: DataRow, box: SettlingBox = SettlingBox()) -> float:
+    """The simulated time of a row's box (s): ``box.relaxation_times`` u_ref / g'."""
+    return box.relaxation_times * _reference_velocity(row) / (GRAVITY * (1.0 - row.rho_f / row.rho_p))
+
+
+def row_steps(row: DataRow, box: SettlingBox = SettlingBox()) -> int:
+    """Fluid steps the row needs: ``box.steps``, or more where :func:`fluid_step_limit` asks for
+    them (a multiple of ``box.save_every``)."""
+    need = max(box.steps, math.ceil(row_time(row, box) / fluid_step_limit(row)))
+    return -(-need // box.save_every) * box.save_every
+
+
+def row_config(row: DataRow, drag: DragConfig = DragConfig(), box: SettlingBox = SettlingBox(),
+               steps: Optional[int] = None, seed: Optional[int] = None) -> Config:
+    """The validated periodic settling box of one data row (independent of the constants fitted):
+    ``steps`` fluid steps (default :func:`row_steps`), the packing of ``seed`` (default ``box.seed``)."""
     from .config import contact_time
     from .drag import sphere_volume
+    from .packing import periodic_cube
 
+    steps = row_steps(row, box) if steps is None else steps
+    seed = box.seed if seed is None else seed
     side = (box.spheres * sphere_volume(row.radius) / (1.0 - row.voidage)) ** (1.0 / 3.0)  # exact voidage
+    diameter = 2.0 * row.radius
+    if box.tiled:
+        # One random packing per cell, the same in every cell: the voidage field starts uniform.
+        tile = side / box.cells
+        one = periodic_cube(box.spheres // box.cells**3, tile / diameter, seed) * diameter
+        shifts = np.stack(np.meshgrid(*[np.arange(box.cells)] * 3, indexing="ij"), -1).reshape(-1, 1, 3) * tile
+        centres = (one[None] + shifts).reshape(-1, 3)
+    else:
+        centres = periodic_cube(box.spheres, side / diameter, seed) * diameter
     rho_mix = row.voidage * row.rho_f + (1.0 - row.voidage) * row.rho_p
-    g_reduced = GRAVITY * (1.0 - row.rho_f / row.rho_p)
-    t_end = box.relaxation_times * _reference_velocity(row) / g_reduced
-    dt = t_end / box.steps
+    dt = row_time(row, box) / steps
     periodic = {f: "periodic" for f in ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi")}
     cfg = Config(
         name="calibration-row",
         domain=DomainConfig(size=(side,) * 3, cells=(box.cells,) * 3, pressure_difference=rho_mix * GRAVITY * side,
                             **periodic),
         fluid=FluidConfig(rho=row.rho_f, mu=row.mu, cg_tol=box.cg_tol, cg_maxiter=200),
-        particles=ParticlesConfig(radius=row.radius, rho=row.rho_p, packing="relaxed", solid_fraction=1.0 - row.voidage,
-                                  seed=box.seed),
+        particles=ParticlesConfig(radius=row.radius, rho=row.rho_p, seed=seed,
+                                  positions=tuple(tuple(float(v) for v in c) for c in centres)),
         contact=ContactConfig(model="linear", stiffness=1.0, restitution=0.5, friction=0.3),
         drag=drag,
         coupling=CouplingConfig(substeps=box.substeps),
-        time=TimeConfig(dt=dt, t_end=dt * box.steps),
+        time=TimeConfig(dt=dt, t_end=dt * steps),
         output=OutputConfig(interval=dt * box.save_every),
         gravity=(0.0, 0.0, -GRAVITY), precision=box.precision,
     )
@@ -257,7 +336,8 @@ def dimensionless(cfg: Config):
                                        ("domain.inlet_velocity", cfg.domain.inlet_velocity),
                                        ("domain.outlet_pressure", cfg.domain.outlet_pressure),
                                        ("particles.region", cfg.particles.region),
-                                       ("particles.positions", cfg.particles.positions),
+                                       ("particles.velocities", cfg.particles.velocities),
+                                       ("particles.radii", cfg.particles.radii),
                                        ("particles.radius_range", cfg.particles.radius_range),
                                        ("contact.skin", cfg.contact.skin)) if value]
     if unscaled or len(set(cfg.domain.size)) != 1:
@@ -275,7 +355,9 @@ def dimensionless(cfg: Config):
                                    pressure_difference=cfg.domain.pressure_difference / pressure),
         fluid=dataclasses.replace(cfg.fluid, rho=1.0, mu=cfg.fluid.mu * L * tau / M),
         particles=dataclasses.replace(cfg.particles, radius=cfg.particles.radius / L,
-                                      rho=cfg.particles.rho / cfg.fluid.rho),
+                                      rho=cfg.particles.rho / cfg.fluid.rho,
+                                      positions=None if cfg.particles.positions is None else
+                                      tuple(tuple(v / L for v in x) for x in cfg.particles.positions)),
         contact=dataclasses.replace(cfg.contact, stiffness=cfg.contact.stiffness * tau**2 / M),
         time=dataclasses.replace(cfg.time, dt=1.0, t_end=cfg.time.t_end / tau),
         output=dataclasses.replace(cfg.output, interval=cfg.output.interval / tau),
@@ -283,14 +365,13 @@ def dimensionless(cfg: Config):
     return validate(scaled), Units(L=L, tau=tau, M=M)
 
 
-def settling_speed(lay, radius, frames, start: int, box_volume=1.0):
-    """Mean settling speed (positive down, in the units of ``frames``) relative to the
+def speed_series(lay, radius, frames, box_volume=1.0):
+    """Settling speed (positive down, in the units of ``frames``) of every frame relative to the
     zero-volume-flux frame, traced; ``lay``: the box's grid, ``radius``: (N,) of the state,
     ``box_volume``: the box's volume (1 for a row in its own units).
 
     Per frame u = -(v_p - j): v_p the volume-weighted mean particle velocity, j the total
-    volume flux per area (fluid: mean of eps u over the z faces; particles: sum V v / V_box);
-    averaged over frames ``start`` onwards.
+    volume flux per area (fluid: mean of eps u over the z faces; particles: sum V v / V_box).
     """
     import jax
     import jax.numpy as jnp
@@ -302,11 +383,53 @@ def settling_speed(lay, radius, frames, start: int, box_volume=1.0):
     v_p = jnp.sum(volume * frames.velocity[:, :, 2], axis=1) / jnp.sum(volume)
     fluid_flux = jax.vmap(lambda eps, uz: jnp.mean(face_voidage(lay, eps)[2] * uz))(frames.eps, frames.u[2])
     j = fluid_flux + jnp.sum(volume) * v_p / box_volume
-    return -jnp.mean((v_p - j)[start:])
+    return -(v_p - j)
+
+
+def settling_speed(lay, radius, frames, start: int, box_volume=1.0):
+    """The mean of :func:`speed_series` over frames ``start`` onwards (traced)."""
+    return speed_series(lay, radius, frames, box_volume)[start:].mean()
 
 
 # ---------------------------------------------------------------------------
-# the loss
+# the measurement's error bar (host side)
+
+
+def series_error(x) -> float:
+    """Standard error of the mean of a time series ``x`` (1-D), its autocorrelation accounted for:
+    s^2 tau / n with tau = 1 + 2 sum_k rho_k, the sum of the autocorrelations rho_k over Geyer's
+    initial positive sequence (pairs rho_2m-1 + rho_2m summed while positive)."""
+    x = np.asarray(x, float)
+    n = x.size
+    d = x - x.mean()
+    c0 = float(d @ d) / n
+    if n < 2 or c0 == 0.0:
+        return 0.0
+    rho = np.array([float(d[:-k] @ d[k:]) / n / c0 for k in range(1, n)])
+    tau = 1.0
+    for m in range(0, len(rho) - 1, 2):
+        pair = rho[m] + rho[m + 1]
+        if pair <= 0.0:
+            break
+        tau += 2.0 * pair
+    return math.sqrt(c0 * min(tau, n) / n)
+
+
+def row_statistics(series) -> Tuple[np.ndarray, np.ndarray]:
+    """``series``: (rows, replicas, frames) of measured speeds; returns each row's mean speed and
+    its standard error, the larger of two estimates: from the replicas' time series (each
+    :func:`series_error`, combined as independent) and from the scatter of the replicas' means
+    (std / sqrt(replicas), which also holds the packings' differences)."""
+    series = np.asarray(series, float)
+    rows, replicas, _ = series.shape
+    means = series.mean(axis=2)
+    within = np.sqrt(np.sum([[series_error(x) ** 2 for x in row] for row in series], axis=1)) / replicas
+    between = means.std(axis=1, ddof=1) / math.sqrt(replicas) if replicas > 1 else np.zeros(rows)
+    return means.mean(axis=1), np.maximum(within, between)
+
+
+# ---------------------------------------------------------------------------
+# the rows' batched simulation
 
 
 def _to_law(values: Dict[str, float], dtype):
@@ -322,9 +445,10 @@ def _to_law(values: Dict[str, float], dtype):
 class Problem:
     """Rows, their configurations, and the batched simulation of all of them.
 
-    ``configs``: each row's box in SI (validated); ``scaled``: the same in the row's own units
-    (:func:`dimensionless`), which share one static part, so ``state`` and ``params`` hold every
-    row along a leading axis and one compiled rollout runs them all; ``units``: each row's.
+    ``configs``: each row's box in SI (validated, the packing of ``box.seed``); ``scaled``: the
+    same in the row's own units (:func:`dimensionless`), which share one static part, so
+    ``state`` and ``params`` hold every member, row i's replica k at ``i * replicas + k``, along a
+    leading axis and one compiled rollout runs them all; ``units``: each row's.
     """
 
     rows: Tuple[DataRow, ...]
@@ -345,8 +469,22 @@ class Problem:
         return dtype_of(self.configs[0])
 
     @property
+    def replicas(self) -> int:
+        return self.box.replicas
+
+    @property
+    def members(self) -> int:
+        return len(self.rows) * self.replicas
+
+    @property
     def spheres(self) -> List[int]:
         return [int(self.state.particles.position.shape[1])] * len(self.rows)
+
+    @property
+    def window(self) -> int:
+        """Index of the first saved frame of the measurement (the second half of the run)."""
+        cfg = self.scaled[0]
+        return cfg.n_steps // cfg.save_every // 2
 
 
 def problem(rows: Sequence[DataRow], fit: Sequence[str] = ("a", "b"), init: Optional[Dict[str, float]] = None,
@@ -367,44 +505,109 @@ def problem(rows: Sequence[DataRow], fit: Sequence[str] = ("a", "b"), init: Opti
         if not v > 0:
             raise ConfigError(f"drag.{k}", v, "must be positive (the constants are fitted as logarithms)")
         values[k] = float(v)
-    configs = [row_config(r, DragConfig(**values), box) for r in rows]
+    steps = max(row_steps(r, box) for r in rows)  # one step count: the rows share one static part
+    drag = DragConfig(**values)
+    configs = [row_config(r, drag, box, steps) for r in rows]
     scaled, units = zip(*(dimensionless(c) for c in configs))
     # One static part: the neighbour list of the largest spheres (in box units) and the skin of the smallest.
     statics = [static_of(c) for c in scaled]
     widest = max(statics, key=lambda s: s.box.cutoff)
     static = dataclasses.replace(widest, box=dataclasses.replace(widest.box, skin=min(s.box.skin for s in statics)))
-    state, params = stack_states([init_state(c, capacity=24, static=static) for c in scaled])
+    members = []
+    for r, cfg in zip(rows, scaled):
+        for k in range(box.replicas):
+            member = cfg if k == 0 else dimensionless(row_config(r, drag, box, steps, seed=box.seed + k))[0]
+            members.append(init_state(member, capacity=24, static=static))
+    state, params = stack_states(members)
     return Problem(tuple(rows), tuple(fit), values, box, configs, list(scaled), list(units), Step(static), state,
                    params)
 
 
-def simulate(prob: Problem, law, callback=None):
-    """Simulated settling speeds (m/s) of every row with the drag ``law`` (one batched rollout of all
-    rows; traced under jit/grad) and the final (batched) state. ``callback(state)`` after every saved
-    chunk, when ``law`` is concrete (progress bars)."""
+def _tiled(tree, times: int):
+    import jax
+    import jax.numpy as jnp
+
+    return tree if times == 1 else jax.tree_util.tree_map(lambda x: jnp.concatenate([x] * times), tree)
+
+
+def series(prob: Problem, law, starts: int = 1, callback=None):
+    """Every member's speed series over the measurement window, (starts * members, frames) in m/s,
+    and the final (batched) state, with the drag ``law`` (its leaves scalars, or one value per
+    member: (starts * members,)). ``starts`` copies of the rows run side by side (a multi-start
+    fit). Traced under jit/grad; ``callback(state)`` after every saved chunk when ``law`` is concrete."""
     import jax
     import jax.numpy as jnp
 
     from .step import rollout
 
-    n = len(prob.rows)
+    n = starts * prob.members
     batched_law = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,)), law)
-    params = dataclasses.replace(prob.params, drag=batched_law)
+    state = _tiled(prob.state, starts)
+    params = dataclasses.replace(_tiled(prob.params, starts), drag=batched_law)
     cfg = prob.scaled[0]
-    final, frames = rollout(prob.step, prob.state, params, n_steps=cfg.n_steps, save_every=cfg.save_every,
+    final, frames = rollout(prob.step, state, params, n_steps=cfg.n_steps, save_every=cfg.save_every,
                             callback=callback)
-    start = cfg.n_steps // cfg.save_every // 2
-    speeds = jax.vmap(lambda r, f: settling_speed(prob.step.static.layout, r, f, start))(
-        prob.state.particles.radius, frames)
-    velocity = jnp.asarray([u.velocity for u in prob.units], speeds.dtype)
-    return speeds * velocity, final
+    speeds = jax.vmap(lambda r, f: speed_series(prob.step.static.layout, r, f))(state.particles.radius, frames)
+    velocity = jnp.repeat(jnp.asarray([u.velocity for u in prob.units], speeds.dtype), prob.replicas)
+    return speeds[:, prob.window:] * jnp.tile(velocity, starts)[:, None], final
 
 
-def loss_function(prob: Problem) -> Callable:
-    """``loss(theta) -> (loss, (speeds, diagnostics))`` with theta = log of the fitted constants."""
+def simulate(prob: Problem, law, callback=None):
+    """Each row's simulated settling speed (m/s: the mean over its replicas and the window) with
+    the drag ``law`` (traced under jit/grad), and the final (batched) state."""
+    s, final = series(prob, law, callback=callback)
+    return s.mean(axis=1).reshape(len(prob.rows), prob.replicas).mean(axis=1), final
+
+
+def _member_law(prob: Problem, theta):
+    """The law with one set of constants per member: ``theta`` (members, fitted) their logarithms."""
+    import jax.numpy as jnp
+
+    from .drag import DiFelice
+
+    n = theta.shape[0]
+    values = {k: jnp.full((n,), v, prob.dtype) for k, v in prob.fixed.items()}
+    for j, name in enumerate(prob.fit):
+        values[name] = jnp.exp(theta[:, j])
+    return DiFelice(*(values[k] for k in CONSTANTS))
+
+
+def jacobian_function(prob: Problem, starts: int = 1) -> Callable:
+    """Jitted ``f(theta) -> (series, jacobian, diagnostics)`` for ``theta`` (starts, fitted): the log
+    of the fitted constants of each start. ``series``: (starts, rows, replicas, frames) in m/s;
+    ``jacobian``: (starts, rows, fitted), d(row's mean speed) / d(theta).
+
+    One reverse pass gives the whole Jacobian: member m's speed depends on its own copy of the
+    constants only, so the pullback of a cotangent of ones, taken with respect to per-member
+    constants, is row by row each member's gradient.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    n_rows, replicas = len(prob.rows), prob.replicas
+
+    def member_means(theta_members):
+        s, final = series(prob, _member_law(prob, theta_members), starts)
+        return s.mean(axis=1), (s, final.diagnostics)
+
+    def f(theta):
+        theta_members = jnp.repeat(theta, n_rows * replicas, axis=0)
+        means, pullback, (s, diagnostics) = jax.vjp(member_means, theta_members, has_aux=True)
+        (jac,) = pullback(jnp.ones_like(means))
+        jac = jac.reshape(starts, n_rows, replicas, -1).mean(axis=2)
+        return s.reshape(starts, n_rows, replicas, -1), jac, diagnostics
+
+    return jax.jit(f)
+
+
+def loss_function(prob: Problem, sigma=None) -> Callable:
+    """``loss(theta) -> (loss, (speeds, diagnostics))`` with theta = log of the fitted constants:
+    sum_i w_i ((u_sim,i - u_i) / sigma_i)^2 / sum_i w_i, ``sigma`` (m/s) per row (default: the
+    measured speeds, a relative error)."""
     import jax.numpy as jnp
 
     measured = jnp.asarray([r.settling_velocity for r in prob.rows], prob.dtype)
+    sigma = measured if sigma is None else jnp.asarray(sigma, prob.dtype)
     weight = jnp.asarray([r.weight for r in prob.rows], prob.dtype)
 
     def loss(theta):
@@ -412,7 +615,7 @@ def loss_function(prob: Problem) -> Callable:
         for k, name in enumerate(prob.fit):
             values[name] = jnp.exp(theta[k])
         speeds, final = simulate(prob, _to_law(values, prob.dtype))
-        err = (speeds - measured) / measured
+        err = (speeds - measured) / sigma
         return jnp.sum(weight * err**2) / jnp.sum(weight), (speeds, final.diagnostics)
 
     return loss
@@ -425,14 +628,15 @@ def theta_of(prob: Problem):
 
 
 def check_runs(prob: Problem, diagnostics, final=None) -> None:
-    """Raise SimulationError if any row's rollout failed a runtime check; the message names the data
-    row and gives times in s (``final``, the batched final state, lets it say where a NaN arose)."""
+    """Raise SimulationError if any member's rollout failed a runtime check; the message names the
+    data row and gives times in s (``final``, the batched final state, lets it say where a NaN
+    arose). ``diagnostics``: the members' (one start's)."""
     import jax.numpy as jnp
 
     from .step import SimulationError, check
 
     cfg = prob.scaled[0]
-    n = len(prob.rows)
+    n = prob.members
     state = final if final is not None else prob.state
     state = dataclasses.replace(state, diagnostics=diagnostics, time=jnp.full((n,), float(cfg.time.t_end)),
                                 steps=jnp.full((n,), cfg.n_steps))
@@ -444,7 +648,7 @@ def check_runs(prob: Problem, diagnostics, final=None) -> None:
 
 def row_error(prob: Problem, err: Exception) -> Exception:
     """A batched run's SimulationError ("member k: ... t = T ...", box units) in the data row's terms:
-    the row's number and voidage, times in s."""
+    the row's number, voidage and replica, times in s."""
     import re
 
     from .step import SimulationError
@@ -453,192 +657,51 @@ def row_error(prob: Problem, err: Exception) -> Exception:
     match = re.match(r"member (\d+): (.*)", text, flags=re.S)
     if not match:
         return SimulationError(text)
-    m = int(match.group(1))
-    tau = prob.units[m].tau
+    row, replica = divmod(int(match.group(1)) % prob.members, prob.replicas)
+    tau = prob.units[row].tau
     body = re.sub(r"(t = |now )([-+0-9.eE]+)( s)", lambda g: f"{g.group(1)}{float(g.group(2)) * tau:.4g}{g.group(3)}",
                   match.group(2))
-    return SimulationError(f"data row {m + 1} (voidage {prob.rows[m].voidage:g}): {body}")
+    which = f", replica {replica + 1} of {prob.replicas}" if prob.replicas > 1 else ""
+    return SimulationError(f"data row {row + 1} (voidage {prob.rows[row].voidage:g}{which}): {body}")
 
 
 # ---------------------------------------------------------------------------
 # fitting
 
 
-@dataclass
-class FitResult:
-    params: Dict[str, float]
-    loss: float
-    history: List[float]
-    iterations: int
-    converged: bool
-    speeds: List[float]
-    initial_speeds: List[float] = dataclasses.field(default_factory=list)  # at the starting constants
-    method: str = "lbfgs"
-    evaluations: int = 0  # loss + gradient evaluations (each runs every row's rollout)
-    reason: str = ""
+def fit(prob: Problem, **options):
+    """Fit the constants ``prob.fit`` to the rows: :func:`cfddem_jax.fitting.fit` (options there)."""
+    from .fitting import fit as run
 
-    def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+    return run(prob, **options)
 
 
-METHODS = ("lbfgs", "adam")
+def balance_rows(rows: Sequence[DataRow], values: Dict[str, float]) -> Tuple[DataRow, ...]:
+    """The rows with ``settling_velocity`` replaced by the uniform-suspension force balance of the
+    Di Felice law at constants ``values`` (:func:`cfddem_jax.exchange.settling_velocity`): data no
+    box produced, for recovery checks free of the box's own numerical error."""
+    from .drag import DiFelice
+    from .exchange import settling_velocity
 
-
-def fit(prob: Problem, iterations: int = 200, method: str = "lbfgs", lr: float = 0.05, rtol: float = 1e-4,
-        atol: float = 1e-10, patience: int = 5, max_step: float = 0.25, callback: Optional[Callable] = None
-        ) -> FitResult:
-    """Minimise the loss over the log-constants; at most ``iterations`` optimizer steps.
-
-    ``method="lbfgs"`` (default): ``optax.scale_by_lbfgs`` directions with a backtracking
-    (Armijo) line search, each step capped at ``max_step`` in every log-constant (a factor
-    e^0.25 = 1.28). ``method="adam"``: ``optax.adam`` with an exponentially decaying learning
-    rate from ``lr``. Why L-BFGS by default: settling data at one particle size determine
-    chi = a - b E(Re) over a narrow band of E, so a and b lie along a long valley; adam crawls
-    along it (from a, b = 3.7, 0.65 towards 3.3, 0.5 it was still 19% off in b after 200
-    iterations), a quasi-Newton step follows it.
-
-    Stops when the loss is below ``atol``, when its relative change stays below ``rtol`` for
-    ``patience`` iterations (``converged``), or when the line search finds no decrease (converged
-    if the loss had already stopped changing, i.e. its last change was below ``rtol``).
-    ``callback(iteration, loss, values)`` reports progress.
-    """
-    import jax
-
-    if iterations < 1:
-        raise ValueError(f"iterations = {iterations}: must be >= 1")
-    if method not in METHODS:
-        raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
-    value_and_grad = jax.jit(jax.value_and_grad(loss_function(prob), has_aux=True))
-    counter = [0]
-
-    def evaluate(theta, strict=False):
-        """(loss, gradient, speeds); None where a run failed its checks or gave a NaN, unless ``strict``."""
-        from .step import SimulationError
-
-        counter[0] += 1
-        (loss, (speeds, diag)), grad = value_and_grad(theta)
-        try:
-            check_runs(prob, diag)
-            loss = float(loss)
-            if not math.isfinite(loss) or not bool(np.all(np.isfinite(np.asarray(grad)))):
-                raise SimulationError("NaN detected in the calibration loss or gradient at constants "
-                                      + ", ".join(f"{k}={v:.6g}" for k, v in _values(prob, theta).items()))
-        except SimulationError:
-            if strict:
-                raise
-            return None
-        return loss, grad, speeds
-
-    step = (_lbfgs_stepper(evaluate, max_step) if method == "lbfgs"
-            else _adam_stepper(evaluate, lr, iterations))
-    theta = theta_of(prob)
-    current = evaluate(theta, strict=True)
-    initial_speeds = [float(s) for s in np.asarray(current[2])]
-    history, quiet, converged, reason = [], 0, False, "iteration limit"
-    best = (theta, current)
-    it = 0
-    for it in range(1, iterations + 1):
-        loss = current[0]
-        history.append(loss)
-        if loss < best[1][0]:
-            best = (theta, current)
-        if callback is not None:
-            callback(it, loss, _values(prob, theta))
-        if loss < atol:
-            converged, reason = True, f"loss below {atol:g}"
-            break
-        if len(history) > 1 and abs(history[-2] - loss) <= rtol * max(history[-2], 1e-300):
-            quiet += 1
-            if quiet >= patience:
-                converged, reason = True, f"relative loss change below {rtol:g} for {patience} iterations"
-                break
-        else:
-            quiet = 0
-        if it == iterations:
-            break
-        moved = step(theta, current)
-        if moved is None:
-            # Where the loss had already stopped changing this is the minimum to round-off.
-            converged = quiet > 0
-            reason = "line search found no decrease" + (" (loss already steady)" if converged else "")
-            break
-        theta, current = moved
-    theta, current = best
-    return FitResult(params=_values(prob, theta), loss=current[0], history=history, iterations=it,
-                     converged=converged, speeds=[float(s) for s in np.asarray(current[2])],
-                     initial_speeds=initial_speeds, method=method,
-                     evaluations=counter[0], reason=reason)
-
-
-def _adam_stepper(evaluate, lr, iterations):
-    import optax
-
-    opt = optax.adam(optax.exponential_decay(lr, transition_steps=max(1, iterations // 4), decay_rate=0.5))
-    state = []
-
-    def step(theta, current):
-        if not state:
-            state.append(opt.init(theta))
-        updates, state[0] = opt.update(current[1], state[0], theta)
-        theta = optax.apply_updates(theta, updates)
-        return theta, evaluate(theta, strict=True)  # adam cannot step back: a failed run ends the fit
-
-    return step
-
-
-def _lbfgs_stepper(evaluate, max_step, c1=1e-4, backtracks=10, min_step=1e-8):
-    import jax.numpy as jnp
-    import optax
-
-    lbfgs = optax.scale_by_lbfgs()
-    state = []
-
-    def step(theta, current):
-        loss, grad, _ = current
-        if not state:
-            state.append(lbfgs.init(theta))
-        direction, new_state = lbfgs.update(grad, state[0], theta)
-        down = -direction
-        if not float(jnp.vdot(grad, down)) < 0.0:
-            # The curvature pairs stopped describing a convex model: restart from steepest descent.
-            new_state = lbfgs.update(grad, lbfgs.init(theta), theta)[1]
-            down = -grad
-        state[0] = new_state
-        size = float(jnp.max(jnp.abs(down)))
-        if size > max_step:
-            down, size = down * (max_step / size), max_step
-        slope = float(jnp.vdot(grad, down))
-        t = 1.0
-        for _ in range(backtracks):
-            if t * size < min_step:
-                break
-            trial = theta + t * down
-            result = evaluate(trial)
-            if result is not None and result[0] <= loss + c1 * t * slope:
-                return trial, result
-            t *= 0.5
-        return None
-
-    return step
-
-
-def _values(prob: Problem, theta) -> Dict[str, float]:
-    out = {k: float(v) for k, v in prob.fixed.items()}
-    for k, name in enumerate(prob.fit):
-        out[name] = float(np.exp(np.asarray(theta)[k]))
-    return out
+    law = DiFelice(*(values[k] for k in CONSTANTS))
+    return tuple(dataclasses.replace(r, settling_velocity=settling_velocity(law, r.radius, r.rho_p, r.rho_f, r.mu,
+                                                                            GRAVITY, r.voidage),
+                                     settling_velocity_err=None) for r in rows)
 
 
 def synthesize(rows: Sequence[DataRow], values: Dict[str, float], box: SettlingBox = SettlingBox(),
                callback: Optional[Callable] = None) -> Tuple[DataRow, ...]:
-    """The rows with ``settling_velocity`` replaced by the simulator's, at constants ``values``;
-    ``callback(state)`` after each of the ``box.steps // box.save_every`` saved chunks."""
+    """The rows with ``settling_velocity`` replaced by the simulator's at constants ``values``, and
+    ``settling_velocity_err`` by its standard error (:func:`row_statistics`); ``callback(state)``
+    after each saved chunk."""
     from .step import SimulationError
 
     prob = problem(rows, fit=(), init=values, box=box)
     try:
-        speeds, final = simulate(prob, _to_law(prob.fixed, prob.dtype), callback=callback)
+        s, final = series(prob, _to_law(prob.fixed, prob.dtype), callback=callback)
     except SimulationError as err:
         raise row_error(prob, err) from None
     check_runs(prob, final.diagnostics, final)
-    return tuple(dataclasses.replace(r, settling_velocity=float(s)) for r, s in zip(rows, np.asarray(speeds)))
+    means, se = row_statistics(np.asarray(s).reshape(len(rows), prob.replicas, -1))
+    return tuple(dataclasses.replace(r, settling_velocity=float(u), settling_velocity_err=float(e) or None)
+                 for r, u, e in zip(rows, means, se))
