@@ -33,7 +33,8 @@ from cfddem_jax import exchange  # noqa: E402
 from cfddem_jax.drag import DiFelice  # noqa: E402
 
 VARIANTS = ("default", "spheres=8", "spheres=512", "cells=3+spheres=216", "relaxation_times=4", "relaxation_times=16",
-            "replicas=1", "tiled=false", "tiled=false+spheres=512", "tiled=false+spheres=1024")
+            "replicas=1", "tiled=false+replicas=4", "tiled=false+spheres=512+replicas=4",
+            "tiled=false+spheres=1024+replicas=4")
 RADIUS, RHO_P, RHO_F = 5e-4, 2500.0, 1000.0
 
 

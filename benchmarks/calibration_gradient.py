@@ -1,8 +1,8 @@
 """Time of the calibration loss + gradient over the loss alone, for the default fit.
 
 The default fit is the README's: four rows (voidage 0.6, 0.7, 0.8, 0.9; r = 1 mm, rho_p 2500,
-rho_f 1000, mu 0.02 Pa s), the default SettlingBox (float64, 20 fluid steps x 10 DEM substeps
-per row), constants a and b fitted. Both functions are jitted and compiled first; each is then
+rho_f 1000, mu 0.02 Pa s), the default SettlingBox (float64, its replicas, fluid steps x 10 DEM
+substeps per row: printed), constants a and b fitted. Both functions are jitted and compiled first; each is then
 run ``--repeats`` times, alternating, and the medians are compared. Prints one JSON object on
 its last line: value_s, value_and_grad_s, ratio, compile times, and the machine.
 

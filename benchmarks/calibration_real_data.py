@@ -95,23 +95,30 @@ def main(argv=None) -> int:
               f"fitted {np.round(errs1, 3)}", flush=True)
     out["cross_check"] = check
 
+    # n of each dataset, and of the hindered-settling validation case (cfddem validate), before and after.
+    from cfddem_jax import cases
+
     eps = np.array([0.6, 0.7, 0.8, 0.9])
+    cfg = cases.get("hindered-settling")
+    case = cal.DataRow(voidage=0.6, settling_velocity=1.0, radius=cfg.particles.radius, rho_p=cfg.particles.rho,
+                       rho_f=cfg.fluid.rho, mu=cfg.fluid.mu)
+    systems = [(name, cal.read_csv(os.path.join(DATA, name))) for name in FIT + CHECK]
     exponents = []
-    for name in FIT + CHECK:
-        r = cal.read_csv(os.path.join(DATA, name))[0]
+    for name, data in systems + [("the hindered-settling validation case", [case])]:
+        r = data[0]
         ns = {}
         for label, values in (("default", defaults), ("fitted", result.params)):
             law = DiFelice(**{k: values[k] for k in cal.CONSTANTS})
-            u_t = exchange.settling_velocity(law, r.radius, r.rho_p, r.rho_f, r.mu, cal.GRAVITY, 1.0)
-            u = [exchange.settling_velocity(law, r.radius, r.rho_p, r.rho_f, r.mu, cal.GRAVITY, e) for e in eps]
-            ns[label] = fit_exponent(eps, np.array(u) / u_t)[0]
+            u = [exchange.settling_velocity(law, r.radius, r.rho_p, r.rho_f, r.mu, cal.GRAVITY, e) for e in (1.0, *eps)]
+            ns[label] = fit_exponent(eps, np.array(u[1:]) / u[0])[0]
         re = reynolds(r, DiFelice(**defaults))
-        measured_n = float(np.polyfit(np.log(eps), np.log([d.settling_velocity for d in
-                                                           cal.read_csv(os.path.join(DATA, name))]), 1)[0])
+        n_data = (float(np.polyfit(np.log(eps), np.log([d.settling_velocity for d in data]), 1)[0])
+                  if len(data) == len(eps) else None)
         exponents.append(dict(data=name, reynolds=re, n_default=ns["default"], n_fitted=ns["fitted"],
-                              n_garside_al_dibouni=garside_al_dibouni_n(re), n_data=measured_n))
+                              n_garside_al_dibouni=garside_al_dibouni_n(re), n_data=n_data))
         print(f"n at Re {re:7.3g} ({name}): default {ns['default']:.3f}, fitted {ns['fitted']:.3f}, "
-              f"Garside & Al-Dibouni {garside_al_dibouni_n(re):.3f}, data {measured_n:.3f}", flush=True)
+              f"Garside & Al-Dibouni {garside_al_dibouni_n(re):.3f}"
+              + (f", data {n_data:.3f}" if n_data is not None else ""), flush=True)
     out["exponents"] = exponents
     if args.out:
         with open(args.out, "w") as f:

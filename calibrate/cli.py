@@ -272,9 +272,11 @@ def cmd_fit(args) -> int:
 
         calibration_fit(out, plot_path)
     if out.get("undetermined"):
-        print(f"cfddem-calibrate: note: these data do not determine {', '.join(out['undetermined'])} (the "
-              f"Jacobian's smallest singular value is below 1e-3 of its largest): hold it with --init and leave "
-              f"it out of --fit, or add rows at other Reynolds numbers", file=sys.stderr)
+        names, one = out["undetermined"], len(out["undetermined"]) == 1
+        print(f"cfddem-calibrate: note: these data do not determine {', '.join(names)} (a direction of the "
+              f"Jacobian with a singular value below 1e-3 of the largest): hold {'it' if one else 'them'} with "
+              f"--init and leave {'it' if one else 'them'} out of --fit, or add rows at other Reynolds numbers",
+              file=sys.stderr)
     if not out.get("consistent", True):
         print("cfddem-calibrate: note: some rows remain outside 2 combined standard uncertainties "
               "(\"consistent\": false; see row_residuals and row_uncertainty)", file=sys.stderr)

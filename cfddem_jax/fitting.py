@@ -5,9 +5,10 @@ so that every constant stays positive) with a standard error s_i (the simulation
 replicas and time series) and a measured speed m_i with uncertainty e_i (the data file's
 ``settling_velocity_err``, 0 where none is given). The fit minimises
 
-    chi^2 = sum_i w_i r_i^2,   r_i = (u_i - m_i) / sigma_i,   sigma_i^2 = e_i^2 + s_i^2,
+    chi^2 = sum_i w_i r_i^2,   r_i = (u_i - m_i) / sigma_i,   sigma_i^2 = e_i^2 + s_i^2 + (b m_i)^2,
 
-the weights w_i from the data file; the loss it reports is chi^2 / sum_i w_i. The simulation's
+the weights w_i from the data file, b = ``BOX_ERROR`` the box's own relative numerical error; the
+loss it reports is chi^2 / sum_i w_i. The simulation's
 s_i are those of the first evaluation, held through the fit (they belong to the box, not to the
 constants) and measured again at the optimum for the report.
 
@@ -35,6 +36,9 @@ import numpy as np
 METHODS = ("lm", "lbfgs", "adam")
 CONSISTENT_WITHIN = 2.0  # rows within this many combined standard uncertainties are consistent
 SINGULAR = 1e-3  # smallest / largest singular value below which a direction is not determined
+# The box's numerical error, relative: the largest of the convergence study (0.09 %, docs/calibration.md),
+# rounded up. Part of every row's uncertainty, so exact data fit by a near-exact box keep a finite chi^2.
+BOX_ERROR = 1e-3
 
 
 @dataclass
@@ -83,7 +87,8 @@ def uncertainty(jac, residuals, fitted, values, dof):
     fitted) of theta = log constants and the weighted residuals at the optimum."""
     if not len(fitted):
         return {}, [], []
-    u, s, vt = np.linalg.svd(jac, full_matrices=False)
+    _, s, vt = np.linalg.svd(jac, full_matrices=True)
+    s = np.concatenate([s, np.zeros(vt.shape[0] - s.size)])  # fewer rows than constants: a null space
     chi2 = float(residuals @ residuals)
     scale = max(1.0, chi2 / dof) if dof > 0 else 1.0
     weak = s < SINGULAR * s[0] if s[0] > 0 else np.ones_like(s, bool)
@@ -156,8 +161,7 @@ def fit(prob, iterations: int = 200, method: str = "lm", starts: int = 3, lr: fl
     if errors[0] is not None:
         raise errors[0]
     initial_speeds = [float(x) for x in means[0]]
-    sigma = np.sqrt(data_err**2 + se[0] ** 2)
-    sigma = np.maximum(sigma, 1e-6 * measured)  # a noiseless box on exact data: a relative floor
+    sigma = np.sqrt(data_err**2 + se[0] ** 2 + (BOX_ERROR * measured) ** 2)
     root_w = np.sqrt(weight)
 
     def weighted(mean_row, jac_row):
@@ -178,7 +182,7 @@ def fit(prob, iterations: int = 200, method: str = "lm", starts: int = 3, lr: fl
         raise errors[0]
     r, jr = weighted(means[0], jac[0] if fitted else np.zeros((len(measured), 0)))
     chi2 = float(r @ r)
-    sigma_now = np.sqrt(data_err**2 + se[0] ** 2)
+    sigma_now = np.sqrt(data_err**2 + se[0] ** 2 + (BOX_ERROR * measured) ** 2)
     dof = len(measured) - len(fitted)
     values = _values(prob, theta)
     std, singular, undetermined = uncertainty(jr, r, fitted, values, dof)
@@ -217,17 +221,27 @@ def _levenberg_marquardt(run, points, means, jac, errors, weighted, total, itera
         for k in np.flatnonzero(~done):
             if cost[k] / total < atol:
                 done[k], converged[k], reason[k] = True, True, f"loss below {atol:g}"
-        if done.all():
-            break
         trial = theta.copy()
+        best = int(np.argmin(np.where(converged, cost, np.inf))) if converged.any() else None
         for k in np.flatnonzero(~done):
+            if best is not None and float(np.max(np.abs(theta[k] - theta[best]))) < 1e-2:
+                # In the basin of a start that has converged: its minimum, found again.
+                done[k], converged[k], reason[k] = True, True, f"joined start {best + 1}'s minimum"
+                continue
             a = jr[k].T @ jr[k]
             g = jr[k].T @ r[k]
+            # The undamped Gauss-Newton step's predicted decrease g^T A^+ g: below rtol, this is the minimum.
+            if float(g @ np.linalg.lstsq(a, g, rcond=None)[0]) <= rtol * cost[k]:
+                done[k], converged[k] = True, True
+                reason[k] = f"the Gauss-Newton step would lower chi^2 by less than {rtol:g} (relative)"
+                continue
             step = -np.linalg.solve(a + lam[k] * np.diag(np.diag(a)) + 1e-12 * np.trace(a) / p * np.eye(p), g)
             size = float(np.max(np.abs(step)))
             if size > max_step:
                 step *= max_step / size
             trial[k] = theta[k] + step
+        if done.all():
+            break
         means, _, jac, errors = run(trial)
         for k in np.flatnonzero(~done):
             if errors[k] is None:
