@@ -121,7 +121,7 @@ def dem_config(path, substeps: int = 100, precision: str = "float32") -> Config:
     pos, vel, box = settle_column(path) if isinstance(path, int) else read_settle_csv(path)
     return validate(Config(
         name="bench-dem",
-        domain=DomainConfig(size=box, cells=(2, 2, 2)),
+        domain=DomainConfig(size=tuple(float(s) for s in box), cells=(2, 2, 2)),
         particles=ParticlesConfig(count=len(pos), radius=0.0025, rho=2500.0, positions=tuple(map(tuple, pos)),
                                   velocities=tuple(map(tuple, vel))),
         contact=ContactConfig(model="hertz", youngs_modulus=5.0e6, poisson=0.45, restitution=0.3, friction=0.5,
@@ -195,17 +195,42 @@ def _time_chunks(cfg: Config, fluid_steps: int, repeats: int):
     return max(first - median, 0.0), median, times, state
 
 
-def dem(path, steps: int = 2000, repeats: int = 3, substeps: int = 100, precision: str = "float32") -> dict:
-    """Particle-steps per second of the DEM column in ``path`` (a CSV or a sphere count; ``steps`` DEM
-    steps per timing)."""
+def dem(path, steps: int = 2000, substeps: int = 100, precision: str = "float32", window: int = 2000) -> dict:
+    """The whole DEM run of ``steps`` steps on the column in ``path`` (a CSV or a sphere count), as a
+    user runs it: ``compile_s`` the first compilation alone; ``wall_s`` every step after it, with any
+    later compilation (a neighbour list that regrows recompiles the step) and the runtime checks;
+    ``window_rates`` particle-steps/s in each window of ``window`` DEM steps; ``particle_steps_per_s``
+    over ``wall_s`` and ``total_s`` = compile_s + wall_s."""
+    import jax
+
+    from .setup import init, make_step
+    from .step import _chunk, advance_chunk, check
+
     substeps = min(substeps, steps)
     cfg = dem_config(path, substeps, precision)
     fluid_steps = max(1, math.ceil(steps / substeps))
-    compile_s, wall, times, state = _time_chunks(cfg, fluid_steps, repeats)
+    per_window = max(1, min(fluid_steps, window // substeps))
+    state, params = init(cfg)
+    step = make_step(cfg)
+    t0 = time.perf_counter()
+    _chunk(step, per_window, 0).lower(state, params).compile()
+    compile_s = time.perf_counter() - t0
+    rates, done, wall = [], 0, 0.0
     n = int(state.particles.position.shape[0])
+    while done < fluid_steps:
+        k = min(per_window, fluid_steps - done)
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(advance_chunk(step, state, params, k))
+        check(state, cfg)
+        elapsed = time.perf_counter() - t0
+        wall += elapsed
+        rates.append(n * k * substeps / elapsed)
+        done += k
     dem_steps = fluid_steps * substeps
-    return dict(bench="dem", particles=n, steps=dem_steps, compile_s=compile_s, wall_s=wall, repeats=repeats,
-                particle_steps_per_s=n * dem_steps / wall, precision=precision, **machine())
+    return dict(bench="dem", particles=n, steps=dem_steps, compile_s=compile_s, wall_s=wall,
+                total_s=compile_s + wall, window_steps=per_window * substeps, window_rates=rates,
+                particle_steps_per_s=n * dem_steps / wall, neighbour_slots=int(state.neighbors.idx.shape[1]),
+                precision=precision, **machine())
 
 
 def goldschmidt(positions_path=None, t_end: float = 0.001, repeats: int = 2, precision: str = "float32") -> dict:

@@ -78,7 +78,8 @@ def _parser():
     src.add_argument("--data", help="the column as CSV (benchmarks/peers/settle_data.py N PREFIX writes it and "
                      "LIGGGHTS' data file)")
     src.add_argument("--particles", type=int, help="make the column of about N spheres in memory")
-    b.add_argument("--steps", type=int, default=2000, help="DEM steps per timed repetition (default 2000)")
+    b.add_argument("--steps", type=int, default=2000, help="DEM steps of the whole run, timed once with every "
+                   "compilation (default 2000; --repeats does not apply)")
     b = kinds.add_parser("goldschmidt", parents=[common], help="the DPMFoam Goldschmidt column: wall s per "
                          "simulated s")
     b.add_argument("--t-end", type=float, default=0.001, help="simulated seconds per repetition (default 0.001)")
@@ -543,9 +544,11 @@ def cmd_bench(args) -> int:
                 return _fail(f"--data {args.data}: no such file (benchmarks/peers/settle_data.py N PREFIX writes "
                              f"one, or give --particles N)")
             column = args.data if args.data is not None else args.particles
-            r = bench.dem(column, steps=args.steps, repeats=args.repeats, precision=args.precision)
-            line = (f"DEM column: {r['particles']} spheres, {r['steps']} steps: {r['particle_steps_per_s']:.3g} "
-                    f"particle-steps/s (compile {r['compile_s']:.1f} s)")
+            r = bench.dem(column, steps=args.steps, precision=args.precision)
+            line = (f"DEM column: {r['particles']} spheres, the whole run of {r['steps']} steps: "
+                    f"{r['particle_steps_per_s']:.3g} particle-steps/s over {r['wall_s']:.1f} s, "
+                    f"{r['total_s']:.1f} s with the first compilation ({r['compile_s']:.1f} s); per "
+                    f"{r['window_steps']} steps: " + ", ".join(f"{x:.3g}" for x in r["window_rates"]))
         elif args.bench == "goldschmidt":
             path = args.positions
             if path is not None and not os.path.exists(path):

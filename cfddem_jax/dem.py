@@ -234,8 +234,58 @@ def allocate_neighbours(box: Box, position, extra_capacity: int = 0, capacity_mu
         nbrs = _rebuilt(last, position)
         if not bool(nbrs.did_buffer_overflow):
             return nbrs
+    nbrs = _allocate(box, position, extra_capacity, capacity_multiplier)
+    _LAST_LISTS[key] = nbrs
+    return nbrs
+
+
+def _allocate(box: Box, position, extra_capacity: int = 0, capacity_multiplier: float = 1.5):
     nf = _neighbour_fn(box.sides(), box.cutoff, box.skin, capacity_multiplier)
-    nbrs = _shared_cell_list_fn(nf.allocate(position, extra_capacity=extra_capacity))
+    return _shared_cell_list_fn(nf.allocate(position, extra_capacity=extra_capacity))
+
+
+def densest_positions(box: Box, count: int, radius: float) -> np.ndarray:
+    """``count`` centres (m) as dense as spheres of ``radius`` can be (face-centred cubic, solid
+    fraction 0.74), filling the box from its lower corner, inside the walls: a neighbour list
+    allocated on them has the slots and cell capacity of the densest packing a run can reach.
+    Where the box holds fewer, the rest repeat the first sites (more capacity, never less)."""
+    a = 2.0 * radius * math.sqrt(2.0)  # the FCC cube's side for touching spheres
+    size = np.asarray(box.size, float)
+    lo = np.where(box.periodic, 0.0, radius)
+    span = np.where(box.periodic, size, size - 2.0 * radius)
+    cells = np.maximum(np.ceil(span / a).astype(int) + 1, 1)  # the sites past the walls are dropped below
+    basis = np.array([(0.0, 0.0, 0.0), (0.5, 0.5, 0.0), (0.5, 0.0, 0.5), (0.0, 0.5, 0.5)]) * a
+    grid = np.stack(np.meshgrid(*[np.arange(c) for c in cells[::-1]], indexing="ij"), -1).reshape(-1, 3)[:, ::-1]
+    sites = (grid[:, None, :] * a + basis[None]).reshape(-1, 3) + lo  # z outermost: a bed from the floor
+    inside = np.where(box.periodic, sites < lo + span - 1e-12, sites <= lo + span + 1e-12)
+    sites = sites[np.all(inside, axis=1)]
+    sites = sites[np.lexsort((sites[:, 0], sites[:, 1], sites[:, 2]))]  # lowest first: a bed from the floor
+    return sites[np.arange(count) % len(sites)]
+
+
+def allocate_for_packing(box: Box, position, radius: float, capacity_multiplier: float = 1.5):
+    """A neighbour list for ``position`` with the capacity of the densest packing of spheres of
+    ``radius`` (the smallest) in the box (:func:`densest_positions`), so that it does not overflow,
+    and the step built on it is not recompiled, when the particles pack during a run."""
+    if position.shape[0] < 2:
+        return None
+    key = ("packing", box.sides(), box.cutoff, box.skin, capacity_multiplier, position.shape, str(position.dtype),
+           float(radius))
+    last = _LAST_LISTS.get(key)
+    if last is not None:  # the same capacities fit a new start of the same settings, unless it is denser
+        nbrs = _rebuilt(last, position)
+        if not bool(nbrs.did_buffer_overflow):
+            return nbrs
+    template = jnp.asarray(densest_positions(box, position.shape[0], radius), position.dtype)
+    dense = _allocate(box, template, 0, capacity_multiplier)
+    now = _allocate(box, position, 0, capacity_multiplier)
+    # The larger of each capacity: the cells of the start can be fuller than the lattice's where a
+    # cell's alignment catches more sites of the starting arrangement.
+    extra = max(0, neighbour_capacity(dense) - neighbour_capacity(now))
+    if extra:
+        now = _allocate(box, position, extra, capacity_multiplier)
+    cells = max(dense.cell_list_capacity or 0, now.cell_list_capacity or 0) or None
+    nbrs = _rebuilt(dataclasses.replace(now, cell_list_capacity=cells), position)
     _LAST_LISTS[key] = nbrs
     return nbrs
 

@@ -326,7 +326,9 @@ def initial_particles_state(cfg: Config, dtype, capacity: Optional[int] = None, 
     nbrs = None
     if n >= 2 and not cfg.particles.fixed:  # a fixed bed needs no contact search
         b = b or box(cfg)
-        nbrs = dem.allocate_neighbours(b, position)
+        # Room for the densest packing from the start: packing during the run neither overflows the
+        # list nor recompiles the step.
+        nbrs = dem.allocate_for_packing(b, position, float(np.min(rad)))
         if capacity is not None and capacity > dem.neighbour_capacity(nbrs):
             nbrs = dem.allocate_neighbours(b, position, extra_capacity=capacity - dem.neighbour_capacity(nbrs))
     k = dem.neighbour_capacity(nbrs)

@@ -89,6 +89,16 @@ def test_bench_dem_prints_its_figures_as_json(tmp_path, capsys):
     assert r["particle_steps_per_s"] == pytest.approx(r["particles"] * r["steps"] / r["wall_s"])
     assert r["compile_s"] >= 0 and math.isfinite(r["particle_steps_per_s"])
     assert {"cpu", "cores", "jax", "device"} <= set(r) and "particle-steps/s" in out[0]
+    # The whole run: one rate per window of window_steps DEM steps, and the total with the compilation.
+    assert r["window_steps"] == 50 and len(r["window_rates"]) == 1
+    assert r["total_s"] == pytest.approx(r["compile_s"] + r["wall_s"])
+
+
+def test_bench_dem_runs_a_generated_column(capsys):
+    # --particles N: the column made in memory (the settle_column of the peers' script), no file.
+    assert cli.main(["bench", "dem", "--particles", "18", "--steps", "20", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["particles"] == 20 and r["steps"] == 20 and r["particle_steps_per_s"] > 0
 
 
 def test_bench_errors_name_the_argument(tmp_path, capsys):

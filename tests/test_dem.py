@@ -123,12 +123,15 @@ def test_history_survives_neighbour_rebuild(monkeypatch):
     assert np.abs(np.asarray(far.position) - np.asarray(lost.position)).max() > 1e3 * max(diff, 1e-14)
 
 
-def test_neighbour_overflow_is_reallocated_not_dropped():
-    # A loose lattice falls into a dense pile: the list allocated for the loose start overflows.
-    # The rollout must reallocate and redo the chunk, matching a run that had room from the start.
+def test_neighbour_overflow_is_reallocated_not_dropped(monkeypatch):
+    # A loose lattice falls into a dense pile: a list allocated for the loose start alone (not
+    # for the densest packing, as init does) overflows. The rollout must reallocate and redo the
+    # chunk, matching a run that had room from the start.
     cfg = _pile(skin=1e-4, model="linear")
     cfg = cd.with_updates(cfg, {"contact.stiffness": 2e3})
+    monkeypatch.setattr(dem, "allocate_for_packing", lambda box, position, radius: dem._allocate(box, position))
     state, params = cd.init(cfg)
+    monkeypatch.undo()
     k0 = state.neighbors.idx.shape[1]
     grown, _ = run(cfg, 40, save_every=10, state=state, params=params)
     roomy_state, roomy_params = cd.init(cfg, capacity=26)
@@ -154,3 +157,47 @@ def test_random_sequential_addition_packs_without_overlap():
     gap = dist - (rad[:, None] + rad[None])
     np.fill_diagonal(gap, 1.0)
     assert gap.min() >= -1e-12
+
+
+def test_a_column_that_packs_keeps_its_neighbour_list_and_compiled_step():
+    # 100 spheres of 5 mm, three diameters apart (no neighbour within reach at the start), fall
+    # 0.4 m and pack at the floor of a 6-diameter-wide column over 0.5 s (50,000 DEM steps). The
+    # list allocated for the densest packing (dem.allocate_for_packing) neither overflows nor
+    # regrows, so nothing is compiled after the first chunk (a list sized for the start has no
+    # slot at all and regrew as the column packed).
+    import logging
+
+    import jax
+
+    from cfddem_jax.dem import neighbour_capacity
+    from cfddem_jax.step import advance_chunk
+
+    a = 0.015
+    g = np.stack(np.meshgrid(np.arange(2), np.arange(2), np.arange(25), indexing="ij"), -1).reshape(-1, 3)
+    jitter = np.random.default_rng(0).uniform(-0.004, 0.004, g.shape) * [1, 1, 0]  # the lattice breaks on landing
+    cfg = particles_only((g + 0.5) * a + jitter, radius=0.0025, size=(0.03, 0.03, 0.4), substeps=100,
+                         precision="float32",
+                         **{"contact.model": "hertz", "contact.youngs_modulus": 5e6, "contact.poisson": 0.45,
+                            "contact.restitution": 0.3, "contact.friction": 0.5, "contact.wall_friction": 0.5})
+    state, params = cd.init(cfg)
+    step = cd.make_step(cfg)
+    capacity, z0 = neighbour_capacity(state.neighbors), float(state.particles.position[:, 2].mean())
+    state = advance_chunk(step, state, params, 50)  # compiles
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logger = logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles():
+            for _ in range(9):
+                state = advance_chunk(step, state, params, 50)
+    finally:
+        logger.removeHandler(handler)
+    compiled = [r.getMessage() for r in records if "ompil" in r.getMessage()]
+    assert not compiled, compiled[:3]
+    assert neighbour_capacity(state.neighbors) == capacity
+    # It did pack: the mean height fell to under 0.4 of the start's (25 layers stacked: 1 / 3) and
+    # the spheres are nearly at rest.
+    assert float(state.particles.position[:, 2].mean()) < 0.4 * z0
+    assert float(np.abs(state.particles.velocity).max()) < 0.05
