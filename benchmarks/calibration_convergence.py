@@ -64,7 +64,7 @@ def parse_variant(text: str) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--re", default="0.1,1,10,100,500")
     p.add_argument("--voidage", default="0.6,0.8,0.95")
     p.add_argument("--variants", default=",".join(VARIANTS))

@@ -47,7 +47,7 @@ def reynolds(r, law) -> float:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     defaults = {k: getattr(cal.DragConfig(), k) for k in cal.CONSTANTS}

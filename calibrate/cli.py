@@ -26,8 +26,8 @@ def _parser():
                        help="default float64: float32 CG can break down in the tiny periodic boxes")
     props.add_argument("--force", action="store_true", help="replace existing output files")
     props.add_argument("--spheres", type=int, default=None,
-                       help=f"spheres per box (default {_box_default('spheres')}; fewer: faster, less accurate, "
-                       "see docs/calibration.md)")
+                       help=f"spheres per box, a multiple of 8 (default {_box_default('spheres')}; the uniform "
+                       "box's speed does not depend on it: docs/calibration.md)")
     props.add_argument("--replicas", type=int, default=None,
                        help=f"boxes per data row, from different packings (default {_box_default('replicas')}): "
                        "their scatter is part of each row's error bar")
@@ -273,8 +273,9 @@ def cmd_fit(args) -> int:
         calibration_fit(out, plot_path)
     if out.get("undetermined"):
         names, one = out["undetermined"], len(out["undetermined"]) == 1
-        print(f"cfddem-calibrate: note: these data do not determine {', '.join(names)} (a direction of the "
-              f"Jacobian with a singular value below 1e-3 of the largest): hold {'it' if one else 'them'} with "
+        print(f"cfddem-calibrate: note: these data do not determine {', '.join(names)} (a standard deviation "
+              f"as large as the value, or a direction of the Jacobian with a singular value below 1e-3 of the "
+              f"largest; see params_std): hold {'it' if one else 'them'} with "
               f"--init and leave {'it' if one else 'them'} out of --fit, or add rows at other Reynolds numbers",
               file=sys.stderr)
     if not out.get("consistent", True):

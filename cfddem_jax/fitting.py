@@ -21,7 +21,8 @@ a better valley where one start would stop. ``lbfgs`` and ``adam`` remain, on on
 At the best start: the covariance of theta from the Gauss-Newton approximation
 (J^T W J)^-1, scaled by chi^2 / (rows - fitted) where that exceeds 1, gives ``params_std``; a
 constant along a singular vector of W^1/2 J whose singular value is below 1e-3 of the largest is
-reported as not determined by the data.
+reported as not determined by the data, and so is one whose standard deviation is as large as its
+value or larger.
 """
 
 from __future__ import annotations
@@ -52,6 +53,8 @@ class FitResult:
     initial_speeds: List[float] = dataclasses.field(default_factory=list)  # at the starting constants
     method: str = "lm"
     evaluations: int = 0  # batched evaluations (each runs every start's rows, all replicas)
+    # iterations: batched evaluations after the first, until every start stopped (lm) or the one
+    # start did; history: the best start's chi^2 / sum w at each, until that start stopped.
     reason: str = ""
     params_std: Dict[str, float] = dataclasses.field(default_factory=dict)
     speeds_err: List[float] = dataclasses.field(default_factory=list)  # the simulation's standard error, m/s
@@ -99,6 +102,8 @@ def uncertainty(jac, residuals, fitted, values, dof):
     var = np.array([math.inf if loose[j] else float(np.sum(vt[~weak, j] ** 2 / s[~weak] ** 2))
                     for j in range(len(fitted))]) * scale
     std = {name: float(values[name] * math.sqrt(v)) if math.isfinite(v) else math.inf for name, v in zip(fitted, var)}
+    # So is one the data leave uncertain by its own size or more (a long valley short of singular).
+    undetermined += [name for name in fitted if name not in undetermined and not std[name] < values[name]]
     return std, [float(x) for x in s], undetermined
 
 
