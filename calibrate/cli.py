@@ -213,6 +213,8 @@ def cmd_fit(args) -> int:
         return _fail(f"--starts {args.starts}: must be >= 1")
     init = _pairs(args.init, "--init")
     names = tuple(x.strip() for x in args.fit.split(",") if x.strip())
+    if not names:
+        return _fail(f"--fit {args.fit!r}: name at least one constant among a, b, c, d, e")
     _check_properties(_properties(args))
     out_path = check_output(args.out, force=args.force)
     plot_path = check_output(args.plot, force=args.force, option="--plot") if args.plot else None

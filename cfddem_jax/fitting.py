@@ -131,7 +131,9 @@ def fit(prob, iterations: int = 200, method: str = "lm", starts: int = 3, lr: fl
         raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
     if not (isinstance(starts, int) and starts >= 1):
         raise ValueError(f"starts = {starts!r}: must be an integer >= 1")
-    starts = starts if method == "lm" and prob.fit else 1
+    if not prob.fit:
+        raise ValueError("nothing to fit: the problem's fit names no constant")
+    starts = starts if method == "lm" else 1
     fitted = list(prob.fit)
     measured = np.array([r.settling_velocity for r in prob.rows])
     data_err = np.array([r.settling_velocity_err or 0.0 for r in prob.rows])

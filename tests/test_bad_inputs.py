@@ -55,6 +55,7 @@ PROPS = ["--radius", "1e-3", "--rho-p", "2500", "--rho-f", "1000", "--mu", "0.02
     (["fit", "--data", "DATA", *PROPS, "--spheres", "12"], "--spheres = 12: must be a multiple of cells^3 = 8"),
     (["fit", "--data", "DATA", *PROPS, "--replicas", "0"], "--replicas = 0: must be an integer >= 1"),
     (["fit", "--data", "DATA", *PROPS, "--starts", "0"], "--starts 0: must be >= 1"),
+    (["fit", "--data", "DATA", *PROPS, "--fit", ","], "--fit ',': name at least one constant"),
     (["synth", "--voidage", "0.7", "--spheres", "1", "--out", "OUT"], "--spheres = 1: must be an integer >= 2"),
 ])
 def test_calibration_refuses_before_computing(tmp_path, capsys, monkeypatch, args, words):
