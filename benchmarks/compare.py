@@ -1,6 +1,6 @@
 """Side-by-side benchmarks against the peers, measured in one session; writes docs/performance.md.
 
-Runs ``cfddem bench dem`` (N = 20,000 column) and ``cfddem bench goldschmidt`` alternating with
+Runs ``cfddem bench dem`` (N = 20,000 column, the whole settle of ``--dem-steps``, compilation included) and ``cfddem bench goldschmidt`` alternating with
 LIGGGHTS (``peers/liggghts/run_settle.sh``) and DPMFoam (``peers/openfoam/run_goldschmidt.sh``)
 where those are installed: A B A B ..., ``--rounds`` times, each in its own process, so both
 see the same machine. Then ``bench fluid``, ``bench grad``, and the DEM cost per particle-step
@@ -90,7 +90,7 @@ def main():
                     "benchmarks/peers)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--dem-n", type=int, default=20000)
-    ap.add_argument("--dem-steps", type=int, default=1000)
+    ap.add_argument("--dem-steps", type=int, default=20000, help="DEM steps of each whole run (default 20000: the full settle, packing included)")
     ap.add_argument("--t-end", type=float, default=0.0004, help="simulated s per Goldschmidt timing")
     ap.add_argument("--scaling", default="5000,10000,20000,40000,80000,160000")
     ap.add_argument("--scaling-steps", type=int, default=200)
@@ -115,7 +115,7 @@ def main():
     rows = {"ours_dem": [], "liggghts": [], "ours_goldschmidt": [], "dpmfoam": []}
     for k in range(args.rounds):
         print(f"round {k + 1}/{args.rounds}", file=sys.stderr, flush=True)
-        rows["ours_dem"].append(ours("dem", "--data", data, "--steps", str(args.dem_steps), "--repeats", "2"))
+        rows["ours_dem"].append(ours("dem", "--data", data, "--steps", str(args.dem_steps)))
         if have_liggghts:
             rows["liggghts"].append(liggghts(peers, args.dem_n, args.dem_steps))
         rows["ours_goldschmidt"].append(ours("goldschmidt", "--t-end", str(args.t_end), "--repeats", "2"))
@@ -163,6 +163,16 @@ def write_report(path, r, png, args):
         lig = median(r["rows"]["liggghts"], "particle_steps_per_s")
         lines.append(f"| DEM column, N = {n} | particle-steps/s | {dem:.3g} | LIGGGHTS 3.8: {lig:.3g} | "
                      f"{dem / lig:.3f} | >= 1 |")
+        if "total_s" in r["rows"]["ours_dem"][0]:
+            # The whole run as a user waits for it: ours with the first compilation, LIGGGHTS' loop time.
+            total = median(r["rows"]["ours_dem"], "total_s")
+            lig_s = n * r["rows"]["ours_dem"][0]["steps"] / lig
+            slowest = statistics.median(min(x["window_rates"]) for x in r["rows"]["ours_dem"])
+            lines.append(f"| DEM column, whole run of {r['rows']['ours_dem'][0]['steps']} steps | wall s, compile "
+                         f"included | {total:.1f} | LIGGGHTS: {lig_s:.1f} | {lig_s / total:.2f} (speed) | >= 1.5 |")
+            lines.append(f"| DEM column, slowest window of {r['rows']['ours_dem'][0]['window_steps']} steps | "
+                         f"particle-steps/s | {slowest:.3g} | LIGGGHTS' whole-run rate: {lig:.3g} | {slowest / lig:.2f} | "
+                         ">= 1 |")
     else:
         lines.append(f"| DEM column, N = {n} | particle-steps/s | {dem:.3g} | LIGGGHTS not installed | | >= 1 |")
     if r["rows"]["dpmfoam"]:
