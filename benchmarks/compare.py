@@ -1,7 +1,7 @@
 """Side-by-side benchmarks against the peers, measured in one session; writes docs/performance.md.
 
-Runs ``cfddem bench dem`` (N = 20,000 column, the whole settle of ``--dem-steps``, compilation included) and ``cfddem bench goldschmidt`` alternating with
-LIGGGHTS (``peers/liggghts/run_settle.sh``) and DPMFoam (``peers/openfoam/run_goldschmidt.sh``)
+Runs ``cfddem bench dem`` (N = 20,000 column, the whole settle of ``--dem-steps``, compilation
+included) and ``cfddem bench goldschmidt`` alternating with LIGGGHTS (``peers/liggghts/run_settle.sh``) and DPMFoam (``peers/openfoam/run_goldschmidt.sh``)
 where those are installed: A B A B ..., ``--rounds`` times, each in its own process, so both
 see the same machine. Then ``bench fluid``, ``bench grad``, and the DEM cost per particle-step
 from 5,000 to 160,000 spheres (a PNG). Medians and ratios go to the Markdown report with the
