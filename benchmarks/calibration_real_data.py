@@ -89,7 +89,8 @@ def main(argv=None) -> int:
         errs1 = [a.settling_velocity / d.settling_velocity - 1 for a, d in zip(after, data)]
         re = reynolds(data[0], DiFelice(**defaults))
         check.append(dict(data=name, reynolds=re, voidage=[d.voidage for d in data], default_error=errs0,
-                          fitted_error=errs1, uncertainty=[d.settling_velocity_err / d.settling_velocity for d in data]))
+                          fitted_error=errs1,
+                          uncertainty=[d.settling_velocity_err / d.settling_velocity for d in data]))
         print(f"cross-check {name} (Re {re:.3g}): rms error default {np.sqrt(np.mean(np.square(errs0))):.3f}, "
               f"fitted {np.sqrt(np.mean(np.square(errs1))):.3f}; rows default {np.round(errs0, 3)}, "
               f"fitted {np.round(errs1, 3)}", flush=True)

@@ -1,7 +1,8 @@
 """Side-by-side benchmarks against the peers, measured in one session; writes docs/performance.md.
 
 Runs ``cfddem bench dem`` (N = 20,000 column, the whole settle of ``--dem-steps``, compilation
-included) and ``cfddem bench goldschmidt`` alternating with LIGGGHTS (``peers/liggghts/run_settle.sh``) and DPMFoam (``peers/openfoam/run_goldschmidt.sh``)
+included) and ``cfddem bench goldschmidt`` alternating with LIGGGHTS (``peers/liggghts/run_settle.sh``)
+and DPMFoam (``peers/openfoam/run_goldschmidt.sh``)
 where those are installed: A B A B ..., ``--rounds`` times, each in its own process, so both
 see the same machine. Then ``bench fluid``, ``bench grad``, and the DEM cost per particle-step
 from 5,000 to 160,000 spheres (a PNG). Medians and ratios go to the Markdown report with the
@@ -90,7 +91,8 @@ def main():
                     "benchmarks/peers)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--dem-n", type=int, default=20000)
-    ap.add_argument("--dem-steps", type=int, default=20000, help="DEM steps of each whole run (default 20000: the full settle, packing included)")
+    ap.add_argument("--dem-steps", type=int, default=20000,
+                    help="DEM steps of each whole run (default 20000: the full settle, packing included)")
     ap.add_argument("--t-end", type=float, default=0.0004, help="simulated s per Goldschmidt timing")
     ap.add_argument("--scaling", default="5000,10000,20000,40000,80000,160000")
     ap.add_argument("--scaling-steps", type=int, default=200)
@@ -171,8 +173,8 @@ def write_report(path, r, png, args):
             lines.append(f"| DEM column, whole run of {r['rows']['ours_dem'][0]['steps']} steps | wall s, compile "
                          f"included | {total:.1f} | LIGGGHTS: {lig_s:.1f} | {lig_s / total:.2f} (speed) | >= 1.5 |")
             lines.append(f"| DEM column, slowest window of {r['rows']['ours_dem'][0]['window_steps']} steps | "
-                         f"particle-steps/s | {slowest:.3g} | LIGGGHTS' whole-run rate: {lig:.3g} | {slowest / lig:.2f} | "
-                         ">= 1 |")
+                         f"particle-steps/s | {slowest:.3g} | LIGGGHTS' whole-run rate: {lig:.3g} | "
+                         f"{slowest / lig:.2f} | >= 1 |")
     else:
         lines.append(f"| DEM column, N = {n} | particle-steps/s | {dem:.3g} | LIGGGHTS not installed | | >= 1 |")
     if r["rows"]["dpmfoam"]:
