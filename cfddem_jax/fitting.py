@@ -115,8 +115,10 @@ def fit(prob, iterations: int = 200, method: str = "lm", starts: int = 3, lr: fl
 
     ``method="lm"`` (default): Levenberg-Marquardt from ``starts`` points (:func:`start_points`;
     the first is the problem's starting constants), every step capped at ``max_step`` in each
-    log-constant; a start converges when its chi^2 changed by less than ``rtol`` (relative) over
-    ``patience`` accepted steps, its step shrank below 1e-6, or chi^2 / sum w fell below ``atol``.
+    log-constant; a start converges when the undamped Gauss-Newton step would lower its chi^2 by
+    less than ``rtol`` (relative), when an accepted step changed chi^2 by less than ``rtol`` while
+    moving under 1e-3 (or did so ``patience`` times), when its step shrank below 1e-6, when it comes
+    within 1e-2 (log) of a start that has converged, or when chi^2 / sum w fell below ``atol``.
     ``"lbfgs"``: ``optax.scale_by_lbfgs`` directions with a backtracking (Armijo) line search;
     ``"adam"``: ``optax.adam`` with a learning rate decaying from ``lr``; both from the first
     start only, and converged under the same ``rtol`` / ``patience`` rule.
