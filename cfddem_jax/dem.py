@@ -218,6 +218,16 @@ def _rebuilt(nbrs, position):
     return nbrs.update(position)
 
 
+def _from_last(key, position):
+    """The last list allocated under ``key`` rebuilt for ``position``; None if none was, or if the
+    new positions overflow it."""
+    last = _LAST_LISTS.get(key)
+    if last is None:
+        return None
+    nbrs = _rebuilt(last, position)
+    return None if bool(nbrs.did_buffer_overflow) else nbrs
+
+
 def allocate_neighbours(box: Box, position, extra_capacity: int = 0, capacity_multiplier: float = 1.5):
     """A jax-md dense neighbour list (outside jit); None for fewer than two particles.
 
@@ -229,11 +239,9 @@ def allocate_neighbours(box: Box, position, extra_capacity: int = 0, capacity_mu
         return None
     key = (box.sides(), box.cutoff, box.skin, capacity_multiplier, position.shape, str(position.dtype),
            extra_capacity)
-    last = _LAST_LISTS.get(key)
-    if last is not None:
-        nbrs = _rebuilt(last, position)
-        if not bool(nbrs.did_buffer_overflow):
-            return nbrs
+    nbrs = _from_last(key, position)
+    if nbrs is not None:
+        return nbrs
     nbrs = _allocate(box, position, extra_capacity, capacity_multiplier)
     _LAST_LISTS[key] = nbrs
     return nbrs
@@ -271,11 +279,9 @@ def allocate_for_packing(box: Box, position, radius: float, capacity_multiplier:
         return None
     key = ("packing", box.sides(), box.cutoff, box.skin, capacity_multiplier, position.shape, str(position.dtype),
            float(radius))
-    last = _LAST_LISTS.get(key)
-    if last is not None:  # the same capacities fit a new start of the same settings, unless it is denser
-        nbrs = _rebuilt(last, position)
-        if not bool(nbrs.did_buffer_overflow):
-            return nbrs
+    nbrs = _from_last(key, position)  # the same capacities fit a new start of the same settings
+    if nbrs is not None:
+        return nbrs
     template = jnp.asarray(densest_positions(box, position.shape[0], radius), position.dtype)
     dense = _allocate(box, template, 0, capacity_multiplier)
     now = _allocate(box, position, 0, capacity_multiplier)
