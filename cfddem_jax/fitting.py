@@ -177,38 +177,36 @@ def fit(prob, iterations: int = 200, method: str = "lm", starts: int = 3, lr: fl
         return root_w * (mean_row - measured) / sigma, (root_w / sigma)[:, None] * jac_row
 
     if method == "lm":
-        best, history, it, converged, reason, start_log = _levenberg_marquardt(
-            run, points, means, jac, errors, weighted, total, iterations, rtol, atol, patience, max_step,
+        theta, at_best, history, it, converged, reason, start_log = _levenberg_marquardt(
+            run, points, means, se, jac, errors, weighted, total, iterations, rtol, atol, patience, max_step,
             callback, prob)
     else:
-        best, history, it, converged, reason, start_log = _gradient_method(
-            run, points[:1], means, jac, weighted, total, iterations, method, lr, rtol, atol, patience, max_step,
-            callback, prob)
-    theta = best
-    # The report at the optimum: measured again (the same batch shape, so no new compilation).
-    means, se, jac, errors = run(np.stack([theta] * starts))
-    if errors[0] is not None:
-        raise errors[0]
-    r, jr = weighted(means[0], jac[0] if fitted else np.zeros((len(measured), 0)))
+        theta, at_best, history, it, converged, reason, start_log = _gradient_method(
+            run, points[:1], means, se, jac, weighted, total, iterations, method, lr, rtol, atol, patience,
+            max_step, callback, prob)
+    # The report at the optimum, from the evaluation that reached it: speeds, standard errors, Jacobian.
+    best_means, best_se, best_jac = at_best
+    r, jr = weighted(best_means, best_jac)
     chi2 = float(r @ r)
-    sigma_now = np.sqrt(data_err**2 + se[0] ** 2 + (BOX_ERROR * measured) ** 2)
+    sigma_now = np.sqrt(data_err**2 + best_se**2 + (BOX_ERROR * measured) ** 2)
     dof = len(measured) - len(fitted)
     values = _values(prob, theta)
     std, singular, undetermined = uncertainty(jr, r, fitted, values, dof)
     return FitResult(
         params=values, loss=chi2 / total, history=history, iterations=it, converged=converged,
-        speeds=[float(x) for x in means[0]], initial_speeds=initial_speeds, method=method,
-        evaluations=counter[0], reason=reason, params_std=std, speeds_err=[float(x) for x in se[0]],
-        row_residuals=[float(x) for x in (means[0] - measured) / measured],
+        speeds=[float(x) for x in best_means], initial_speeds=initial_speeds, method=method,
+        evaluations=counter[0], reason=reason, params_std=std, speeds_err=[float(x) for x in best_se],
+        row_residuals=[float(x) for x in (best_means - measured) / measured],
         row_uncertainty=[float(x) for x in sigma_now / measured],
-        consistent=bool(np.all(np.abs(means[0] - measured) <= CONSISTENT_WITHIN * sigma_now)),
+        consistent=bool(np.all(np.abs(best_means - measured) <= CONSISTENT_WITHIN * sigma_now)),
         chi2=chi2, dof=dof, singular_values=singular, undetermined=undetermined, starts=start_log)
 
 
-def _levenberg_marquardt(run, points, means, jac, errors, weighted, total, iterations, rtol, atol, patience,
+def _levenberg_marquardt(run, points, means, se, jac, errors, weighted, total, iterations, rtol, atol, patience,
                          max_step, callback, prob):
     n_starts, p = points.shape
     theta = points.copy()
+    at = [(means[k], se[k], jac[k]) for k in range(n_starts)]  # each start's evaluation at its point
     alive = np.array([e is None for e in errors])
     r = [None] * n_starts
     jr = [None] * n_starts
@@ -251,7 +249,7 @@ def _levenberg_marquardt(run, points, means, jac, errors, weighted, total, itera
             trial[k] = theta[k] + step
         if done.all():
             break
-        means, _, jac, errors = run(trial)
+        means, se, jac, errors = run(trial)
         for k in np.flatnonzero(~done):
             if errors[k] is None:
                 rk, jk = weighted(means[k], jac[k])
@@ -261,7 +259,7 @@ def _levenberg_marquardt(run, points, means, jac, errors, weighted, total, itera
             if new < cost[k]:
                 change = (cost[k] - new) / cost[k]
                 moved = float(np.max(np.abs(trial[k] - theta[k])))
-                theta[k], r[k], jr[k], cost[k] = trial[k], rk, jk, new
+                theta[k], r[k], jr[k], cost[k], at[k] = trial[k], rk, jk, new, (means[k], se[k], jac[k])
                 lam[k] = max(lam[k] / 3.0, 1e-9)
                 quiet[k] = quiet[k] + 1 if change <= rtol else 0
                 if quiet[k] and moved < 1e-3:
@@ -282,37 +280,37 @@ def _levenberg_marquardt(run, points, means, jac, errors, weighted, total, itera
     best = int(np.argmin(cost))
     log = [dict(start=_values(prob, points[k]), params=_values(prob, theta[k]), loss=cost[k] / total,
                 converged=bool(converged[k]), reason=reason[k]) for k in range(n_starts)]
-    return theta[best], histories[best], it, bool(converged[best]), reason[best], log
+    return theta[best], at[best], histories[best], it, bool(converged[best]), reason[best], log
 
 
-def _gradient_method(run, points, means, jac, weighted, total, iterations, method, lr, rtol, atol, patience,
+def _gradient_method(run, points, means, se, jac, weighted, total, iterations, method, lr, rtol, atol, patience,
                      max_step, callback, prob):
     """One start with optax's L-BFGS (and a backtracking line search) or adam on chi^2 / sum w."""
     import optax
 
     def evaluate(theta):
-        m, _, j, errors = run(theta[None])
+        m, e, j, errors = run(theta[None])
         if errors[0] is not None:
             return None
         r, jr = weighted(m[0], j[0])
-        return float(r @ r) / total, 2.0 * (jr.T @ r) / total
+        return float(r @ r) / total, 2.0 * (jr.T @ r) / total, (m[0], e[0], j[0])
 
     theta = points[0].copy()
     r, jr = weighted(means[0], jac[0])
-    current = (float(r @ r) / total, 2.0 * (jr.T @ r) / total)
+    current = (float(r @ r) / total, 2.0 * (jr.T @ r) / total, (means[0], se[0], jac[0]))
     if method == "adam":
         opt = optax.adam(optax.exponential_decay(lr, transition_steps=max(1, iterations // 4), decay_rate=0.5))
     else:
         opt = optax.scale_by_lbfgs()
     state = opt.init(theta)
     history, quiet, converged, reason = [], 0, False, "iteration limit"
-    best = (current[0], theta)
+    best = (current[0], theta, current[2])
     it = 0
     for it in range(1, iterations + 1):
         loss = current[0]
         history.append(loss)
         if loss < best[0]:
-            best = (loss, theta)
+            best = (loss, theta, current[2])
         if callback is not None:
             callback(it, loss, _values(prob, theta))
         if loss < atol:
@@ -362,7 +360,7 @@ def _gradient_method(run, points, means, jac, weighted, total, iterations, metho
         theta, current = moved
     log = [dict(start=_values(prob, points[0]), params=_values(prob, best[1]), loss=best[0], converged=converged,
                 reason=reason)]
-    return best[1], history, it, converged, reason, log
+    return best[1], best[2], history, it, converged, reason, log
 
 
 def _slice(tree, lo, hi):
