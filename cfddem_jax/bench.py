@@ -12,8 +12,8 @@ device, compile excluded. They return plain dicts (the ``--json`` objects).
   spheres d = 2.5 mm, rho 2526, in air (rho 1.2, nu 1e-5) entering at 1.875 m/s through the
   bottom of a 15 x 150 x 450 mm column on 2 x 30 x 90 cells, pressure outlet on top, fluid
   dt 2e-5 s, 12 DEM substeps, Gidaspow (Ergun / Wen-Yu) drag, restitution 0.97. The contact
-  stiffness (Hertz, E = 1e8 Pa, nu = 0.35, friction 0.52) does not change the cost at a fixed
-  substep count.
+  contacts are the tutorial's (Hertz, E = 1e8 Pa, nu = 0.35, friction 0.10 between spheres and
+  0.09 at the walls); the stiffness and friction do not change the cost at a fixed substep count.
 - ``fluid``: the VANS step alone on a 64^3 periodic box (eps = 1, no particles).
 - ``grad``: value and value + gradient (w.r.t. the drag constants) of a coupled rollout.
 """
@@ -151,8 +151,8 @@ def goldschmidt_config(positions_path=None, t_end: float = 0.004, precision: str
                             inlet_velocity=1.875),
         fluid=FluidConfig(rho=1.2, mu=1.2e-5),
         particles=ParticlesConfig(count=len(pos), radius=0.00125, rho=2526.0, positions=tuple(map(tuple, pos))),
-        contact=ContactConfig(model="hertz", youngs_modulus=1.0e8, poisson=0.35, restitution=0.97, friction=0.52,
-                              wall_friction=0.52),
+        contact=ContactConfig(model="hertz", youngs_modulus=1.0e8, poisson=0.35, restitution=0.97, friction=0.10,
+                              wall_friction=0.09),
         drag=DragConfig(law="gidaspow"),
         coupling=CouplingConfig(substeps=12, eps_floor=0.3),
         time=TimeConfig(dt=dt, t_end=t_end),
