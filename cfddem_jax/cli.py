@@ -64,8 +64,11 @@ def _parser():
     val.add_argument("--quick", action="store_true", help="reduced sizes (a few minutes; what the tests run)")
     val.add_argument("--out", default="validation-report", help="output folder (default: validation-report)")
     val.add_argument("--only", default=None, metavar="CASE[,CASE]",
-                     help="only these sections: " + ", ".join(("single-sphere", "packed-bed", "packed-bed-inlet",
-                                                               "hindered-settling", "cloud")))
+                     help="only these sections: " + ", ".join(("single-sphere", "sphere-column", "packed-bed",
+                                                               "packed-bed-inlet", "hindered-settling", "cloud",
+                                                               "fluidized-bed")))
+    val.add_argument("--peer", default=None, metavar="FILE.json",
+                     help="add the comparison with DPMFoam that benchmarks/goldschmidt_peer.py wrote (read, not run)")
     val.add_argument("--force", action="store_true", help="replace a report already in the folder")
     bench = sub.add_parser("bench", help="throughput benchmarks (compile time reported separately)")
     kinds = bench.add_subparsers(dest="bench")
@@ -516,10 +519,20 @@ def cmd_validate(args) -> int:
             return _fail(f"--only {','.join(unknown)}: unknown section; known: {', '.join(validation.SECTIONS)}")
     if os.path.exists(os.path.join(args.out, "report.md")) and not args.force:
         return _fail(f"--out {args.out}: a report is already there; use --force to replace it")
+    peer_section = None
+    if args.peer:
+        from .peer import PeerFileError, section
+
+        try:
+            peer_section = section(args.peer)
+        except PeerFileError as e:
+            return _fail(str(e))
     command = "cfddem validate" + (" --quick" if args.quick else "") + (f" --only {args.only}" if args.only else "") \
-        + f" --out {args.out}"
+        + (f" --peer {args.peer}" if args.peer else "") + f" --out {args.out}"
     t0 = time.time()
     sections = validation.run_all(quick=args.quick, only=only)
+    if peer_section is not None:
+        sections.append(peer_section)
     path = report.write(sections, args.out, command, time.time() - t0, args.quick)
     failed = [s.key for s in sections if not s.passed]
     print(f"{path}: " + ("all sections pass" if not failed else "FAIL in " + ", ".join(failed)))

@@ -9,7 +9,8 @@ from typing import List
 
 import numpy as np
 
-from .validation import PAPER_N, RICHARDSON_ZAKI_BAND, VALIDATION, VERIFICATION, Row, Section, garside_al_dibouni_n
+from .validation import (PAPER_N, PEER, RICHARDSON_ZAKI_BAND, VALIDATION, VERIFICATION, Row, Section,
+                         garside_al_dibouni_n)
 
 
 def _fmt(x) -> str:
@@ -207,10 +208,17 @@ def fig_fluidized_bed_side_view(section: Section, out_dir: str) -> str:
     return _save(fig, plt, out_dir, "fluidized_bed_side_view.png", tight=False)
 
 
+def fig_peer(section: Section, out_dir: str) -> str:
+    from .peer import plot
+
+    plot(section.data["result"], os.path.join(out_dir, "dpmfoam_goldschmidt.png"))
+    return "dpmfoam_goldschmidt.png"
+
+
 FIGURES = {"single-sphere": [fig_single_sphere], "sphere-column": [fig_sphere_column], "packed-bed": [fig_packed_bed],
            "packed-bed-inlet": [fig_packed_bed_inlet], "hindered-settling": [fig_hindered_settling],
            "fluidized-bed": [fig_fluidized_bed, fig_fluidized_bed_side_view],
-           "cloud": [fig_cloud_speeds, fig_cloud_distribution]}
+           "cloud": [fig_cloud_speeds, fig_cloud_distribution], "dpmfoam-goldschmidt": [fig_peer]}
 
 
 def _save(fig, plt, out_dir, name, tight=True) -> str:
@@ -239,7 +247,10 @@ PARTS = ((VERIFICATION, "Verification: the solver against the model it implement
          (VALIDATION, "Validation: against experiments, correlations and momentum balances",
           "References that no line of the solver computes. A failing row stays a FAIL; where its cause is "
           "known (a closure's published deviation) the explanation follows the table, and only failures "
-          "without one fail the report."))
+          "without one fail the report."),
+         (PEER, "Against a peer: another code on the same problem",
+          "Ours beside a peer's numbers, reported and not judged: a peer is neither the model nor an "
+          "experiment, and where the two differ the section below says what is known of why."))
 
 
 def _part_result(section: Section, kind: str) -> str:
@@ -267,13 +278,13 @@ def write(sections: List[Section], out_dir: str, command: str, wall_s: float, qu
         f"**Verification: {counts[VERIFICATION][0]} checks pass, {counts[VERIFICATION][1]} fail. "
         f"Validation: {counts[VALIDATION][0]} pass, {counts[VALIDATION][1]} fail "
         f"({counts[VALIDATION][1] + counts[VERIFICATION][1] - unexplained} of the failures explained).** "
-        "Rows marked *reported* are verification comparisons shown, not judged. Errors are relative unless "
-        "the tolerance is absolute.",
+        "Rows marked *reported* are shown, not judged. Errors are relative unless the tolerance is absolute.",
         "",
         "| case | verification | validation | wall time |", "|---|---|---|---|",
     ]
     lines += [f"| [{s.title}](#{s.key}) | {_part_result(s, VERIFICATION)} | {_part_result(s, VALIDATION)} | "
-              f"{s.wall_s:.0f} s |" for s in sections]
+              + (f"{s.wall_s:.0f} s |" if s.of_kind(VERIFICATION) or s.of_kind(VALIDATION) else "read from a file |")
+              for s in sections]
     for kind, title, intro in PARTS:
         lines += ["", f"## {title}", "", intro]
         for s in sections:

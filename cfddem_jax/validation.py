@@ -35,12 +35,14 @@ HINDERED_QUICK = {"domain.size": (0.5, 0.5, 1.0), "domain.cells": (5, 5, 10), "t
 RICHARDSON_ZAKI_BAND = (2.33, 4.65)  # n from Re >> 500 (2.39) to Stokes (4.65), Richardson & Zaki (1954)
 PAPER_N = 3.2  # the reference paper's fitted exponent at Re ~ 50 (a simulation: shown, not judged)
 VERIFICATION, VALIDATION = "verification", "validation"
+PEER = "peer"  # another code on the same problem: reported beside ours, never judged
 
 
 @dataclass
 class Row:
     """One checked quantity. ``passed`` is None for rows that are reported, not judged (verification
-    only). ``kind``: verification or validation. ``explanation``: the known cause of a failure."""
+    only). ``kind``: verification, validation or peer (another code's number, never judged).
+    ``explanation``: the known cause of a failure."""
 
     quantity: str
     simulated: float

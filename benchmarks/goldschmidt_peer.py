@@ -1,0 +1,418 @@
+"""The Goldschmidt column against DPMFoam on the same problem: the physics, not the speed.
+
+Runs OpenFOAM's DPMFoam tutorial "Goldschmidt" (24,750 spheres d = 2.5 mm, rho 2526, air rho 1.2,
+mu 1.2e-5, inlet 1.875 m/s, 15 x 150 x 450 mm on 2 x 30 x 90 cells, dt 2e-5 s, ErgunWenYu drag) and
+``cfddem_jax.bench.goldschmidt_config`` (the same spheres at the same centres, Gidaspow drag, the
+same grid and step) for ``--time`` simulated seconds and compares, at the same times:
+
+* the mean vertical particle velocity (all spheres are equal, so mass-weighted = plain mean);
+  DPMFoam's from the cloud's linear momentum and mass printed in its log every fluid step;
+* the column's pressure drop rho (p(z = 0) - p(top)), Pa, the outlet's pressure being fixed in both
+  (DPMFoam's p is kinematic and includes rho g z, so does ours); the reference is the buoyant weight
+  of the bed per area plus the air column's weight. Two measures: a snapshot at each write time
+  (each code's cell-centre pressure averaged over the lowest two layers of cells and extrapolated
+  linearly to the inlet face), and the mean over each ``--every`` interval (DPMFoam: the bottom
+  patch's area-averaged p every fluid step, a ``surfaceFieldValue`` function object added to the
+  case; ours: the extrapolation every tenth step). DPMFoam's snapshots scatter by a few hundred Pa;
+* the bed height: the 90th and 99th percentiles and the mean of the sphere centres' heights
+  (DPMFoam's from its Lagrangian ``positions`` at write times);
+* the voidage each drag sees at the start (DPMFoam: alpha.air, particle volumes summed per cell;
+  ours: the trilinear kernel's eps).
+
+Our column runs as configured and, with ``--variants`` (default: all five), once more per variant
+to test a candidate cause of a difference. ``face-velocity`` holds the inflow at eps *
+1.875 m/s (eps: the inlet cells' mean voidage), the inlet that sets the fluid velocity on the face
+(ours did until the inlet was made superficial; DPMFoam's ``interstitialInletVelocity`` sets the face
+velocity to 1.875 / alpha, a superficial 1.875 m/s): after each ``--every`` block it measures the
+inflow, the face average of eps u, and rescales ``domain.inlet_velocity`` (a traced constant: no
+recompilation). ``centroid`` bins particle volume into the cell holding each centre
+(``coupling.kernel = centroid``), the voidage DPMFoam's drag sees. ``substeps-24`` resolves each
+contact twice as finely, ``no-kick`` gives the particles the pressure gradient one fluid step old
+(``coupling.pressure_kick = false``).
+
+The JSON's ``runs`` feed ``cfddem validate --peer FILE`` (``cfddem_jax.peer``), which adds the
+comparison to the validation report without rerunning it.
+
+Install the peer (Debian 12, OpenFOAM v1912): ``apt-get install -y openfoam openfoam-examples``.
+The tutorial is copied from the ``openfoam-examples`` package to a temporary folder (or
+``--peer-dir``), its end time and write interval set, ``blockMesh`` and ``DPMFoam`` run there.
+On the 2-core development machine: DPMFoam (serial) 0.6 s per fluid step (0.1 s simulated: 51 min),
+ours about 0.06 s (5 min per variant, 8 for substeps-24, compilation included); loaded machines take up to twice that.
+
+    python benchmarks/goldschmidt_peer.py [--time 0.1] [--every 100] [--write-interval 0.01]
+        [--variants configured,face-velocity,centroid,substeps-24,no-kick] [--skip-peer | --peer-json FILE | --peer-from DIR]
+        [--peer-dir DIR] [--out goldschmidt_peer.json] [--plot goldschmidt_peer.png] [--force]
+    python benchmarks/goldschmidt_peer.py --from-json goldschmidt_peer.json --plot goldschmidt_peer.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+RHO_F, RHO_P, D, G = 1.2, 2526.0, 0.0025, 9.81
+SIZE = (0.015, 0.15, 0.45)
+CELLS = (2, 30, 90)
+U_IN = 1.875
+DT = 2.0e-5
+
+
+def bed_reference(n):
+    """Buoyant weight of the bed per area plus the air column's weight (Pa): what the pressure drop
+    carries once the whole bed is suspended."""
+    v = math.pi / 6.0 * D**3
+    return n * (RHO_P - RHO_F) * v * G / (SIZE[0] * SIZE[1]) + RHO_F * G * SIZE[2]
+
+
+def heights(z):
+    z = np.asarray(z)
+    return dict(h90=float(np.percentile(z, 90)), h99=float(np.percentile(z, 99)), z_mean=float(z.mean()))
+
+
+def inlet_drop(p_cells, p_top):
+    """rho-weighted pressure drop from the inlet face to the top: p (z, y, x)-layer means of the two
+    lowest layers of cells extrapolated to z = 0, minus the top's pressure (Pa, p already in Pa)."""
+    p0, p1 = float(np.mean(p_cells[0])), float(np.mean(p_cells[1]))
+    return 1.5 * p0 - 0.5 * p1 - p_top
+
+
+# ---------------------------------------------------------------------------
+# DPMFoam
+
+
+def _dpkg_path(package, suffix):
+    try:
+        out = subprocess.run(["dpkg", "-L", package], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    hits = [line for line in out.splitlines() if line.endswith(suffix)]
+    return hits[0] if hits else None
+
+
+def _foam_list(path, name="internalField"):
+    """The values of an ASCII OpenFOAM field's ``internalField`` (a uniform value gives one number)."""
+    text = open(path).read()
+    i = text.index(name)
+    head = text[i:i + 200]
+    m = re.match(rf"{name}\s+uniform\s+([^;]+);", head)
+    if m:
+        return np.array([float(m.group(1))])
+    m = re.search(r"nonuniform\s+List<scalar>\s*(\d+)\s*\(", text[i:])
+    n = int(m.group(1))
+    start = i + m.end()
+    return np.array(text[start:text.index(")", start)].split()[:n], float)
+
+
+def _positions(path):
+    """Cartesian centres from a cloud's ``positions`` file (the (x y z) celli format)."""
+    text = open(path).read()
+    rows = re.findall(r"^\(([^()]+)\)\s+-?\d+", text, re.M)
+    return np.array([r.split() for r in rows], float)
+
+
+def run_dpmfoam(t_end, write_interval, every, keep_dir=None):
+    tutorial = _dpkg_path("openfoam-examples", "lagrangian/DPMFoam/Goldschmidt")
+    bashrc = _dpkg_path("openfoam", "openfoam/etc/bashrc")
+    if tutorial is None or bashrc is None:
+        raise SystemExit("DPMFoam not installed: apt-get install -y openfoam openfoam-examples")
+    work = keep_dir or tempfile.mkdtemp(prefix="goldschmidt-dpmfoam-")
+    if os.path.exists(work) and os.listdir(work):
+        shutil.rmtree(work)
+    shutil.copytree(tutorial, work, dirs_exist_ok=True)
+    gz = os.path.join(work, "constant", "kinematicCloudPositions.gz")
+    if os.path.exists(gz):
+        subprocess.run(["gunzip", "-f", gz], check=True)
+    ctrl = os.path.join(work, "system", "controlDict")
+    text = open(ctrl).read()
+    for key, value in (("endTime", f"{t_end:g}"), ("writeInterval", f"{write_interval:g}"), ("writeFormat", "ascii"),
+                       ("writePrecision", "8")):
+        text = re.sub(rf"^{key}\s+[^;]*;", f"{key}         {value};", text, flags=re.M)
+    # The inlet patch's area-averaged (kinematic) pressure every fluid step: snapshots of p are noisy
+    # (a sphere crossing a cell face changes that cell's alpha by 0.04 in one step; ddt(alpha) enters
+    # the pressure equation), so the pressure drop is averaged over each sampling interval.
+    text = re.sub(r"\n\s*// \*+ //\s*$", "\n", text.rstrip()) + """
+
+functions
+{
+    inletPressure
+    {
+        type            surfaceFieldValue;
+        libs            ("libfieldFunctionObjects.so");
+        regionType      patch;
+        name            bottom;
+        operation       areaAverage;
+        fields          (p);
+        writeFields     false;
+        writeControl    timeStep;
+        writeInterval   1;
+        log             false;
+    }
+}
+"""
+    open(ctrl, "w").write(text)
+    env_cmd = f"set +u; source {bashrc} >/dev/null 2>&1; set -u; "
+    subprocess.run(["bash", "-c", env_cmd + "blockMesh > log.blockMesh 2>&1"], cwd=work, check=True)
+    t0 = time.perf_counter()
+    proc = subprocess.run(["bash", "-c", env_cmd + "DPMFoam > log.DPMFoam 2>&1"], cwd=work)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"DPMFoam failed ({proc.returncode}); see {work}/log.DPMFoam")
+    result = collect_dpmfoam(work, every, wall)
+    if keep_dir is None:
+        shutil.rmtree(work, ignore_errors=True)
+    return result
+
+
+def collect_dpmfoam(work, every, wall=None):
+    """The series and frames of a finished DPMFoam run in ``work`` (its log and write times)."""
+    log = open(os.path.join(work, "log.DPMFoam")).read()
+    series = []
+    for k, block in enumerate(re.split(r"\nTime = ", log)[1:], 1):
+        m = re.search(r"Current mass in system\s*=\s*([0-9.eE+-]+)", block)
+        p = re.search(r"Linear momentum\s*=\s*\(([^)]*)\)", block)
+        if k % every == 0 and m and p:
+            series.append(dict(t=float(block.split("\n", 1)[0]), vz=float(p.group(1).split()[2]) / float(m.group(1))))
+    steps = len(re.findall(r"^Time = ", log, re.M))
+    inlet_p = []  # (t, kinematic p averaged over the bottom patch) every fluid step
+    for path in glob.glob(os.path.join(work, "postProcessing", "inletPressure", "*", "surfaceFieldValue*.dat")):
+        for line in open(path):
+            if line.strip() and not line.startswith("#"):
+                t, v = line.split()[:2]
+                inlet_p.append((float(t), float(v)))
+    inlet_p.sort()
+    # The pressure drop (Pa) averaged over each sampling interval of the velocity series.
+    if inlet_p:
+        ts, ps = np.array(inlet_p).T
+        prev = 0.0
+        for r in series:
+            sel = (ts > prev + 1e-12) & (ts <= r["t"] + 1e-12)
+            if sel.any():
+                r["dp_mean"] = float(RHO_F * ps[sel].mean())
+            prev = r["t"]
+    pos0 = _positions_initial(os.path.join(work, "constant", "kinematicCloudPositions"))
+    frames = [dict(t=0.0, dp=None, **heights(pos0[:, 2]))]
+    for d in sorted((x for x in os.listdir(work) if re.fullmatch(r"[0-9.eE+-]+", x) and float(x) > 0), key=float):
+        t = float(d)
+        p = _foam_list(os.path.join(work, d, "p")).reshape(CELLS[::-1])  # (z, y, x): x fastest
+        alpha = _foam_list(os.path.join(work, d, "alpha.air"))
+        pos = _positions(os.path.join(work, d, "lagrangian", "kinematicCloud", "positions"))
+        frames.append(dict(t=t, dp=RHO_F * inlet_drop(p, 0.0), alpha_min=float(alpha.min()),
+                           alpha_bed_mean=float(alpha.reshape(CELLS[::-1])[:40].mean()), **heights(pos[:, 2])))
+    if wall is None:  # an earlier run: its own clock (ClockTime, s) from the log
+        clocks = re.findall(r"ClockTime = ([0-9.]+) s", log)
+        wall = float(clocks[-1]) if clocks else float("nan")
+    return dict(code="DPMFoam (OpenFOAM v1912)", wall_s=wall, fluid_steps=steps, simulated_s=steps * DT,
+                wall_per_fluid_step_s=wall / max(steps, 1), particles=int(len(pos0)),
+                initial_alphac=_initial_alphac(pos0), series=series, frames=frames)
+
+
+def _positions_initial(path):
+    text = open(path).read()
+    return np.array(re.findall(r"^\(\s*([-0-9.eE+]+)\s+([-0-9.eE+]+)\s+([-0-9.eE+]+)\s*\)", text, re.M), float)
+
+
+def _initial_alphac(pos):
+    """DPMFoam's alpha.air at t = 0: 1 - particle volume summed over the cell holding each centre
+    (KinematicCloud::theta), as seen by each particle (ErgunWenYu takes the cell value)."""
+    lo = np.array([-SIZE[0] / 2, -SIZE[1] / 2, 0.0])
+    h = np.array(SIZE) / np.array(CELLS)
+    idx = np.clip(np.floor((pos - lo) / h).astype(int), 0, np.array(CELLS) - 1)
+    count = np.zeros(CELLS)
+    np.add.at(count, tuple(idx.T), 1)
+    alpha = 1.0 - count * (math.pi / 6 * D**3) / np.prod(h)
+    seen = alpha[tuple(idx.T)]
+    values, counts = np.unique(np.round(seen, 3), return_counts=True)
+    return dict(mean_seen=float(seen.mean()), min=float(seen.min()), max=float(seen.max()),
+                particles_per_value={f"{v:.3f}": int(c) for v, c in zip(values, counts)})
+
+
+# ---------------------------------------------------------------------------
+# cfddem-jax
+
+
+VARIANTS = ("configured", "face-velocity", "centroid", "substeps-24", "no-kick")
+UPDATES = {"centroid": {"coupling.kernel": "centroid"}, "substeps-24": {"coupling.substeps": 24},
+           "no-kick": {"coupling.pressure_kick": False}}
+
+
+def run_ours(t_end, every, write_every, variant):
+    import jax
+
+    import cfddem_jax as cd
+    from cfddem_jax import bench
+
+    cfg = bench.goldschmidt_config(t_end=t_end)
+    if variant in UPDATES:
+        cfg = cd.with_updates(cfg, UPDATES[variant])
+    state, params = cd.init(cfg)
+    step = cd.make_step(cfg)
+    eps0 = np.asarray(state.fluid.eps)  # (x, y, z)
+    n = int(state.position.shape[0])
+    nominal = float(cfg.domain.inlet_velocity)
+    n_steps = int(round(t_end / cfg.time.dt))
+    pos0 = np.asarray(state.position)
+    seen0 = _trilinear(eps0, pos0)
+    series, frames, inlet = [], [dict(t=0.0, dp=None, **heights(pos0[:, 2]))], []
+
+    def inflow(s):
+        """The superficial velocity through the inlet face, eps u averaged over it (m/s)."""
+        return float(np.mean(np.asarray(s.fluid.eps)[:, :, 0] * np.asarray(s.fluid.u[2])[:, :, 0]))
+
+    held = nominal
+    compile_s, t_start, done = None, time.perf_counter(), 0
+    while done < n_steps:
+        k = min(every, n_steps - done)
+        if variant == "face-velocity":
+            # Feedback on the measured inflow: U_in <- U_in * target / inflow, target = eps_inlet * nominal.
+            target = nominal * float(np.mean(np.asarray(state.fluid.eps)[:, :, 0]))
+            u_in = float(params.domain.inlet_velocity) * target / held
+            params = cd.with_params(params, {"domain.inlet_velocity": u_in})
+        t0 = time.perf_counter()
+        sub = k // 10 if k % 10 == 0 else k
+        state, saved = cd.rollout(step, state, params, n_steps=k, save_every=sub)
+        jax.block_until_ready(state.position)
+        p_saved = np.asarray(saved.p)  # (frames, x, y, z)
+        drops = [inlet_drop(np.moveaxis(q, 2, 0), float(params.domain.outlet_pressure)) for q in p_saved]
+        if compile_s is None:
+            compile_s = time.perf_counter() - t0  # the first block, compilation included
+        done += k
+        v = np.asarray(state.velocity)
+        eps = np.asarray(state.fluid.eps)
+        t = done * cfg.time.dt
+        held = inflow(state)
+        series.append(dict(t=t, vz=float(v[:, 2].mean()), dp_mean=float(np.mean(drops))))
+        inlet.append(dict(t=t, superficial=held, inlet_velocity=float(params.domain.inlet_velocity)))
+        if done % write_every == 0 or done == n_steps:
+            p = np.moveaxis(np.asarray(state.fluid.p), 2, 0)  # (z, y, x)
+            frames.append(dict(t=t, dp=inlet_drop(p, float(params.domain.outlet_pressure)),
+                               eps_min=float(eps.min()), eps_bed_mean=float(eps[:, :, :40].mean()),
+                               **heights(np.asarray(state.position)[:, 2])))
+        print(f"  ours ({variant}) t = {t:.4f} s  vz = {series[-1]['vz']:+.5f}  "
+              f"inlet superficial = {held:.3f} m/s", file=sys.stderr, flush=True)
+    wall = time.perf_counter() - t_start
+    cd.check(state, cfg)
+    return dict(code=f"cfddem-jax ({variant})", wall_s=wall, first_block_s=compile_s, fluid_steps=n_steps,
+                substeps=cfg.coupling.substeps, kernel=cfg.coupling.kernel, simulated_s=t_end, particles=n,
+                initial_eps=dict(mean_seen=float(seen0.mean()), min_seen=float(seen0.min()),
+                                 max_seen=float(seen0.max()), bed_cells_mean=float(eps0[:, :, :59].mean()),
+                                 inlet_cells=float(eps0[:, :, 0].mean())),
+                series=series, inlet=inlet, frames=frames)
+
+
+def _trilinear(field, pos):
+    """A cell-centred field (x, y, z) at ``pos`` (N, 3), trilinear between centres, clamped to the
+    outermost centres (the rule of the package's default kernel)."""
+    n = np.array(CELLS)
+    s = np.clip(pos / (np.array(SIZE) / n) - 0.5, 0.0, n - 1)
+    i0 = np.minimum(np.floor(s), n - 2).astype(int)
+    f = s - i0
+    out = np.zeros(len(pos))
+    for corner in range(8):
+        off = np.array([(corner >> a) & 1 for a in range(3)])
+        w = np.prod(np.where(off == 1, f, 1.0 - f), axis=1)
+        out += w * field[tuple((i0 + off).T)]
+    return out
+
+
+# ---------------------------------------------------------------------------
+
+
+def report(result):
+    from cfddem_jax.peer import table
+
+    runs = result["runs"]
+    t_end = result["time"]
+    times = sorted({0.002, 0.01, 0.02, *[round(0.01 * k, 6) for k in range(3, 11)]} & {
+        round(r["t"], 6) for r in runs["ours-configured"]["series"]})
+    free = dict(series=[dict(t=t, vz=-G * t) for t in times], frames=[])
+    frames_t = [f["t"] for f in runs["ours-configured"]["frames"]]
+    print("mean vertical particle velocity (m/s)\n" + table(dict(runs, **{"free fall": free}), times, "vz", "{:+.4f}"))
+    print(f"\npressure drop inlet-outlet (Pa), mean over the preceding sampling interval (DPMFoam: inlet patch "
+          f"every step; ours: every tenth step); suspended bed + air column = {result['bed_weight_per_area_pa']:.0f} Pa\n"
+          + table(runs, times, "dp_mean", "{:.0f}"))
+    print("\npressure drop inlet-outlet (Pa), snapshot at write times\n" + table(runs, frames_t, "dp", "{:.0f}"))
+    print("\nbed height, 90th percentile of centres (m)\n" + table(runs, frames_t, "h90", "{:.4f}"))
+    print("\nmean centre height (m)\n" + table(runs, frames_t, "z_mean", "{:.4f}"))
+    print(f"\nsimulated {t_end:g} s; wall s: " + ", ".join(
+        f"{k} {v['wall_s']:.0f} ({v['fluid_steps']} fluid steps)" for k, v in runs.items()))
+
+
+def _refuse_existing(paths, force):
+    for path in paths:
+        if path and os.path.exists(path) and not force:
+            raise SystemExit(f"goldschmidt_peer: {path} exists; use --force to replace it")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--time", type=float, default=0.1, help="simulated seconds (default 0.1)")
+    ap.add_argument("--every", type=int, default=100, help="fluid steps between velocity samples (100 = 2 ms)")
+    ap.add_argument("--write-interval", type=float, default=0.01,
+                    help="simulated seconds between pressure-drop / bed-height samples (DPMFoam write times)")
+    ap.add_argument("--variants", default=",".join(VARIANTS),
+                    help="our runs, any of: configured (as goldschmidt_config; always run), face-velocity (inflow "
+                         "held at 1.875 m/s times the inlet cells' voidage), centroid (cell-binned voidage), "
+                         "substeps-24 (twice the DEM substeps), no-kick (coupling.pressure_kick = false)")
+    ap.add_argument("--skip-peer", action="store_true")
+    ap.add_argument("--peer-json", help="reuse the DPMFoam part of an earlier --out file")
+    ap.add_argument("--peer-dir", help="run DPMFoam in DIR and keep it (default: a temporary folder, removed)")
+    ap.add_argument("--peer-from", help="read a finished DPMFoam run kept with --peer-dir instead of running it")
+    ap.add_argument("--out", default="goldschmidt_peer.json")
+    ap.add_argument("--plot", help="also write a PNG of the three comparisons")
+    ap.add_argument("--from-json", help="print the tables (and --plot) of an earlier --out file, run nothing")
+    ap.add_argument("--force", action="store_true", help="replace existing --out / --plot files")
+    a = ap.parse_args(argv)
+    if a.from_json:
+        _refuse_existing([a.plot], a.force)
+        result = json.load(open(a.from_json))
+        report(result)
+        if a.plot:
+            from cfddem_jax.peer import plot
+            plot(result, a.plot)
+        return
+    _refuse_existing([a.out, a.plot], a.force)
+    variants = ["configured"] + [v for v in a.variants.split(",") if v and v != "configured"]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"goldschmidt_peer: --variants {','.join(unknown)}: unknown; known: {', '.join(VARIANTS)}")
+    write_every = max(1, int(round(a.write_interval / DT)))
+    if write_every % a.every:
+        raise SystemExit("goldschmidt_peer: --write-interval must be a multiple of --every fluid steps")
+    runs = {}
+    if a.peer_json:
+        runs["DPMFoam"] = json.load(open(a.peer_json))["runs"]["DPMFoam"]
+    elif a.peer_from:
+        runs["DPMFoam"] = collect_dpmfoam(a.peer_from, a.every)
+    elif not a.skip_peer:
+        print(f"DPMFoam, {a.time} s ...", file=sys.stderr, flush=True)
+        runs["DPMFoam"] = run_dpmfoam(a.time, a.write_interval, a.every, a.peer_dir)
+    for variant in variants:
+        print(f"cfddem-jax ({variant}), {a.time} s ...", file=sys.stderr, flush=True)
+        runs[f"ours-{variant}"] = run_ours(a.time, a.every, write_every, variant)
+    n = runs["ours-configured"]["particles"]
+    result = dict(problem="Goldschmidt column, 24,750 spheres d = 2.5 mm in air, inlet 1.875 m/s", time=a.time,
+                  bed_weight_per_area_pa=bed_reference(n), air_column_pa=RHO_F * G * SIZE[2], runs=runs)
+    tmp = a.out + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(result, f, indent=1)
+    os.replace(tmp, a.out)
+    report(result)
+    if a.plot:
+        from cfddem_jax.peer import plot
+        plot(result, a.plot)
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,92 @@
+"""The peer comparison in the report: reading benchmarks/goldschmidt_peer.py's JSON, the weight
+shares from momentum, the report's third part, and bad files turned into one-line errors."""
+
+import json
+import os
+
+import pytest
+
+from cfddem_jax import cli, peer, report
+from cfddem_jax.validation import PEER
+
+SHIPPED = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "goldschmidt_peer.json")
+G = 9.81
+
+
+def _run(decel_share, dp, t_end=0.1, every=0.002):
+    """A run whose mean velocity falls with a constant share ``decel_share`` of the weight carried
+    and a constant interval pressure drop ``dp`` (Pa)."""
+    n = int(round(t_end / every))
+    series = [dict(t=every * k, vz=-(1.0 - decel_share) * G * every * k, dp_mean=dp) for k in range(1, n + 1)]
+    frames = [dict(t=0.0, dp=None, h90=0.27, h99=0.30, z_mean=0.15),
+              dict(t=t_end, dp=dp, h90=0.25, h99=0.28, z_mean=0.13)]
+    return dict(code="test", wall_s=1.0, fluid_steps=n, particles=100, series=series, frames=frames)
+
+
+def _result(ours_share=0.6, peer_share=0.5):
+    return dict(problem="test column", time=0.1, bed_weight_per_area_pa=1005.0, air_column_pa=5.0,
+                runs={"DPMFoam": _run(peer_share, 405.0), "ours-configured": _run(ours_share, 505.0)})
+
+
+def test_weight_shares_from_momentum_and_pressure_drop():
+    # A mean velocity falling at 0.4 g carries 0.6 of the weight; a drop of 505 Pa less the 5 Pa air
+    # column over a bed of 1000 Pa is 0.5 through the fluid, so the contacts carry 0.1.
+    shares = peer.weight_shares(_run(0.6, 505.0), 1000.0, 5.0)
+    assert len(shares) == 50
+    for row in shares:
+        assert row["carried"] == pytest.approx(0.6, rel=1e-9)
+        assert row["fluid"] == pytest.approx(0.5, rel=1e-12)
+        assert row["contacts"] == pytest.approx(0.1, abs=1e-9)
+
+
+def test_section_rows_are_peer_rows_with_relative_differences(tmp_path):
+    path = tmp_path / "cmp.json"
+    path.write_text(json.dumps(_result()))
+    s = peer.section(str(path))
+    assert s.rows and all(r.kind == PEER and r.passed is None for r in s.rows)
+    v = {r.quantity: r for r in s.rows}["mean particle v_z at t = 0.1 s (m/s)"]
+    assert v.simulated == pytest.approx(-0.4 * G * 0.1)
+    assert v.reference == pytest.approx(-0.5 * G * 0.1)
+    assert v.error == pytest.approx(0.2)
+    assert s.passed  # reported rows never fail the report
+
+
+def test_report_has_a_peer_part_and_figure(tmp_path):
+    path = tmp_path / "cmp.json"
+    path.write_text(json.dumps(_result()))
+    out = tmp_path / "report"
+    report.write([peer.section(str(path))], str(out), "test", 1.0, quick=True)
+    text = (out / "report.md").read_text()
+    assert "## Against a peer" in text and "| mean particle v_z at t = 0.1 s (m/s) |" in text
+    assert "read from a file" in text
+    assert (out / "dpmfoam_goldschmidt.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("content, words", [
+    (None, "no such file"),
+    ("{not json", "not a comparison JSON"),
+    (json.dumps({"runs": {"DPMFoam": {}}}), "ours-configured missing"),
+])
+def test_bad_peer_file_is_one_line_before_any_run(tmp_path, capsys, content, words):
+    path = tmp_path / "cmp.json"
+    if content is not None:
+        path.write_text(content)
+    out = tmp_path / "report"
+    code = cli.main(["validate", "--quick", "--peer", str(path), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and words in err and str(path) in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert not out.exists()  # failed before computing anything
+
+
+def test_shipped_comparison_reads_and_matches_at_the_start():
+    # The committed comparison: in the first 20 ms, while the bed falls clear of the wall, ours and
+    # DPMFoam carry the same share of the weight (the inlet lets the same superficial flow in);
+    # at 2 ms the mean velocities agree within 5%.
+    s = peer.section(SHIPPED)
+    rows = {r.quantity: r for r in s.rows}
+    assert rows["mean particle v_z at t = 0.002 s (m/s)"].error < 0.05
+    assert rows["mean particle v_z at t = 0.02 s (m/s)"].error < 0.10
+    result = s.data["result"]
+    assert {"DPMFoam", "ours-configured"} <= set(result["runs"])
+    assert result["runs"]["DPMFoam"]["particles"] == result["runs"]["ours-configured"]["particles"] == 24750
