@@ -35,9 +35,10 @@ comparison to the validation report without rerunning it.
 
 Install the peer (Debian 12, OpenFOAM v1912): ``apt-get install -y openfoam openfoam-examples``.
 The tutorial is copied from the ``openfoam-examples`` package to a temporary folder (or
-``--peer-dir``), its end time and write interval set, ``blockMesh`` and ``DPMFoam`` run there.
-On the 2-core development machine: DPMFoam (serial) 0.6 s per fluid step (0.1 s simulated: 51 min),
-ours about 0.06 s (5 min per variant, 8 for substeps-24, compilation included); loaded machines take up to twice that.
+``--peer-dir``, which must be empty or new unless ``--force``), its end time and write interval
+set, and ``blockMesh`` and ``DPMFoam`` run there. On the 2-core development machine: DPMFoam
+(serial) 0.6 s per fluid step (0.1 s simulated: 51 min), ours about 0.05 s (4-5 min per variant,
+7 for substeps-24, compilation included); loaded machines take up to twice that.
 
     python benchmarks/goldschmidt_peer.py [--time 0.1] [--every 100] [--write-interval 0.01]
         [--variants configured,face-velocity,centroid,substeps-24,no-kick] [--skip-peer | --peer-json FILE | --peer-from DIR]
@@ -128,7 +129,7 @@ def run_dpmfoam(t_end, write_interval, every, keep_dir=None):
         raise SystemExit("DPMFoam not installed: apt-get install -y openfoam openfoam-examples")
     work = keep_dir or tempfile.mkdtemp(prefix="goldschmidt-dpmfoam-")
     if os.path.exists(work) and os.listdir(work):
-        shutil.rmtree(work)
+        shutil.rmtree(work)  # main() refused a non-empty --peer-dir without --force
     shutil.copytree(tutorial, work, dirs_exist_ok=True)
     gz = os.path.join(work, "constant", "kinematicCloudPositions.gz")
     if os.path.exists(gz):
@@ -262,7 +263,8 @@ def run_ours(t_end, every, write_every, variant):
     nominal = float(cfg.domain.inlet_velocity)
     n_steps = int(round(t_end / cfg.time.dt))
     pos0 = np.asarray(state.position)
-    seen0 = _trilinear(eps0, pos0)
+    # The voidage each drag sees at the start, by the run's own kernel.
+    seen0 = _cell_value(eps0, pos0) if cfg.coupling.kernel == "centroid" else _trilinear(eps0, pos0)
     series, frames, inlet = [], [dict(t=0.0, dp=None, **heights(pos0[:, 2]))], []
 
     def inflow(s):
@@ -296,6 +298,7 @@ def run_ours(t_end, every, write_every, variant):
         if done % write_every == 0 or done == n_steps:
             p = np.moveaxis(np.asarray(state.fluid.p), 2, 0)  # (z, y, x)
             frames.append(dict(t=t, dp=inlet_drop(p, float(params.domain.outlet_pressure)),
+                               # the lowest 40 layers (0.2 m), as DPMFoam's alpha_bed_mean
                                eps_min=float(eps.min()), eps_bed_mean=float(eps[:, :, :40].mean()),
                                **heights(np.asarray(state.position)[:, 2])))
         print(f"  ours ({variant}) t = {t:.4f} s  vz = {series[-1]['vz']:+.5f}  "
@@ -305,9 +308,18 @@ def run_ours(t_end, every, write_every, variant):
     return dict(code=f"cfddem-jax ({variant})", wall_s=wall, first_block_s=compile_s, fluid_steps=n_steps,
                 substeps=cfg.coupling.substeps, kernel=cfg.coupling.kernel, simulated_s=t_end, particles=n,
                 initial_eps=dict(mean_seen=float(seen0.mean()), min_seen=float(seen0.min()),
-                                 max_seen=float(seen0.max()), bed_cells_mean=float(eps0[:, :, :59].mean()),
+                                 max_seen=float(seen0.max()),
+                                 # the lowest 59 layers: the bed's height at the start (0.2955 m)
+                                 bed_cells_mean=float(eps0[:, :, :59].mean()),
                                  inlet_cells=float(eps0[:, :, 0].mean())),
                 series=series, inlet=inlet, frames=frames)
+
+
+def _cell_value(field, pos):
+    """A cell-centred field (x, y, z) in the cell holding each of ``pos`` (N, 3)."""
+    n = np.array(CELLS)
+    idx = np.clip(np.floor(pos / (np.array(SIZE) / n)).astype(int), 0, n - 1)
+    return field[tuple(idx.T)]
 
 
 def _trilinear(field, pos):
@@ -354,6 +366,14 @@ def _refuse_existing(paths, force):
             raise SystemExit(f"goldschmidt_peer: {path} exists; use --force to replace it")
 
 
+def _read_json(path, option):
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"goldschmidt_peer: {option} {path}: cannot read it ({e})") from None
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--time", type=float, default=0.1, help="simulated seconds (default 0.1)")
@@ -375,13 +395,16 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if a.from_json:
         _refuse_existing([a.plot], a.force)
-        result = json.load(open(a.from_json))
+        result = _read_json(a.from_json, "--from-json")
         report(result)
         if a.plot:
             from cfddem_jax.peer import plot
             plot(result, a.plot)
         return
     _refuse_existing([a.out, a.plot], a.force)
+    if a.peer_dir and os.path.isdir(a.peer_dir) and os.listdir(a.peer_dir) and not a.force:
+        raise SystemExit(f"goldschmidt_peer: --peer-dir {a.peer_dir} is not empty; its contents would be "
+                         "replaced: use --force, or name an empty or new folder")
     variants = ["configured"] + [v for v in a.variants.split(",") if v and v != "configured"]
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
@@ -391,7 +414,10 @@ def main(argv=None):
         raise SystemExit("goldschmidt_peer: --write-interval must be a multiple of --every fluid steps")
     runs = {}
     if a.peer_json:
-        runs["DPMFoam"] = json.load(open(a.peer_json))["runs"]["DPMFoam"]
+        try:
+            runs["DPMFoam"] = _read_json(a.peer_json, "--peer-json")["runs"]["DPMFoam"]
+        except (KeyError, TypeError):
+            raise SystemExit(f"goldschmidt_peer: --peer-json {a.peer_json}: no runs.DPMFoam in it") from None
     elif a.peer_from:
         runs["DPMFoam"] = collect_dpmfoam(a.peer_from, a.every)
     elif not a.skip_peer:

@@ -11,7 +11,9 @@ section (rows reported, not judged: a peer is neither the model nor an experimen
 The JSON (``runs``: ``DPMFoam``, ``ours-configured`` and optional variants, each with ``series``,
 every sampling interval: ``t`` (s), ``vz`` (mean vertical particle velocity, m/s), ``dp_mean``
 (pressure drop inlet to outlet averaged over the interval, Pa); and ``frames`` at write times with
-``h90``, ``h99``, ``z_mean`` (sphere-centre heights, m) and ``dp``) is described in the script.
+``h90``, ``h99``, ``z_mean`` (sphere-centre heights, m) and ``dp``; ``bed_weight_per_area_pa``, the
+suspended bed's buoyant weight per area plus the air column's weight ``air_column_pa``) is
+described in the script.
 """
 
 from __future__ import annotations
@@ -44,12 +46,32 @@ def load(path: str) -> dict:
     missing = [name for name in REQUIRED_RUNS if not isinstance(runs, dict) or name not in runs]
     if missing:
         raise PeerFileError(f"--peer {path}: runs {', '.join(missing)} missing (it needs {', '.join(REQUIRED_RUNS)})")
+    for key in ("bed_weight_per_area_pa", "air_column_pa"):
+        if not _number(result.get(key)):
+            raise PeerFileError(f"--peer {path}: {key} missing or not a number")
     for name, run in runs.items():
-        if not run.get("series") or not run.get("frames"):
-            raise PeerFileError(f"--peer {path}: run {name} has no series or frames")
-    if "bed_weight_per_area_pa" not in result:
-        raise PeerFileError(f"--peer {path}: bed_weight_per_area_pa missing")
+        problem = _run_problem(run)
+        if problem:
+            raise PeerFileError(f"--peer {path}: run {name}: {problem}")
     return result
+
+
+def _number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _run_problem(run) -> str:
+    """What is wrong with one run's record, or ''."""
+    if not isinstance(run, dict):
+        return "not an object"
+    for key, needs in (("series", ("t", "vz")), ("frames", ("t", "h90"))):
+        rows = run.get(key)
+        if not isinstance(rows, list) or not rows:
+            return f"no {key}"
+        for row in rows:
+            if not isinstance(row, dict) or not all(_number(row.get(k)) for k in needs):
+                return f"a {key} row without numeric {' and '.join(needs)}"
+    return ""
 
 
 def at(rows: List[dict], t: float, key: str):
@@ -76,11 +98,13 @@ def weight_shares(run: dict, bed_weight: float, air_column: float) -> List[dict]
     """Who carries the bed's buoyant weight, per sampling interval, from momentum alone.
 
     ``carried`` = 1 - (dv/dt) / (-g) of the mean particle velocity over the interval (all spheres
-    are equal, so this is the mean upward force over the weight). The fluid's share is the
-    interval's pressure drop less the air column's weight over the bed weight per area: the
-    column's momentum balance (the air's inertia is negligible) makes the pressure drop times the
-    cross-section the fluid's total force on the particles, in either formulation. ``contacts``
-    (the bottom wall through the packed layers) is the rest.
+    are equal, so this is the mean upward force over the weight; the air's buoyancy, 5e-4 of it, is
+    left out). ``fluid`` is the interval's pressure drop less the air column's weight
+    ``air_column`` over the bed's buoyant weight per area ``bed_weight`` (Pa): the column's momentum
+    balance makes the pressure drop times the cross-section the fluid's whole force on the
+    particles, in either formulation, once the air's own acceleration is negligible (not in the
+    first interval, while the inflow starts). ``contacts`` (the bottom wall through the packed
+    layers) is the rest.
     """
     out, prev = [], dict(t=0.0, vz=0.0)
     for r in run["series"]:
@@ -94,8 +118,9 @@ def weight_shares(run: dict, bed_weight: float, air_column: float) -> List[dict]
     return out
 
 
-def _mean_over(rows: List[dict], t0: float, t1: float, key: str):
-    vals = [r[key] for r in rows if t0 - 1e-9 < r["t"] <= t1 + 1e-9 and key in r]
+def mean_over(rows: List[dict], t0: float, t1: float, key: str):
+    """The mean of ``key`` over the rows with t0 < t <= t1 (None if there are none)."""
+    vals = [r[key] for r in rows if t0 + 1e-9 < r["t"] <= t1 + 1e-9 and key in r]
     return sum(vals) / len(vals) if vals else None
 
 
@@ -107,6 +132,13 @@ def _row(quantity: str, ours, theirs) -> Row:
 def section(path: str) -> Section:
     """The report's section of a finished comparison (see the module docstring)."""
     result = load(path)
+    try:
+        return _section(result)
+    except (KeyError, TypeError, ValueError, ZeroDivisionError) as e:
+        raise PeerFileError(f"--peer {path}: malformed comparison ({type(e).__name__}: {e})") from None
+
+
+def _section(result: dict) -> Section:
     runs = result["runs"]
     ours, peer = runs["ours-configured"], runs["DPMFoam"]
     rows = []
@@ -123,17 +155,17 @@ def section(path: str) -> Section:
         a, b = at(ours["frames"], t_end, key), at(peer["frames"], t_end, key)
         if a is not None and b is not None:
             rows.append(_row(f"{what} at t = {t_end:g} s (m)", a, b))
-    bed = result["bed_weight_per_area_pa"]
-    air = result.get("air_column_pa", 0.0)
-    shares = {name: weight_shares(run, bed - air, air) for name, run in runs.items()}
-    data = dict(result=result, shares=shares)
-    return Section("dpmfoam-goldschmidt", "Against a peer: DPMFoam's Goldschmidt column", rows, data=data,
-                   notes=_notes(result, shares))
+    air = result["air_column_pa"]
+    shares = {name: weight_shares(run, result["bed_weight_per_area_pa"] - air, air) for name, run in runs.items()}
+    return Section("dpmfoam-goldschmidt", "Against a peer: DPMFoam's Goldschmidt column", rows,
+                   data=dict(result=result, shares=shares), notes=_notes(result, shares))
 
 
-def _fmt_share(shares, name, t0, t1, key):
-    v = _mean_over(shares.get(name, []), t0, t1, key)
-    return "-" if v is None else f"{v:.2f}"
+SPANS = ((0.002, 0.02), (0.02, 0.05), (0.05, 0.1))  # s: falling, reaching the wall, compacting
+
+
+def _share(shares, name, t0, t1, key):
+    return mean_over(shares.get(name, []), t0, t1, key)
 
 
 def _notes(result: dict, shares: dict) -> List[str]:
@@ -146,7 +178,8 @@ def _notes(result: dict, shares: dict) -> List[str]:
         f"Both codes ran the same {ours.get('particles', 0):,} spheres from the same centres for "
         f"{t_end:g} s ({peer.get('code', 'DPMFoam')}: {peer.get('wall_s', float('nan')):.0f} s, "
         f"ours: {ours.get('wall_s', float('nan')):.0f} s wall on the machine the file was made on, "
-        "compilation included). Made by `python benchmarks/goldschmidt_peer.py`; the report reads its JSON.",
+        "compilation included). Made by `python benchmarks/goldschmidt_peer.py`; the report reads its JSON. "
+        "The *ours-...* columns beyond *ours-configured* are variants that each test one candidate cause.",
         "**Mean vertical particle velocity** (m/s):\n\n" + table(dict(runs, **{"free fall": free}), times, "vz",
                                                                  "{:+.4f}"),
         "**Pressure drop** inlet to outlet, averaged over each 2 ms interval (Pa; DPMFoam: the inlet patch's "
@@ -156,65 +189,78 @@ def _notes(result: dict, shares: dict) -> List[str]:
         "**Bed height** (m), the 90th percentile of the sphere centres:\n\n"
         + table(runs, [f["t"] for f in ours["frames"]], "h90", "{:.4f}"),
     ]
-    spans = [(0.0, 0.02), (0.02, 0.05), (0.05, t_end)]
-    lines = ["| interval (s) | " + " | ".join(f"{n}: carried / fluid / contacts" for n in ("DPMFoam", "ours-configured"))
-             + " |", "|---|---|---|"]
-    for t0, t1 in spans:
-        if t1 > t_end + 1e-9 or t1 <= t0:
+    names = list(runs)
+    lines = ["| interval (s) | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for t0, t1 in SPANS:
+        if t1 > t_end + 1e-9:
             continue
-        cells = ["/".join(_fmt_share(shares, n, t0 + 1e-6, t1, k) for k in ("carried", "fluid", "contacts"))
-                 for n in ("DPMFoam", "ours-configured")]
+        cells = []
+        for n in names:
+            v = [_share(shares, n, t0, t1, k) for k in ("carried", "fluid", "contacts")]
+            cells.append("-" if None in v else " / ".join(f"{x:.2f}" for x in v))
         lines.append(f"| {t0:g}-{t1:g} | " + " | ".join(cells) + " |")
-    notes.append("**Who carries the weight** (share of the bed's buoyant weight, interval means): *carried* from "
-                 "the mean particle acceleration, *fluid* from the pressure drop (the column's momentum balance "
-                 "makes it the fluid's whole force on the particles in either formulation), *contacts* the rest "
-                 "(the bottom wall through the packed layers):\n\n" + "\n".join(lines))
-    notes.append(_explanation(result))
+    notes.append("**Who carries the weight**, as shares of the bed's buoyant weight averaged over each "
+                 "interval (carried / fluid / contacts). *Carried* comes from the mean particle acceleration "
+                 "and *fluid* from the pressure drop (the column's momentum balance makes it the fluid's whole "
+                 "force on the particles in either formulation). *Contacts* is the rest: the bottom wall "
+                 "through the packed layers. The first 2 ms, while the inflow starts and the air's own "
+                 "acceleration is not negligible, are left out:\n\n" + "\n".join(lines))
+    notes.append(_explanation(result, shares))
     return notes
 
 
-def _explanation(result: dict) -> str:
+def _pct(a, b) -> str:
+    return f"{abs(a / b - 1):.1%}"
+
+
+def _explanation(result: dict, shares: dict) -> str:
+    """What the variants say, each verdict computed from the numbers it rests on."""
     runs = result["runs"]
     ours, peer = runs["ours-configured"], runs["DPMFoam"]
+    t_end = ours["series"][-1]["t"]
+    falling = [t for t in (0.002 * k for k in range(1, 11))]
+    diffs = [abs(at(ours["series"], t, "vz") / at(peer["series"], t, "vz") - 1) for t in falling
+             if at(ours["series"], t, "vz") is not None and at(peer["series"], t, "vz")]
+    fluid = {n: _share(shares, n, 0.002, 0.02, "fluid") for n in runs}
     parts = [
         "**The formulations.** DPMFoam solves the fluid with the whole pressure gradient and gives the "
         "particles drag and gravity only; its ErgunWenYu force on one sphere is exactly our Gidaspow force "
         "divided by the voidage (the form for particles that do not feel -V grad p). Ours gives the fluid "
-        "-eps grad p and the particles drag plus -V grad p. In a bed where the fluid is in balance the two "
-        "give each sphere the same force at the same slip, so the formulation is not expected to move "
-        "the mean velocity by more than a few per cent."]
+        "-eps grad p and the particles drag plus -V grad p. Where the fluid is in balance with the "
+        "particles (steady, uniform), the two give each sphere the same force at the same slip. While the "
+        "bed falls and compacts they need not; no run here isolates that."]
+    if diffs and fluid.get("ours-configured") is not None and fluid.get("DPMFoam") is not None:
+        parts.append(
+            f"**The falling phase, to 20 ms.** The mean velocities differ by at most {max(diffs):.1%} at the "
+            f"2 ms samples, and the fluid carries {fluid['ours-configured']:.2f} of the weight in ours against "
+            f"{fluid['DPMFoam']:.2f} in DPMFoam (2-20 ms).")
     face = runs.get("ours-face-velocity")
-    if face is not None:
-        a = [at(face["series"], t, "vz") for t in (0.01, 0.02)]
-        b = [at(ours["series"], t, "vz") for t in (0.01, 0.02)]
-        c = [at(peer["series"], t, "vz") for t in (0.01, 0.02)]
-        if None not in a + b + c:
-            parts.append(
-                "**The factor of two in the falling phase was the inlet.** DPMFoam's inlet "
-                "(interstitialInletVelocity) lets a superficial 1.875 m/s in. Ours used to set the fluid velocity "
-                "on the inlet face, which let in eps times that through the bed's lowest cells (about 1.3 m/s at "
-                "the start). The variant *ours-face-velocity* holds the inflow at that old value and falls at "
-                f"{a[0]:+.4f} and {a[1]:+.4f} m/s at 10 and 20 ms, against {c[0]:+.4f} and {c[1]:+.4f} for "
-                f"DPMFoam. Ours as configured, with the superficial inlet, falls at {b[0]:+.4f} and {b[1]:+.4f}: "
-                f"{abs(b[1] / c[1] - 1):.0%} from DPMFoam at 20 ms.")
-    t_end = ours["series"][-1]["t"]
+    if face is not None and fluid.get("ours-face-velocity") is not None and fluid.get("DPMFoam"):
+        ratio = fluid["DPMFoam"] / fluid["ours-face-velocity"]
+        parts.append(
+            "**The inlet.** DPMFoam's inlet (interstitialInletVelocity) lets a superficial 1.875 m/s in, as "
+            "ours does. An inlet that sets the fluid velocity on the face lets in only eps times that "
+            "through the bed's lowest cells, about 1.3 m/s here. The variant *ours-face-velocity* holds "
+            f"the inflow at that value. Its fluid carries {fluid['ours-face-velocity']:.2f} of the weight "
+            f"over 2-20 ms, against DPMFoam's {fluid['DPMFoam']:.2f}: a factor of {ratio:.1f}. Its "
+            f"mean velocity at 20 ms is {at(face['series'], 0.02, 'vz'):+.4f} m/s, against "
+            f"{at(peer['series'], 0.02, 'vz'):+.4f} for DPMFoam.")
     cen = runs.get("ours-centroid")
     if cen is not None:
         a, b, c = ([at(r["series"], t, "vz") for t in (0.01, t_end)] for r in (cen, ours, peer))
-        seen = peer.get("initial_alphac", {}).get("mean_seen")
-        ours_seen = ours.get("initial_eps", {}).get("mean_seen")
         if None not in a + b + c:
+            closer = [abs(x - z) < abs(y - z) for x, y, z in zip(a, b, c)]
+            seen = peer.get("initial_alphac", {}).get("mean_seen")
+            verdict = ("brings ours closer to DPMFoam at both times" if all(closer) else
+                       "brings ours closer to DPMFoam at neither time" if not any(closer) else
+                       f"brings ours closer to DPMFoam at {'10 ms' if closer[0] else f'{t_end:g} s'} only")
             parts.append(
                 "**The voidage each drag sees.** DPMFoam bins particle volume into the cell holding each centre; "
                 "the tutorial's lattice against its 5 mm cells makes layers of 0.48 to 0.91"
-                + (f", and the spheres see {seen:.3f} on average at the start (ours, trilinear: {ours_seen:.3f}). "
-                   if seen and ours_seen else ". ")
-                + "The variant *ours-centroid* bins the same way (coupling.kernel = centroid). It falls at "
+                + (f", and its spheres see {seen:.3f} on average at the start" if _number(seen) else "")
+                + ". The variant *ours-centroid* bins the same way (coupling.kernel = centroid). It falls at "
                 f"{a[0]:+.4f} m/s at 10 ms and {a[1]:+.4f} at {t_end:g} s, against {b[0]:+.4f} and {b[1]:+.4f} "
-                f"(trilinear) and {c[0]:+.4f} and {c[1]:+.4f} (DPMFoam). Binning raises the drag the spheres "
-                "see while the bed falls clear of the wall (the dense-bed drag is convex in the voidage), "
-                "which takes ours further from DPMFoam, and it leaves the end where the trilinear run is. "
-                "So the binned voidage does not explain the difference.")
+                f"for ours and {c[0]:+.4f} and {c[1]:+.4f} for DPMFoam: binning {verdict}.")
     for name, label in (("ours-substeps-24", "twice the DEM substeps (24)"),
                         ("ours-no-kick", "the pressure-increment kick off (coupling.pressure_kick = false)")):
         var = runs.get(name)
@@ -223,30 +269,34 @@ def _explanation(result: dict) -> str:
             if None not in (a, b, c):
                 side = "closer to" if abs(a - c) < abs(b - c) else "further from"
                 parts.append(f"With {label} our mean velocity at {t_end:g} s is {a:+.4f} m/s against {b:+.4f}: "
-                             f"{abs(a / b - 1):.1%} {side} DPMFoam's {c:+.4f}.")
-    air = result.get("air_column_pa", 0.0)
-    shares = {n: weight_shares(r, result["bed_weight_per_area_pa"] - air, air) for n, r in (("ours", ours),
-                                                                                          ("peer", peer))}
-    contacts = {n: _mean_over(v, 0.02 + 1e-6, 0.05, "contacts") for n, v in shares.items()}
-    fluid = {n: _mean_over(v, 0.02 + 1e-6, 0.05, "fluid") for n, v in shares.items()}
-    h = {n: at(r["frames"], t_end, "z_mean") for n, r in (("ours", ours), ("peer", peer))}
-    v = {n: at(r["series"], t_end, "vz") for n, r in (("ours", ours), ("peer", peer))}
-    if None not in list(contacts.values()) + list(fluid.values()) + list(h.values()) + list(v.values()):
-        parts.append(
-            "**What is not explained.** Until about 20 ms, while the bed falls clear of the wall (the "
-            "tutorial's lattice leaves 0.5 mm between layers and 0.25 mm above the wall), the two codes "
-            "hand the fluid the same share of the weight within a few hundredths. From then on our bed "
-            f"slows its fall sooner: from 20 to 50 ms our contacts carry {contacts['ours']:.2f} of the weight "
-            f"and DPMFoam's {contacts['peer']:.2f}, our fluid {fluid['ours']:.2f} and DPMFoam's "
-            f"{fluid['peer']:.2f}. At {t_end:g} s our mean velocity is {v['ours']:+.4f} m/s against "
-            f"{v['peer']:+.4f}, and our mean centre height {1e3 * (h['ours'] - h['peer']):+.1f} mm from "
-            "DPMFoam's. Contact parameters are the tutorial's: friction 0.10 between spheres and 0.09 at "
-            "the walls (with 0.52 instead, our mean velocity moved by about 1%). Both shares differ, so the "
-            "cause need not be one. Two candidates remain, neither isolated: the contact models (DPMFoam's "
-            "spring-slider-dashpot with its own damping and a rebound patch model at the walls, our Hertz "
-            "contact with restitution 0.97), which decide how fast the compaction front climbs from the wall "
-            "and how dense the bed is behind it; and the two formulations during the compaction, where the "
-            "fluid is far from the balance in which they agree.")
+                             f"{_pct(a, b)} {side} DPMFoam's {c:+.4f}.")
+    sub = runs.get("ours-substeps-24")
+    moved = sub is not None and abs(at(sub["series"], t_end, "vz") / at(ours["series"], t_end, "vz") - 1) > 0.02
+    contacts = {n: _share(shares, n, 0.02, 0.05, "contacts") for n in ("ours-configured", "DPMFoam")}
+    late = {n: _share(shares, n, 0.02, 0.05, "fluid") for n in ("ours-configured", "DPMFoam")}
+    h = {n: at(runs[n]["frames"], t_end, "z_mean") for n in ("ours-configured", "DPMFoam")}
+    v = {n: at(runs[n]["series"], t_end, "vz") for n in ("ours-configured", "DPMFoam")}
+    if None not in list(contacts.values()) + list(late.values()) + list(h.values()) + list(v.values()):
+        text = (
+            "**What is not explained.** Once the lowest layer reaches the wall (the lattice leaves 0.25 mm "
+            "under it and 0.5 mm between layers), our bed slows its fall sooner. From 20 to 50 ms our "
+            f"contacts carry {contacts['ours-configured']:.2f} of the weight and DPMFoam's "
+            f"{contacts['DPMFoam']:.2f}; our fluid carries {late['ours-configured']:.2f} and DPMFoam's "
+            f"{late['DPMFoam']:.2f}. At {t_end:g} s our mean velocity is {v['ours-configured']:+.4f} m/s "
+            f"against {v['DPMFoam']:+.4f}, and our mean centre height is "
+            f"{1e3 * (h['ours-configured'] - h['DPMFoam']):+.1f} mm from DPMFoam's. Both shares differ, so "
+            "the cause need not be one.")
+        if moved:
+            text += (" Our own run is not converged in the substep count in this phase (the variant above), "
+                     "although the substep resolves a Hertz collision in far more steps than it needs "
+                     "(docs/design.md). That has to be understood before the contact models (DPMFoam's "
+                     "spring-slider-dashpot with a rebound patch model at the walls, our Hertz contact) or "
+                     "the formulations can be blamed.")
+        else:
+            text += (" The candidates left are the contact models (DPMFoam's spring-slider-dashpot with a "
+                     "rebound patch model at the walls, our Hertz contact) and the formulations during the "
+                     "compaction; neither was isolated.")
+        parts.append(text)
     return "\n\n".join(parts)
 
 

@@ -39,6 +39,17 @@ def test_weight_shares_from_momentum_and_pressure_drop():
         assert row["contacts"] == pytest.approx(0.1, abs=1e-9)
 
 
+def test_weight_shares_are_per_interval_not_since_the_start():
+    # Free fall for 10 ms, then the bed carried whole (v constant): every interval after the first
+    # 10 ms carries exactly 1, which an average since t = 0 would not give.
+    series = [dict(t=0.002 * k, vz=-G * 0.002 * min(k, 5), dp_mean=0.0) for k in range(1, 11)]
+    shares = peer.weight_shares(dict(series=series), 1000.0, 0.0)
+    assert [round(r["carried"], 12) for r in shares] == [0.0] * 5 + [1.0] * 5
+    assert peer.mean_over(shares, 0.0, 0.01, "carried") == pytest.approx(0.0, abs=1e-12)
+    assert peer.mean_over(shares, 0.01, 0.02, "carried") == pytest.approx(1.0)
+    assert peer.mean_over(shares, 0.02, 0.03, "carried") is None
+
+
 def test_section_rows_are_peer_rows_with_relative_differences(tmp_path):
     path = tmp_path / "cmp.json"
     path.write_text(json.dumps(_result()))
@@ -49,6 +60,10 @@ def test_section_rows_are_peer_rows_with_relative_differences(tmp_path):
     assert v.reference == pytest.approx(-0.5 * G * 0.1)
     assert v.error == pytest.approx(0.2)
     assert s.passed  # reported rows never fail the report
+    # The section's shares take the bed's buoyant weight without the air column:
+    # (505 - 5) / (1005 - 5) = 0.5 through our fluid, (405 - 5) / 1000 = 0.4 through DPMFoam's.
+    assert s.data["shares"]["ours-configured"][3]["fluid"] == pytest.approx(0.5)
+    assert s.data["shares"]["DPMFoam"][3]["fluid"] == pytest.approx(0.4)
 
 
 def test_report_has_a_peer_part_and_figure(tmp_path):
@@ -62,10 +77,22 @@ def test_report_has_a_peer_part_and_figure(tmp_path):
     assert (out / "dpmfoam_goldschmidt.png").stat().st_size > 10_000
 
 
+def _broken(change):
+    result = _result()
+    change(result)
+    return json.dumps(result)
+
+
 @pytest.mark.parametrize("content, words", [
     (None, "no such file"),
     ("{not json", "not a comparison JSON"),
     (json.dumps({"runs": {"DPMFoam": {}}}), "ours-configured missing"),
+    (_broken(lambda r: r.pop("bed_weight_per_area_pa")), "bed_weight_per_area_pa missing or not a number"),
+    (_broken(lambda r: r.update(air_column_pa="5 Pa")), "air_column_pa missing or not a number"),
+    (_broken(lambda r: r["runs"].update(DPMFoam=[1, 2])), "run DPMFoam: not an object"),
+    (_broken(lambda r: r["runs"]["DPMFoam"].pop("series")), "run DPMFoam: no series"),
+    (_broken(lambda r: r["runs"]["ours-configured"].update(frames=[])), "run ours-configured: no frames"),
+    (_broken(lambda r: r["runs"]["DPMFoam"]["series"][3].pop("vz")), "a series row without numeric t and vz"),
 ])
 def test_bad_peer_file_is_one_line_before_any_run(tmp_path, capsys, content, words):
     path = tmp_path / "cmp.json"
@@ -80,13 +107,12 @@ def test_bad_peer_file_is_one_line_before_any_run(tmp_path, capsys, content, wor
 
 
 def test_shipped_comparison_reads_and_matches_at_the_start():
-    # The committed comparison: in the first 20 ms, while the bed falls clear of the wall, ours and
-    # DPMFoam carry the same share of the weight (the inlet lets the same superficial flow in);
-    # at 2 ms the mean velocities agree within 5%.
+    # The committed comparison: in the first 20 ms, with the same superficial inflow, the mean
+    # velocities agree within 2% at 2 ms and 7% at 20 ms (measured 1.2% and 6.5%).
     s = peer.section(SHIPPED)
     rows = {r.quantity: r for r in s.rows}
-    assert rows["mean particle v_z at t = 0.002 s (m/s)"].error < 0.05
-    assert rows["mean particle v_z at t = 0.02 s (m/s)"].error < 0.10
+    assert rows["mean particle v_z at t = 0.002 s (m/s)"].error < 0.02
+    assert rows["mean particle v_z at t = 0.02 s (m/s)"].error < 0.07
     result = s.data["result"]
     assert {"DPMFoam", "ours-configured"} <= set(result["runs"])
     assert result["runs"]["DPMFoam"]["particles"] == result["runs"]["ours-configured"]["particles"] == 24750
