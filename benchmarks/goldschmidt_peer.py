@@ -19,7 +19,7 @@ same grid and step) for ``--time`` simulated seconds and compares, at the same t
 * the voidage each drag sees at the start (DPMFoam: alpha.air, particle volumes summed per cell;
   ours: the trilinear kernel's eps).
 
-Our column runs as configured and, with ``--variants`` (default: all five), once more per variant
+Our column runs as configured and, with ``--variants`` (default: all of them), once more per variant
 to test a candidate cause of a difference. ``face-velocity`` holds the inflow at eps *
 1.875 m/s (eps: the inlet cells' mean voidage), the inlet that sets the fluid velocity on the face
 (ours did until the inlet was made superficial; DPMFoam's ``interstitialInletVelocity`` sets the face
@@ -28,7 +28,9 @@ inflow, the face average of eps u, and rescales ``domain.inlet_velocity`` (a tra
 recompilation). ``centroid`` bins particle volume into the cell holding each centre
 (``coupling.kernel = centroid``), the voidage DPMFoam's drag sees. ``substeps-24`` resolves each
 contact twice as finely, ``no-kick`` gives the particles the pressure gradient one fluid step old
-(``coupling.pressure_kick = false``).
+(``coupling.pressure_kick = false``). ``perturbed-N`` moves each centre of the tutorial's exactly
+regular lattice by up to 1 um (random, seed N): the spread of those runs is the problem's own
+sensitivity, the band a peer's result can be judged against.
 
 The JSON's ``runs`` feed ``cfddem validate --peer FILE`` (``cfddem_jax.peer``), which adds the
 comparison to the validation report without rerunning it.
@@ -41,8 +43,8 @@ set, and ``blockMesh`` and ``DPMFoam`` run there. On the 2-core development mach
 7 for substeps-24, compilation included); loaded machines take up to twice that.
 
     python benchmarks/goldschmidt_peer.py [--time 0.1] [--every 100] [--write-interval 0.01]
-        [--variants configured,face-velocity,centroid,substeps-24,no-kick] [--skip-peer | --peer-json FILE | --peer-from DIR]
-        [--peer-dir DIR] [--out goldschmidt_peer.json] [--plot goldschmidt_peer.png] [--force]
+        [--variants configured,face-velocity,centroid,substeps-24,no-kick,perturbed-1,...] [--skip-peer | --peer-json FILE | --peer-from DIR]
+        [--peer-dir DIR] [--merge FILE] [--out goldschmidt_peer.json] [--plot goldschmidt_peer.png] [--force]
     python benchmarks/goldschmidt_peer.py --from-json goldschmidt_peer.json --plot goldschmidt_peer.png
 """
 
@@ -242,7 +244,9 @@ def _initial_alphac(pos):
 # cfddem-jax
 
 
-VARIANTS = ("configured", "face-velocity", "centroid", "substeps-24", "no-kick")
+PERTURBATION = 1.0e-6  # m: each centre moved by up to this in each direction (0.04% of d), seed N
+VARIANTS = ("configured", "face-velocity", "centroid", "substeps-24", "no-kick",
+            "perturbed-1", "perturbed-2", "perturbed-3")
 UPDATES = {"centroid": {"coupling.kernel": "centroid"}, "substeps-24": {"coupling.substeps": 24},
            "no-kick": {"coupling.pressure_kick": False}}
 
@@ -253,9 +257,23 @@ def run_ours(t_end, every, write_every, variant):
     import cfddem_jax as cd
     from cfddem_jax import bench
 
-    cfg = bench.goldschmidt_config(t_end=t_end)
-    if variant in UPDATES:
-        cfg = cd.with_updates(cfg, UPDATES[variant])
+    parts = variant.split("+")  # "perturbed-1+substeps-24": both changes in one run
+    perturbed = next((x for x in parts if x.startswith("perturbed-")), None)
+    if perturbed is not None:
+        # The tutorial's lattice is exactly regular; how it collapses onto the wall may hang on
+        # symmetry. The same lattice with each centre moved by < 1 um measures that sensitivity.
+        pos = bench.goldschmidt_positions()
+        pos = pos + np.random.default_rng(int(perturbed.split("-")[1])).uniform(-PERTURBATION, PERTURBATION,
+                                                                                 pos.shape)
+        with tempfile.TemporaryDirectory() as tmp:
+            csv = os.path.join(tmp, "positions.csv")
+            np.savetxt(csv, pos, delimiter=",", header="x,y,z", comments="")
+            cfg = bench.goldschmidt_config(positions_path=csv, t_end=t_end)
+    else:
+        cfg = bench.goldschmidt_config(t_end=t_end)
+    for part in parts:
+        if part in UPDATES:
+            cfg = cd.with_updates(cfg, UPDATES[part])
     state, params = cd.init(cfg)
     step = cd.make_step(cfg)
     eps0 = np.asarray(state.fluid.eps)  # (x, y, z)
@@ -383,7 +401,11 @@ def main(argv=None):
     ap.add_argument("--variants", default=",".join(VARIANTS),
                     help="our runs, any of: configured (as goldschmidt_config; always run), face-velocity (inflow "
                          "held at 1.875 m/s times the inlet cells' voidage), centroid (cell-binned voidage), "
-                         "substeps-24 (twice the DEM substeps), no-kick (coupling.pressure_kick = false)")
+                         "substeps-24 (twice the DEM substeps), no-kick (coupling.pressure_kick = false), "
+                         "perturbed-N (each centre moved by up to 1 um, random seed N); join two with + "
+                         "(perturbed-1+substeps-24)")
+    ap.add_argument("--merge", metavar="FILE", help="start from the runs of an earlier --out file (its DPMFoam run "
+                                                    "too, unless a peer option is given) and run only --variants")
     ap.add_argument("--skip-peer", action="store_true")
     ap.add_argument("--peer-json", help="reuse the DPMFoam part of an earlier --out file")
     ap.add_argument("--peer-dir", help="run DPMFoam in DIR and keep it (default: a temporary folder, removed)")
@@ -405,14 +427,25 @@ def main(argv=None):
     if a.peer_dir and os.path.isdir(a.peer_dir) and os.listdir(a.peer_dir) and not a.force:
         raise SystemExit(f"goldschmidt_peer: --peer-dir {a.peer_dir} is not empty; its contents would be "
                          "replaced: use --force, or name an empty or new folder")
-    variants = ["configured"] + [v for v in a.variants.split(",") if v and v != "configured"]
-    unknown = [v for v in variants if v not in VARIANTS]
+    merged = {}
+    if a.merge:
+        earlier = _read_json(a.merge, "--merge")
+        if not isinstance(earlier, dict) or not isinstance(earlier.get("runs"), dict):
+            raise SystemExit(f"goldschmidt_peer: --merge {a.merge}: no runs in it")
+        if abs(float(earlier.get("time", -1.0)) - a.time) > 1e-12:
+            raise SystemExit(f"goldschmidt_peer: --merge {a.merge} ran {earlier.get('time')} s, not --time {a.time}")
+        merged = earlier["runs"]
+    variants = [v for v in a.variants.split(",") if v]
+    if "ours-configured" not in merged and "configured" not in variants:
+        variants = ["configured"] + variants
+    unknown = [v for v in variants if not all(x in VARIANTS for x in v.split("+"))]
     if unknown:
         raise SystemExit(f"goldschmidt_peer: --variants {','.join(unknown)}: unknown; known: {', '.join(VARIANTS)}")
     write_every = max(1, int(round(a.write_interval / DT)))
     if write_every % a.every:
         raise SystemExit("goldschmidt_peer: --write-interval must be a multiple of --every fluid steps")
-    runs = {}
+    runs = {k: v for k, v in merged.items() if k == "DPMFoam"}
+    runs.update((k, v) for k, v in merged.items() if k != "DPMFoam")
     if a.peer_json:
         try:
             runs["DPMFoam"] = _read_json(a.peer_json, "--peer-json")["runs"]["DPMFoam"]
@@ -420,7 +453,7 @@ def main(argv=None):
             raise SystemExit(f"goldschmidt_peer: --peer-json {a.peer_json}: no runs.DPMFoam in it") from None
     elif a.peer_from:
         runs["DPMFoam"] = collect_dpmfoam(a.peer_from, a.every)
-    elif not a.skip_peer:
+    elif not a.skip_peer and "DPMFoam" not in runs:
         print(f"DPMFoam, {a.time} s ...", file=sys.stderr, flush=True)
         runs["DPMFoam"] = run_dpmfoam(a.time, a.write_interval, a.every, a.peer_dir)
     for variant in variants:

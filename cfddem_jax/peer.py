@@ -209,6 +209,16 @@ def _notes(result: dict, shares: dict) -> List[str]:
     return notes
 
 
+def perturbed_spread(runs: Dict[str, dict], t: float):
+    """(lowest, highest mean v_z at ``t``, count) over the perturbed-lattice variants (runs named
+    ``ours-perturbed-N``, N a seed), or None with fewer than two."""
+    names = [n for n in runs if n.startswith("ours-perturbed-") and "+" not in n]
+    vals = [v for v in (at(runs[n]["series"], t, "vz") for n in names) if v is not None]
+    if len(vals) < 2:
+        return None
+    return min(vals), max(vals), len(vals)
+
+
 def _pct(a, b) -> str:
     return f"{abs(a / b - 1):.1%}"
 
@@ -270,28 +280,73 @@ def _explanation(result: dict, shares: dict) -> str:
                 side = "closer to" if abs(a - c) < abs(b - c) else "further from"
                 parts.append(f"With {label} our mean velocity at {t_end:g} s is {a:+.4f} m/s against {b:+.4f}: "
                              f"{_pct(a, b)} {side} DPMFoam's {c:+.4f}.")
-    sub = runs.get("ours-substeps-24")
-    moved = sub is not None and abs(at(sub["series"], t_end, "vz") / at(ours["series"], t_end, "vz") - 1) > 0.02
+    spread = perturbed_spread(runs, t_end)
+    b_end, c_end = at(ours["series"], t_end, "vz"), at(peer["series"], t_end, "vz")
+    if spread is not None:
+        lo, hi, count = spread
+        mid = 0.5 * (lo + hi)
+        special = hi - lo < 0.5 * abs(mid - b_end)  # the perturbed runs agree, the exact lattice does not
+        parts.append(
+            ("**The exact lattice is a special case.**" if special else "**The problem's own sensitivity.**")
+            + f" The tutorial's lattice is exactly regular. {count} "
+            "variants *ours-perturbed-N* move each centre by less than 1 um (0.04% of a diameter, random, "
+            f"seed N). At {t_end:g} s they end within {(hi - lo) / abs(mid):.2%} of each other ({lo:+.4f} to "
+            f"{hi:+.4f} m/s) and {_pct(mid, b_end)} from the exact lattice ({b_end:+.4f}). "
+            + ("That fits a collapse onto the wall in which the exact lattice keeps a symmetry that any "
+               "perturbation breaks the same way (not examined further). The perturbed runs are then our "
+               "answer to the physical problem, and DPMFoam's " if special else
+               "So the compaction phase is sensitive to the start itself, and DPMFoam's ")
+            + f"{c_end:+.4f} lies " + ("inside their spread." if lo <= c_end <= hi else
+                                     f"{_pct(c_end, lo if c_end < lo else hi)} beyond them."))
+    # Convergence in the substep count: on a perturbed lattice where that pair was run (the exact
+    # lattice's collapse hangs on round-off, which the substep count changes).
+    pair = ("ours-perturbed-1+substeps-24", "ours-perturbed-1")
+    if not all(n in runs for n in pair):
+        pair = ("ours-substeps-24", "ours-configured")
+    moved = None
+    if all(n in runs for n in pair):
+        a, b = (at(runs[n]["series"], t_end, "vz") for n in pair)
+        if a is not None and b is not None and c_end:
+            gap = abs(c_end / b - 1)
+            moved = abs(a / b - 1) > gap / 3  # the substep count moves the end by a third of the gap or more
+            if pair[0].startswith("ours-perturbed"):
+                parts.append(f"On the perturbed lattice, twice the substeps ends at {a:+.4f} against {b:+.4f} "
+                             f"({_pct(a, b)}), " + (f"a third or more of the {gap:.1%} to DPMFoam: not converged "
+                                                    "in the substep count." if moved else
+                                                    f"small beside the {gap:.1%} to DPMFoam."))
+    ref = {"ours": b_end if spread is None else 0.5 * (spread[0] + spread[1]), "DPMFoam": c_end}
     contacts = {n: _share(shares, n, 0.02, 0.05, "contacts") for n in ("ours-configured", "DPMFoam")}
     late = {n: _share(shares, n, 0.02, 0.05, "fluid") for n in ("ours-configured", "DPMFoam")}
     h = {n: at(runs[n]["frames"], t_end, "z_mean") for n in ("ours-configured", "DPMFoam")}
     v = {n: at(runs[n]["series"], t_end, "vz") for n in ("ours-configured", "DPMFoam")}
     if None not in list(contacts.values()) + list(late.values()) + list(h.values()) + list(v.values()):
+        c = v["DPMFoam"]
+        explained = spread is not None and spread[0] <= c <= spread[1]
         text = (
-            "**What is not explained.** Once the lowest layer reaches the wall (the lattice leaves 0.25 mm "
+            ("**What remains.**" if explained else "**What is not explained.**")
+            + " Once the lowest layer reaches the wall (the lattice leaves 0.25 mm "
             "under it and 0.5 mm between layers), our bed slows its fall sooner. From 20 to 50 ms our "
             f"contacts carry {contacts['ours-configured']:.2f} of the weight and DPMFoam's "
             f"{contacts['DPMFoam']:.2f}; our fluid carries {late['ours-configured']:.2f} and DPMFoam's "
             f"{late['DPMFoam']:.2f}. At {t_end:g} s our mean velocity is {v['ours-configured']:+.4f} m/s "
             f"against {v['DPMFoam']:+.4f}, and our mean centre height is "
-            f"{1e3 * (h['ours-configured'] - h['DPMFoam']):+.1f} mm from DPMFoam's. Both shares differ, so "
-            "the cause need not be one.")
-        if moved:
-            text += (" Our own run is not converged in the substep count in this phase (the variant above), "
-                     "although the substep resolves a Hertz collision in far more steps than it needs "
-                     "(docs/design.md). That has to be understood before the contact models (DPMFoam's "
-                     "spring-slider-dashpot with a rebound patch model at the walls, our Hertz contact) or "
-                     "the formulations can be blamed.")
+            f"{1e3 * (h['ours-configured'] - h['DPMFoam']):+.1f} mm from DPMFoam's"
+            + (f"; our perturbed lattices end at {ref['ours']:+.4f}" if spread is not None else "")
+            + ". Both shares differ, so the cause need not be one.")
+        if explained:
+            text += (" DPMFoam's end lies inside the spread of our perturbed lattices; the split between "
+                     "contacts and fluid above is for the exact lattice.")
+        elif moved:
+            text += (" Our own run is not converged in the substep count in this phase (above), although the "
+                     "substep resolves a Hertz collision in far more steps than it needs (docs/design.md). "
+                     "That has to be understood before the contact models (DPMFoam's spring-slider-dashpot "
+                     "with a rebound patch model at the walls, our Hertz contact) or the formulations can be "
+                     "blamed.")
+        elif spread is not None:
+            text += (" DPMFoam's end lies beyond our perturbed lattices too, so the exact lattice's symmetry "
+                     "explains only part of it. The candidates left are the contact models (DPMFoam's "
+                     "spring-slider-dashpot with a rebound patch model at the walls, our Hertz contact) and "
+                     "the formulations during the compaction; neither was isolated.")
         else:
             text += (" The candidates left are the contact models (DPMFoam's spring-slider-dashpot with a "
                      "rebound patch model at the walls, our Hertz contact) and the formulations during the "
@@ -314,14 +369,14 @@ def plot(result: dict, path: str) -> str:
               "ours-face-velocity": dict(color="tab:red"), "ours-centroid": dict(color="tab:green"),
               "ours-substeps-24": dict(color="tab:purple", ls="--"), "ours-no-kick": dict(color="tab:orange", ls="--")}
     for name, run in result["runs"].items():
-        st = styles.get(name, {})
+        st = styles.get(name, dict(color="0.55", lw=0.8) if name.startswith("ours-perturbed") else {})
         s = run["series"]
         axes[0].plot([0.0] + [r["t"] for r in s], [0.0] + [r["vz"] for r in s], label=name, **st)
         m = [r for r in s if r.get("dp_mean") is not None]
         if m:
             axes[1].plot([r["t"] for r in m], [r["dp_mean"] for r in m], label=name, **st)
         f = run["frames"]
-        axes[2].plot([r["t"] for r in f], [r["h90"] for r in f], "o-", label=name, **st)
+        axes[2].plot([r["t"] for r in f], [r["h90"] for r in f], marker="o", label=name, **st)
     t = [r["t"] for r in result["runs"]["ours-configured"]["series"]]
     axes[0].plot([0.0] + t, [0.0] + [-G * x for x in t], ":", color="gray", label="free fall")
     axes[1].axhline(result["bed_weight_per_area_pa"], color="gray", ls=":", label="bed weight / area")

@@ -116,3 +116,21 @@ def test_shipped_comparison_reads_and_matches_at_the_start():
     result = s.data["result"]
     assert {"DPMFoam", "ours-configured"} <= set(result["runs"])
     assert result["runs"]["DPMFoam"]["particles"] == result["runs"]["ours-configured"]["particles"] == 24750
+
+
+def test_perturbed_spread_judges_the_peer_end():
+    # Ours falls at 0.4 g (v = -0.392 at 0.1 s); two perturbed lattices at 0.35 g and 0.45 g span
+    # -0.441 to -0.343: DPMFoam at 0.42 g (-0.412) lies inside, at 0.6 g (-0.589) 33.3% beyond; a
+    # spread as wide as this makes it the problem's sensitivity, not the exact lattice's symmetry.
+    for peer_share, inside in ((0.58, True), (0.4, False)):
+        result = _result(ours_share=0.6, peer_share=peer_share)
+        result["runs"]["ours-perturbed-1"] = _run(0.65, 505.0)
+        result["runs"]["ours-perturbed-2"] = _run(0.55, 505.0)
+        lo, hi, count = peer.perturbed_spread(result["runs"], 0.1)
+        assert (lo, hi, count) == (pytest.approx(-0.45 * G * 0.1), pytest.approx(-0.35 * G * 0.1), 2)
+        text = peer._explanation(result, {n: peer.weight_shares(r, 1000.0, 5.0) for n, r in result["runs"].items()})
+        assert ("DPMFoam's -0.4120 lies inside their spread." in text) == inside
+        assert ("33.3% beyond them" in text) == (not inside)
+        assert "**The problem's own sensitivity.**" in text and "special case" not in text
+        assert ("**What remains.**" in text) == inside and ("**What is not explained.**" in text) != inside
+    assert peer.perturbed_spread(_result()["runs"], 0.1) is None
