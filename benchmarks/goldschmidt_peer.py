@@ -29,7 +29,7 @@ recompilation). ``centroid`` bins particle volume into the cell holding each cen
 (``coupling.kernel = centroid``), the voidage DPMFoam's drag sees. ``substeps-24`` resolves each
 contact twice as finely, ``no-kick`` gives the particles the pressure gradient one fluid step old
 (``coupling.pressure_kick = false``). ``perturbed-N`` moves each centre of the tutorial's exactly
-regular lattice by up to 1 um (random, seed N): the spread of those runs is the problem's own
+regular lattice by up to 1 µm (random, seed N): the spread of those runs is the problem's own
 sensitivity, the band a peer's result can be judged against.
 
 The JSON's ``runs`` feed ``cfddem validate --peer FILE`` (``cfddem_jax.peer``), which adds the
@@ -244,6 +244,14 @@ def _initial_alphac(pos):
 # cfddem-jax
 
 
+SETUP = ("24,750 glass spheres (d = 2.5 mm, rho 2526 kg/m^3) on the tutorial's lattice (3 mm apart, 0.25 mm "
+         "above the wall), in air (rho 1.2 kg/m^3, mu 1.2e-5 Pa s), in a 15 x 150 x 450 mm column on 2 x 30 x 90 "
+         "cells with walls at the sides, a velocity inlet of 1.875 m/s (superficial) at the bottom and a "
+         "pressure outlet on top; fluid step 2e-5 s. DPMFoam: ErgunWenYu drag, pairSpringSliderDashpot "
+         "contacts (E 1e8 Pa, nu 0.35, damping alpha 0.02, friction 0.10; walls E 1e8, nu 0.23, friction 0.09, "
+         "each collision resolved in 12 steps) and a rebound patch model (e 0.97). Ours: Gidaspow drag, Hertz "
+         "contacts (E 1e8 Pa, nu 0.35, restitution 0.97, friction 0.10; walls 0.09), 12 DEM substeps per fluid "
+         "step.")
 PERTURBATION = 1.0e-6  # m: each centre moved by up to this in each direction (0.04% of d), seed N
 VARIANTS = ("configured", "face-velocity", "centroid", "substeps-24", "no-kick",
             "perturbed-1", "perturbed-2", "perturbed-3")
@@ -261,7 +269,7 @@ def run_ours(t_end, every, write_every, variant):
     perturbed = next((x for x in parts if x.startswith("perturbed-")), None)
     if perturbed is not None:
         # The tutorial's lattice is exactly regular; how it collapses onto the wall may hang on
-        # symmetry. The same lattice with each centre moved by < 1 um measures that sensitivity.
+        # symmetry. The same lattice with each centre moved by < 1 µm measures that sensitivity.
         pos = bench.goldschmidt_positions()
         pos = pos + np.random.default_rng(int(perturbed.split("-")[1])).uniform(-PERTURBATION, PERTURBATION,
                                                                                  pos.shape)
@@ -402,7 +410,7 @@ def main(argv=None):
                     help="our runs, any of: configured (as goldschmidt_config; always run), face-velocity (inflow "
                          "held at 1.875 m/s times the inlet cells' voidage), centroid (cell-binned voidage), "
                          "substeps-24 (twice the DEM substeps), no-kick (coupling.pressure_kick = false), "
-                         "perturbed-N (each centre moved by up to 1 um, random seed N); join two with + "
+                         "perturbed-N (each centre moved by up to 1 µm, random seed N); join two with + "
                          "(perturbed-1+substeps-24)")
     ap.add_argument("--merge", metavar="FILE", help="start from the runs of an earlier --out file (its DPMFoam run "
                                                     "too, unless a peer option is given) and run only --variants")
@@ -461,6 +469,7 @@ def main(argv=None):
         runs[f"ours-{variant}"] = run_ours(a.time, a.every, write_every, variant)
     n = runs["ours-configured"]["particles"]
     result = dict(problem="Goldschmidt column, 24,750 spheres d = 2.5 mm in air, inlet 1.875 m/s", time=a.time,
+                  setup=SETUP,
                   bed_weight_per_area_pa=bed_reference(n), air_column_pa=RHO_F * G * SIZE[2], runs=runs)
     tmp = a.out + ".tmp"
     with open(tmp, "w") as f:

@@ -145,11 +145,16 @@ def _section(result: dict) -> Section:
     for t in ROW_TIMES:
         a, b = at(ours["series"], t, "vz"), at(peer["series"], t, "vz")
         if a is not None and b is not None:
-            rows.append(_row(f"mean particle v_z at t = {t:g} s (m/s)", a, b))
+            rows.append(_row(f"mean particle v_z at t = {t:g} s (m/s), ours as configured", a, b))
     for t in (0.01, 0.05, 0.1):
         a, b = at(ours["series"], t, "dp_mean"), at(peer["series"], t, "dp_mean")
         if a is not None and b is not None:
             rows.append(_row(f"pressure drop, interval mean to t = {t:g} s (Pa)", a, b))
+    spread = perturbed_spread(runs, ours["series"][-1]["t"])
+    if spread is not None:
+        t = ours["series"][-1]["t"]
+        rows.append(_row(f"mean particle v_z at t = {t:g} s (m/s), ours on {spread[2]} perturbed lattices (mean)",
+                         0.5 * (spread[0] + spread[1]), at(peer["series"], t, "vz")))
     t_end = ours["frames"][-1]["t"]
     for key, what in (("h90", "bed height, 90th percentile of centres"), ("z_mean", "mean centre height")):
         a, b = at(ours["frames"], t_end, key), at(peer["frames"], t_end, key)
@@ -179,7 +184,10 @@ def _notes(result: dict, shares: dict) -> List[str]:
         f"{t_end:g} s ({peer.get('code', 'DPMFoam')}: {peer.get('wall_s', float('nan')):.0f} s, "
         f"ours: {ours.get('wall_s', float('nan')):.0f} s wall on the machine the file was made on, "
         "compilation included). Made by `python benchmarks/goldschmidt_peer.py`; the report reads its JSON. "
-        "The *ours-...* columns beyond *ours-configured* are variants that each test one candidate cause.",
+        + (f"The problem: {result['setup']} " if isinstance(result.get("setup"), str) else "")
+        + "*ours-configured* is ours as configured, on the tutorial's exact lattice; the other *ours-...* "
+        "columns are variants that each test one candidate cause (below). Differences in per cent are "
+        "relative to DPMFoam's value unless they compare two of our runs.",
         "**Mean vertical particle velocity** (m/s):\n\n" + table(dict(runs, **{"free fall": free}), times, "vz",
                                                                  "{:+.4f}"),
         "**Pressure drop** inlet to outlet, averaged over each 2 ms interval (Pa; DPMFoam: the inlet patch's "
@@ -200,7 +208,8 @@ def _notes(result: dict, shares: dict) -> List[str]:
             cells.append("-" if None in v else " / ".join(f"{x:.2f}" for x in v))
         lines.append(f"| {t0:g}-{t1:g} | " + " | ".join(cells) + " |")
     notes.append("**Who carries the weight**, as shares of the bed's buoyant weight averaged over each "
-                 "interval (carried / fluid / contacts). *Carried* comes from the mean particle acceleration "
+                 "interval (carried / fluid / contacts, carried = fluid + contacts). *Carried* comes from the "
+                 "mean particle acceleration "
                  "and *fluid* from the pressure drop (the column's momentum balance makes it the fluid's whole "
                  "force on the particles in either formulation). *Contacts* is the rest: the bottom wall "
                  "through the packed layers. The first 2 ms, while the inflow starts and the air's own "
@@ -229,7 +238,7 @@ def _explanation(result: dict, shares: dict) -> str:
     ours, peer = runs["ours-configured"], runs["DPMFoam"]
     t_end = ours["series"][-1]["t"]
     falling = [t for t in (0.002 * k for k in range(1, 11))]
-    diffs = [abs(at(ours["series"], t, "vz") / at(peer["series"], t, "vz") - 1) for t in falling
+    diffs = [(abs(at(ours["series"], t, "vz") / at(peer["series"], t, "vz") - 1), t) for t in falling
              if at(ours["series"], t, "vz") is not None and at(peer["series"], t, "vz")]
     fluid = {n: _share(shares, n, 0.002, 0.02, "fluid") for n in runs}
     parts = [
@@ -241,9 +250,10 @@ def _explanation(result: dict, shares: dict) -> str:
         "bed falls and compacts they need not; no run here isolates that."]
     if diffs and fluid.get("ours-configured") is not None and fluid.get("DPMFoam") is not None:
         parts.append(
-            f"**The falling phase, to 20 ms.** The mean velocities differ by at most {max(diffs):.1%} at the "
-            f"2 ms samples, and the fluid carries {fluid['ours-configured']:.2f} of the weight in ours against "
-            f"{fluid['DPMFoam']:.2f} in DPMFoam (2-20 ms).")
+            f"**The falling phase, to 20 ms.** Sampled every 2 ms, the mean velocities differ by at most "
+            f"{max(diffs)[0]:.1%} (at {1e3 * max(diffs)[1]:.0f} ms), and the fluid carries "
+            f"{fluid['ours-configured']:.2f} of the weight in ours against {fluid['DPMFoam']:.2f} in DPMFoam "
+            "(2-20 ms).")
     face = runs.get("ours-face-velocity")
     if face is not None and fluid.get("ours-face-velocity") is not None and fluid.get("DPMFoam"):
         ratio = fluid["DPMFoam"] / fluid["ours-face-velocity"]
@@ -254,7 +264,11 @@ def _explanation(result: dict, shares: dict) -> str:
             f"the inflow at that value. Its fluid carries {fluid['ours-face-velocity']:.2f} of the weight "
             f"over 2-20 ms, against DPMFoam's {fluid['DPMFoam']:.2f}: a factor of {ratio:.1f}. Its "
             f"mean velocity at 20 ms is {at(face['series'], 0.02, 'vz'):+.4f} m/s, against "
-            f"{at(peer['series'], 0.02, 'vz'):+.4f} for DPMFoam.")
+            f"{at(peer['series'], 0.02, 'vz'):+.4f} for DPMFoam. "
+            + (f"So an inlet of that kind cuts what the fluid carries by {ratio:.1f} times, and the superficial "
+               "inlet ours has "
+               f"now brings the fluid's share to within {abs(fluid['ours-configured'] - fluid['DPMFoam']):.2f} of "
+               "DPMFoam's." if fluid.get("ours-configured") is not None else ""))
     cen = runs.get("ours-centroid")
     if cen is not None:
         a, b, c = ([at(r["series"], t, "vz") for t in (0.01, t_end)] for r in (cen, ours, peer))
@@ -270,7 +284,12 @@ def _explanation(result: dict, shares: dict) -> str:
                 + (f", and its spheres see {seen:.3f} on average at the start" if _number(seen) else "")
                 + ". The variant *ours-centroid* bins the same way (coupling.kernel = centroid). It falls at "
                 f"{a[0]:+.4f} m/s at 10 ms and {a[1]:+.4f} at {t_end:g} s, against {b[0]:+.4f} and {b[1]:+.4f} "
-                f"for ours and {c[0]:+.4f} and {c[1]:+.4f} for DPMFoam: binning {verdict}.")
+                f"for ours and {c[0]:+.4f} and {c[1]:+.4f} for DPMFoam: binning {verdict}."
+                + (f" Its first 2 ms carry a pressure drop of {at(cen['series'], 0.002, 'dp_mean'):.0f} Pa, above "
+                   f"the {result['bed_weight_per_area_pa']:.0f} Pa of the suspended bed and the air column: the "
+                   "binned voidage starts the flow with a pressure spike that lifts the bed (its mean velocity at 2 ms "
+                   f"is {at(cen['series'], 0.002, 'vz'):+.4f} m/s)." if _number(at(cen["series"], 0.002, "dp_mean"))
+                   and _number(at(cen["series"], 0.002, "vz")) else ""))
     for name, label in (("ours-substeps-24", "twice the DEM substeps (24)"),
                         ("ours-no-kick", "the pressure-increment kick off (coupling.pressure_kick = false)")):
         var = runs.get(name)
@@ -278,8 +297,8 @@ def _explanation(result: dict, shares: dict) -> str:
             a, b, c = (at(r["series"], t_end, "vz") for r in (var, ours, peer))
             if None not in (a, b, c):
                 side = "closer to" if abs(a - c) < abs(b - c) else "further from"
-                parts.append(f"With {label} our mean velocity at {t_end:g} s is {a:+.4f} m/s against {b:+.4f}: "
-                             f"{_pct(a, b)} {side} DPMFoam's {c:+.4f}.")
+                parts.append(f"With {label} our mean velocity at {t_end:g} s moves by {_pct(a, b)} of ours, from "
+                             f"{b:+.4f} to {a:+.4f} m/s, {side} DPMFoam's {c:+.4f}.")
     spread = perturbed_spread(runs, t_end)
     b_end, c_end = at(ours["series"], t_end, "vz"), at(peer["series"], t_end, "vz")
     if spread is not None:
@@ -289,7 +308,7 @@ def _explanation(result: dict, shares: dict) -> str:
         parts.append(
             ("**The exact lattice is a special case.**" if special else "**The problem's own sensitivity.**")
             + f" The tutorial's lattice is exactly regular. {count} "
-            "variants *ours-perturbed-N* move each centre by less than 1 um (0.04% of a diameter, random, "
+            "variants *ours-perturbed-N* move each centre by less than 1 µm (0.04% of a diameter, random, "
             f"seed N). At {t_end:g} s they end within {(hi - lo) / abs(mid):.2%} of each other ({lo:+.4f} to "
             f"{hi:+.4f} m/s) and {_pct(mid, b_end)} from the exact lattice ({b_end:+.4f}). "
             + ("That fits a collapse onto the wall in which the exact lattice keeps a symmetry that any "
@@ -297,7 +316,7 @@ def _explanation(result: dict, shares: dict) -> str:
                "answer to the physical problem, and DPMFoam's " if special else
                "So the compaction phase is sensitive to the start itself, and DPMFoam's ")
             + f"{c_end:+.4f} lies " + ("inside their spread." if lo <= c_end <= hi else
-                                     f"{_pct(c_end, lo if c_end < lo else hi)} beyond them."))
+                                     f"{_pct(lo if c_end < lo else hi, c_end)} beyond them."))
     # Convergence in the substep count: on a perturbed lattice where that pair was run (the exact
     # lattice's collapse hangs on round-off, which the substep count changes).
     pair = ("ours-perturbed-1+substeps-24", "ours-perturbed-1")
@@ -307,7 +326,7 @@ def _explanation(result: dict, shares: dict) -> str:
     if all(n in runs for n in pair):
         a, b = (at(runs[n]["series"], t_end, "vz") for n in pair)
         if a is not None and b is not None and c_end:
-            gap = abs(c_end / b - 1)
+            gap = abs(b / c_end - 1)
             moved = abs(a / b - 1) > gap / 3  # the substep count moves the end by a third of the gap or more
             if pair[0].startswith("ours-perturbed"):
                 parts.append(f"On the perturbed lattice, twice the substeps ends at {a:+.4f} against {b:+.4f} "
@@ -367,7 +386,7 @@ def plot(result: dict, path: str) -> str:
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     styles = {"DPMFoam": dict(color="k", lw=2), "ours-configured": dict(color="tab:blue"),
               "ours-face-velocity": dict(color="tab:red"), "ours-centroid": dict(color="tab:green"),
-              "ours-substeps-24": dict(color="tab:purple", ls="--"), "ours-no-kick": dict(color="tab:orange", ls="--")}
+              "ours-substeps-24": dict(color="tab:purple", ls="--"), "ours-no-kick": dict(color="tab:orange", ls=":", lw=1)}
     for name, run in result["runs"].items():
         st = styles.get(name, dict(color="0.55", lw=0.8) if name.startswith("ours-perturbed") else {})
         s = run["series"]
@@ -379,7 +398,7 @@ def plot(result: dict, path: str) -> str:
         axes[2].plot([r["t"] for r in f], [r["h90"] for r in f], marker="o", label=name, **st)
     t = [r["t"] for r in result["runs"]["ours-configured"]["series"]]
     axes[0].plot([0.0] + t, [0.0] + [-G * x for x in t], ":", color="gray", label="free fall")
-    axes[1].axhline(result["bed_weight_per_area_pa"], color="gray", ls=":", label="bed weight / area")
+    axes[1].axhline(result["bed_weight_per_area_pa"], color="gray", ls=":", label="suspended bed + air column")
     axes[0].set(xlabel="t (s)", ylabel="mean particle v_z (m/s)")
     axes[1].set(xlabel="t (s)", ylabel="pressure drop, 2 ms means (Pa)")
     axes[2].set(xlabel="t (s)", ylabel="bed height, 90th percentile (m)")

@@ -55,7 +55,7 @@ def test_section_rows_are_peer_rows_with_relative_differences(tmp_path):
     path.write_text(json.dumps(_result()))
     s = peer.section(str(path))
     assert s.rows and all(r.kind == PEER and r.passed is None for r in s.rows)
-    v = {r.quantity: r for r in s.rows}["mean particle v_z at t = 0.1 s (m/s)"]
+    v = {r.quantity: r for r in s.rows}["mean particle v_z at t = 0.1 s (m/s), ours as configured"]
     assert v.simulated == pytest.approx(-0.4 * G * 0.1)
     assert v.reference == pytest.approx(-0.5 * G * 0.1)
     assert v.error == pytest.approx(0.2)
@@ -72,7 +72,7 @@ def test_report_has_a_peer_part_and_figure(tmp_path):
     out = tmp_path / "report"
     report.write([peer.section(str(path))], str(out), "test", 1.0, quick=True)
     text = (out / "report.md").read_text()
-    assert "## Against a peer" in text and "| mean particle v_z at t = 0.1 s (m/s) |" in text
+    assert "## Against a peer" in text and "| mean particle v_z at t = 0.1 s (m/s), ours as configured |" in text
     assert "read from a file" in text
     assert (out / "dpmfoam_goldschmidt.png").stat().st_size > 10_000
 
@@ -111,8 +111,8 @@ def test_shipped_comparison_reads_and_matches_at_the_start():
     # velocities agree within 2% at 2 ms and 7% at 20 ms (measured 1.2% and 6.5%).
     s = peer.section(SHIPPED)
     rows = {r.quantity: r for r in s.rows}
-    assert rows["mean particle v_z at t = 0.002 s (m/s)"].error < 0.02
-    assert rows["mean particle v_z at t = 0.02 s (m/s)"].error < 0.07
+    assert rows["mean particle v_z at t = 0.002 s (m/s), ours as configured"].error < 0.02
+    assert rows["mean particle v_z at t = 0.02 s (m/s), ours as configured"].error < 0.07
     result = s.data["result"]
     assert {"DPMFoam", "ours-configured"} <= set(result["runs"])
     assert result["runs"]["DPMFoam"]["particles"] == result["runs"]["ours-configured"]["particles"] == 24750
@@ -120,7 +120,7 @@ def test_shipped_comparison_reads_and_matches_at_the_start():
 
 def test_perturbed_spread_judges_the_peer_end():
     # Ours falls at 0.4 g (v = -0.392 at 0.1 s); two perturbed lattices at 0.35 g and 0.45 g span
-    # -0.441 to -0.343: DPMFoam at 0.42 g (-0.412) lies inside, at 0.6 g (-0.589) 33.3% beyond; a
+    # -0.441 to -0.343: DPMFoam at 0.42 g (-0.412) lies inside, at 0.6 g (-0.589) 25% of its value beyond; a
     # spread as wide as this makes it the problem's sensitivity, not the exact lattice's symmetry.
     for peer_share, inside in ((0.58, True), (0.4, False)):
         result = _result(ours_share=0.6, peer_share=peer_share)
@@ -130,7 +130,7 @@ def test_perturbed_spread_judges_the_peer_end():
         assert (lo, hi, count) == (pytest.approx(-0.45 * G * 0.1), pytest.approx(-0.35 * G * 0.1), 2)
         text = peer._explanation(result, {n: peer.weight_shares(r, 1000.0, 5.0) for n, r in result["runs"].items()})
         assert ("DPMFoam's -0.4120 lies inside their spread." in text) == inside
-        assert ("33.3% beyond them" in text) == (not inside)
+        assert ("25.0% beyond them" in text) == (not inside)
         assert "**The problem's own sensitivity.**" in text and "special case" not in text
         assert ("**What remains.**" in text) == inside and ("**What is not explained.**" in text) != inside
     assert peer.perturbed_spread(_result()["runs"], 0.1) is None
