@@ -26,6 +26,7 @@ Units: SI throughout (m, s, kg, Pa).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from typing import Callable, Optional, Sequence
@@ -207,7 +208,7 @@ def _fluidized_bed(velocity_ratio=2.0, velocity=None, diameter=2.0e-3, rho_p=250
     face = "periodic" if sides == "periodic" else "wall"
     domain = DomainConfig(size=(width, width, nz * cell), cells=(across, across, nz), x_lo=face, x_hi=face,
                           y_lo=face, y_hi=face, z_lo="inlet", z_hi="outlet", inlet_velocity=u)
-    return Config(
+    cfg = Config(
         name="fluidized-bed", domain=domain,
         fluid=FluidConfig(rho=float(rho_f), mu=float(mu)),
         particles=ParticlesConfig(radius=diameter / 2.0, rho=float(rho_p), packing="relaxed",
@@ -222,6 +223,16 @@ def _fluidized_bed(velocity_ratio=2.0, velocity=None, diameter=2.0e-3, rho_p=250
         output=OutputConfig(interval=FRAME_INTERVAL),
         gravity=(0.0, 0.0, -GRAVITY),
     )
+    # Where the configured law's own uniform bed is looser than Richardson & Zaki's, room for that
+    # one: steel in water at 3 U_mf (law 0.756, R-Z 0.626) filled the column and pressed on the
+    # outlet (pressure drop 2.2 W'; 0.976 W' with the room, its top still within a cell of the outlet).
+    eps_model = force_balance_voidage(cfg, u)
+    if math.isfinite(eps_model) and eps_model > eps_rz:
+        need = math.ceil(packed * PACKED_SOLID_FRACTION[sides] / (1.0 - min(eps_model, 0.95)) / cell) + 4
+        if need > nz:
+            cfg = dataclasses.replace(cfg, domain=dataclasses.replace(
+                domain, size=(width, width, need * cell), cells=(across, across, need)))
+    return cfg
 
 
 def _max_overlap(cfg: Config, x: np.ndarray, r: np.ndarray) -> float:
@@ -287,7 +298,9 @@ def fluidized_bed_summary(cfg: Config, final, frames) -> dict:
     # Interior: from the centre of the second cell to that of the last cell whose centre lies 1.5
     # cells below the bed's top; its voidage is the mean over the faces between (face voidage: the
     # mean of the two cells).
-    last = int(math.floor((height - 1.5 * dz) / dz - 0.5))
+    # A bed that expands past Richardson & Zaki's estimate can fill the column: the interior then
+    # stops below the outlet cell (``freeboard_clear`` is False).
+    last = min(int(math.floor((height - 1.5 * dz) / dz - 0.5)), nz - 2)
     interior = {}
     if last >= 2:
         p_mean = p.mean(axis=0)
