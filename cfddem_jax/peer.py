@@ -150,11 +150,12 @@ def _section(result: dict) -> Section:
         a, b = at(ours["series"], t, "dp_mean"), at(peer["series"], t, "dp_mean")
         if a is not None and b is not None:
             rows.append(_row(f"pressure drop, interval mean to t = {t:g} s (Pa)", a, b))
-    spread = perturbed_spread(runs, ours["series"][-1]["t"])
-    if spread is not None:
-        t = ours["series"][-1]["t"]
-        rows.append(_row(f"mean particle v_z at t = {t:g} s (m/s), ours on {spread[2]} perturbed lattices (mean)",
-                         0.5 * (spread[0] + spread[1]), at(peer["series"], t, "vz")))
+    t = ours["series"][-1]["t"]
+    perturbed = [at(r["series"], t, "vz") for n, r in runs.items() if n.startswith("ours-perturbed-") and "+" not in n]
+    perturbed = [v for v in perturbed if v is not None]
+    if len(perturbed) >= 2:
+        rows.append(_row(f"mean particle v_z at t = {t:g} s (m/s), ours on {len(perturbed)} perturbed lattices "
+                         "(their mean)", sum(perturbed) / len(perturbed), at(peer["series"], t, "vz")))
     t_end = ours["frames"][-1]["t"]
     for key, what in (("h90", "bed height, 90th percentile of centres"), ("z_mean", "mean centre height")):
         a, b = at(ours["frames"], t_end, key), at(peer["frames"], t_end, key)
@@ -333,7 +334,6 @@ def _explanation(result: dict, shares: dict) -> str:
                              f"({_pct(a, b)}), " + (f"a third or more of the {gap:.1%} to DPMFoam: not converged "
                                                     "in the substep count." if moved else
                                                     f"small beside the {gap:.1%} to DPMFoam."))
-    ref = {"ours": b_end if spread is None else 0.5 * (spread[0] + spread[1]), "DPMFoam": c_end}
     contacts = {n: _share(shares, n, 0.02, 0.05, "contacts") for n in ("ours-configured", "DPMFoam")}
     late = {n: _share(shares, n, 0.02, 0.05, "fluid") for n in ("ours-configured", "DPMFoam")}
     h = {n: at(runs[n]["frames"], t_end, "z_mean") for n in ("ours-configured", "DPMFoam")}
@@ -350,7 +350,7 @@ def _explanation(result: dict, shares: dict) -> str:
             f"{late['DPMFoam']:.2f}. At {t_end:g} s our mean velocity is {v['ours-configured']:+.4f} m/s "
             f"against {v['DPMFoam']:+.4f}, and our mean centre height is "
             f"{1e3 * (h['ours-configured'] - h['DPMFoam']):+.1f} mm from DPMFoam's"
-            + (f"; our perturbed lattices end at {ref['ours']:+.4f}" if spread is not None else "")
+            + (f"; our perturbed lattices end at {spread[0]:+.4f} to {spread[1]:+.4f}" if spread is not None else "")
             + ". Both shares differ, so the cause need not be one.")
         if explained:
             text += (" DPMFoam's end lies inside the spread of our perturbed lattices; the split between "
