@@ -263,7 +263,7 @@ def run_ours(t_end, every, write_every, variant):
     import jax
 
     import cfddem_jax as cd
-    from cfddem_jax import bench
+    from cfddem_jax import bench, exchange
 
     parts = variant.split("+")  # "perturbed-1+substeps-24": both changes in one run
     perturbed = next((x for x in parts if x.startswith("perturbed-")), None)
@@ -290,7 +290,9 @@ def run_ours(t_end, every, write_every, variant):
     n_steps = int(round(t_end / cfg.time.dt))
     pos0 = np.asarray(state.position)
     # The voidage each drag sees at the start, by the run's own kernel.
-    seen0 = _cell_value(eps0, pos0) if cfg.coupling.kernel == "centroid" else _trilinear(eps0, pos0)
+    dom = cfg.domain
+    seen0 = np.asarray(exchange.interpolate(
+        exchange.stencil(state.position, dom.cells, dom.spacing, dom.periodic, cfg.coupling.kernel), state.fluid.eps))
     series, frames, inlet = [], [dict(t=0.0, dp=None, **heights(pos0[:, 2]))], []
 
     def inflow(s):
@@ -339,28 +341,6 @@ def run_ours(t_end, every, write_every, variant):
                                  bed_cells_mean=float(eps0[:, :, :59].mean()),
                                  inlet_cells=float(eps0[:, :, 0].mean())),
                 series=series, inlet=inlet, frames=frames)
-
-
-def _cell_value(field, pos):
-    """A cell-centred field (x, y, z) in the cell holding each of ``pos`` (N, 3)."""
-    n = np.array(CELLS)
-    idx = np.clip(np.floor(pos / (np.array(SIZE) / n)).astype(int), 0, n - 1)
-    return field[tuple(idx.T)]
-
-
-def _trilinear(field, pos):
-    """A cell-centred field (x, y, z) at ``pos`` (N, 3), trilinear between centres, clamped to the
-    outermost centres (the rule of the package's default kernel)."""
-    n = np.array(CELLS)
-    s = np.clip(pos / (np.array(SIZE) / n) - 0.5, 0.0, n - 1)
-    i0 = np.minimum(np.floor(s), n - 2).astype(int)
-    f = s - i0
-    out = np.zeros(len(pos))
-    for corner in range(8):
-        off = np.array([(corner >> a) & 1 for a in range(3)])
-        w = np.prod(np.where(off == 1, f, 1.0 - f), axis=1)
-        out += w * field[tuple((i0 + off).T)]
-    return out
 
 
 # ---------------------------------------------------------------------------
