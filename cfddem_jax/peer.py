@@ -22,7 +22,7 @@ import json
 import os
 from typing import Dict, List
 
-from .validation import PEER, Row, Section
+from .validation import PEER, Row, Section, info_row
 
 G = 9.81  # m/s^2, the tutorial's gravity
 REQUIRED_RUNS = ("DPMFoam", "ours-configured")
@@ -125,8 +125,7 @@ def mean_over(rows: List[dict], t0: float, t1: float, key: str):
 
 
 def _row(quantity: str, ours, theirs) -> Row:
-    err = abs(ours - theirs) / abs(theirs) if theirs else None
-    return Row(quantity, ours, theirs, "reported", None, err, "DPMFoam", PEER)
+    return info_row(quantity, ours, theirs, "DPMFoam", kind=PEER)
 
 
 def section(path: str) -> Section:
@@ -151,8 +150,7 @@ def _section(result: dict) -> Section:
         if a is not None and b is not None:
             rows.append(_row(f"pressure drop, interval mean to t = {t:g} s (Pa)", a, b))
     t = ours["series"][-1]["t"]
-    perturbed = [at(r["series"], t, "vz") for n, r in runs.items() if n.startswith("ours-perturbed-") and "+" not in n]
-    perturbed = [v for v in perturbed if v is not None]
+    perturbed = perturbed_ends(runs, t)
     if len(perturbed) >= 2:
         rows.append(_row(f"mean particle v_z at t = {t:g} s (m/s), ours on {len(perturbed)} perturbed lattices "
                          "(their mean)", sum(perturbed) / len(perturbed), at(peer["series"], t, "vz")))
@@ -219,11 +217,16 @@ def _notes(result: dict, shares: dict) -> List[str]:
     return notes
 
 
+def perturbed_ends(runs: Dict[str, dict], t: float) -> List[float]:
+    """Mean v_z at ``t`` of each perturbed-lattice variant alone (``ours-perturbed-N``, not combined)."""
+    vals = (at(r["series"], t, "vz") for n, r in runs.items() if n.startswith("ours-perturbed-") and "+" not in n)
+    return [v for v in vals if v is not None]
+
+
 def perturbed_spread(runs: Dict[str, dict], t: float):
     """(lowest, highest mean v_z at ``t``, count) over the perturbed-lattice variants (runs named
     ``ours-perturbed-N``, N a seed), or None with fewer than two."""
-    names = [n for n in runs if n.startswith("ours-perturbed-") and "+" not in n]
-    vals = [v for v in (at(runs[n]["series"], t, "vz") for n in names) if v is not None]
+    vals = perturbed_ends(runs, t)
     if len(vals) < 2:
         return None
     return min(vals), max(vals), len(vals)

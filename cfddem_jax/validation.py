@@ -82,10 +82,10 @@ def bound_row(quantity, simulated, bound, above: bool, reference_name="", kind=V
                reference_name, kind)
 
 
-def info_row(quantity, simulated, reference, reference_name=""):
-    """A verification row shown, not judged (validation rows are always judged)."""
+def info_row(quantity, simulated, reference, reference_name="", kind=VERIFICATION):
+    """A row shown, not judged: verification or peer (validation rows are always judged)."""
     err = abs(simulated - reference) / abs(reference) if reference else None
-    return Row(quantity, simulated, reference, "reported", None, err, reference_name, VERIFICATION)
+    return Row(quantity, simulated, reference, "reported", None, err, reference_name, kind)
 
 
 @dataclass
