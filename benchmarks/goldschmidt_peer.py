@@ -124,7 +124,13 @@ def _positions(path):
     return np.array([r.split() for r in rows], float)
 
 
-def run_dpmfoam(t_end, write_interval, every, keep_dir=None):
+def perturbed_positions(pos, seed):
+    """``pos`` with each centre moved by up to ``PERTURBATION`` in each direction (uniform, seed ``seed``):
+    the same displacements for DPMFoam's cloud and ours."""
+    return pos + np.random.default_rng(int(seed)).uniform(-PERTURBATION, PERTURBATION, pos.shape)
+
+
+def run_dpmfoam(t_end, write_interval, every, keep_dir=None, perturbed=None):
     tutorial = _dpkg_path("openfoam-examples", "lagrangian/DPMFoam/Goldschmidt")
     bashrc = _dpkg_path("openfoam", "openfoam/etc/bashrc")
     if tutorial is None or bashrc is None:
@@ -136,6 +142,13 @@ def run_dpmfoam(t_end, write_interval, every, keep_dir=None):
     gz = os.path.join(work, "constant", "kinematicCloudPositions.gz")
     if os.path.exists(gz):
         subprocess.run(["gunzip", "-f", gz], check=True)
+    if perturbed is not None:
+        cloud = os.path.join(work, "constant", "kinematicCloudPositions")
+        lines = open(cloud).readlines()
+        first, last = lines.index("(\n"), len(lines) - 1 - lines[::-1].index(")\n")
+        pos = perturbed_positions(_positions_initial(cloud), perturbed)
+        open(cloud, "w").writelines(lines[:first + 1] + [f"({x:.9f} {y:.9f} {z:.9f})\n" for x, y, z in pos]
+                                    + lines[last:])
     ctrl = os.path.join(work, "system", "controlDict")
     text = open(ctrl).read()
     for key, value in (("endTime", f"{t_end:g}"), ("writeInterval", f"{write_interval:g}"), ("writeFormat", "ascii"),
@@ -270,9 +283,7 @@ def run_ours(t_end, every, write_every, variant):
     if perturbed is not None:
         # The tutorial's lattice is exactly regular; how it collapses onto the wall may hang on
         # symmetry. The same lattice with each centre moved by < 1 µm measures that sensitivity.
-        pos = bench.goldschmidt_positions()
-        pos = pos + np.random.default_rng(int(perturbed.split("-")[1])).uniform(-PERTURBATION, PERTURBATION,
-                                                                                 pos.shape)
+        pos = perturbed_positions(bench.goldschmidt_positions(), perturbed.split("-")[1])
         with tempfile.TemporaryDirectory() as tmp:
             csv = os.path.join(tmp, "positions.csv")
             np.savetxt(csv, pos, delimiter=",", header="x,y,z", comments="")
@@ -398,6 +409,8 @@ def main(argv=None):
     ap.add_argument("--peer-json", help="reuse the DPMFoam part of an earlier --out file")
     ap.add_argument("--peer-dir", help="run DPMFoam in DIR and keep it (default: a temporary folder, removed)")
     ap.add_argument("--peer-from", help="read a finished DPMFoam run kept with --peer-dir instead of running it")
+    ap.add_argument("--peer-perturbed", default="", metavar="SEEDS",
+                    help="also run DPMFoam on the lattice of perturbed-N for each N of SEEDS (1,2: two runs)")
     ap.add_argument("--out", default="goldschmidt_peer.json")
     ap.add_argument("--plot", help="also write a PNG of the three comparisons")
     ap.add_argument("--from-json", help="print the tables (and --plot) of an earlier --out file, run nothing")
@@ -429,6 +442,11 @@ def main(argv=None):
     unknown = [v for v in variants if not all(x in VARIANTS for x in v.split("+"))]
     if unknown:
         raise SystemExit(f"goldschmidt_peer: --variants {','.join(unknown)}: unknown; known: {', '.join(VARIANTS)}")
+    try:
+        peer_seeds = [int(x) for x in a.peer_perturbed.split(",") if x]
+    except ValueError:
+        raise SystemExit(f"goldschmidt_peer: --peer-perturbed {a.peer_perturbed}: seeds are integers, "
+                         "comma-separated") from None
     write_every = max(1, int(round(a.write_interval / DT)))
     if write_every % a.every:
         raise SystemExit("goldschmidt_peer: --write-interval must be a multiple of --every fluid steps")
@@ -444,6 +462,10 @@ def main(argv=None):
     elif not a.skip_peer and "DPMFoam" not in runs:
         print(f"DPMFoam, {a.time} s ...", file=sys.stderr, flush=True)
         runs["DPMFoam"] = run_dpmfoam(a.time, a.write_interval, a.every, a.peer_dir)
+    for seed in peer_seeds:
+        print(f"DPMFoam, perturbed-{seed}, {a.time} s ...", file=sys.stderr, flush=True)
+        run = run_dpmfoam(a.time, a.write_interval, a.every, perturbed=seed)
+        runs[f"DPMFoam-perturbed-{seed}"] = dict(run, code=f"{run['code']}, perturbed-{seed}")
     for variant in variants:
         print(f"cfddem-jax ({variant}), {a.time} s ...", file=sys.stderr, flush=True)
         runs[f"ours-{variant}"] = run_ours(a.time, a.every, write_every, variant)

@@ -27,6 +27,7 @@ DRAG_LAWS = ("di_felice", "stokes", "schiller_naumann", "gidaspow", "beetstra", 
 SLIP_CONVENTIONS = ("superficial", "interstitial")
 CONTACT_MODELS = ("linear", "hertz")
 KERNELS = ("trilinear", "centroid")
+SCHEMES = ("monolithic", "serial", "parallel")
 ADVECTION_SCHEMES = ("upwind", "central")
 PRECISIONS = ("float32", "float64")
 BCC_MAX_SOLID_FRACTION = 0.68  # sqrt(3) pi / 8 = 0.6802 when neighbours touch
@@ -220,6 +221,12 @@ class CouplingConfig:
     resting on contacts (a wall, an inlet) can set the pressure and the bottom
     layer oscillating under it, so such cases turn it off (the particles then
     feel grad p^k, one fluid step old).
+    ``scheme``: ``monolithic`` (one jitted step) or a partitioned run, the fluid
+    and a separate DEM exchanging data once per fluid step
+    (:mod:`cfddem_jax.partitioned`): ``serial`` (the fluid step, then the DEM's
+    substeps on that step's fields) or ``parallel`` (both advance at once, the DEM
+    on the fields at the interval's start, the fluid on the particles of the
+    interval before).
     """
 
     two_way: bool = True
@@ -230,6 +237,7 @@ class CouplingConfig:
     on_eps_floor: str = "warn"
     drag: str = "explicit"
     pressure_kick: bool = True
+    scheme: str = "monolithic"
 
 
 @dataclass(frozen=True)
@@ -606,6 +614,11 @@ def validate(cfg: Config) -> Config:
     _choice("coupling.drag", k.drag, DRAG_COUPLINGS)
     if not isinstance(k.pressure_kick, bool):
         raise ConfigError("coupling.pressure_kick", k.pressure_kick, "must be true or false")
+    _choice("coupling.scheme", k.scheme, SCHEMES)
+    if k.scheme != "monolithic" and not (k.two_way and k.fluid_forces and not cfg.particles.fixed):
+        raise ConfigError("coupling.scheme", k.scheme, "a partitioned run couples moving particles both ways: "
+                          "needs coupling.two_way = true, coupling.fluid_forces = true and particles.fixed = "
+                          "false (or scheme = monolithic)")
 
     t = cfg.time
     _positive("time.dt", t.dt, "s")

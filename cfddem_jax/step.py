@@ -171,15 +171,16 @@ class Static:
             params.gravity.dtype)
 
 
-def _escaped(box: dem.Box, ps: ParticleState):
+def escaped(box: dem.Box, position):
+    """Whether a centre of ``position`` (N, 3), m, lies outside a bounded side of ``box``."""
     out = jnp.zeros((), bool)
     for axis, side in box.wall_axes_sides:
-        x = ps.position[:, axis]
+        x = position[:, axis]
         out = out | jnp.any((x < 0.0) if side == 0 else (x > box.size[axis]))
     return out
 
 
-def _nonfinite(*arrays):
+def nonfinite(*arrays):
     bad = jnp.zeros((), bool)
     for a in arrays:
         bad = bad | ~jnp.all(jnp.isfinite(a))
@@ -200,6 +201,86 @@ def cast_params(params: Params, dtype) -> Params:
     return jax.tree_util.tree_map(cast, params)
 
 
+@pytree_dataclass
+class Forcing:
+    """What the fluid gives the particles for one coupling interval (per particle, SI).
+
+    ``u`` (N, 3) m/s and ``eps`` (N,): the fluid velocity and voidage at the particles, from which
+    a DEM that knows the drag law recomputes the drag every substep; ``beta`` (N,) kg/s: the drag
+    coefficient at the interval's starting slip, for a DEM that applies beta (u - v) instead;
+    ``force`` (N, 3) N: the fluid force other than drag, V (drive - grad p); ``kick`` (N, 3) N s:
+    the impulse of the previous fluid step's pressure increment, applied before the interval.
+    """
+
+    u: jax.Array
+    eps: jax.Array
+    force: jax.Array
+    beta: jax.Array
+    kick: jax.Array
+
+
+def forcing(s: Static, params: Params, fl: FluidState, st0, velocity, radius, kick=None) -> Forcing:
+    """The fluid's :class:`Forcing` on particles of kernel ``st0`` (at x^k) moving at ``velocity``."""
+    fp, dp = params.fluid, params.domain
+    u_p, eps_p, grad_p = s.samples(fl, st0, dp.outlet_pressure)
+    drive = jnp.stack([0.0, 0.0, s.drive(params)]).astype(u_p.dtype)
+    force = sphere_volume(radius)[:, None] * (drive - grad_p)
+    beta = params.drag.coefficient(u_p - velocity, eps_p, radius, fp.rho, fp.mu)
+    return Forcing(u=u_p, eps=eps_p, force=force, beta=beta,
+                   kick=jnp.zeros_like(force) if kick is None else kick)
+
+
+def particles_interval(s: Static, params: Params, ps: ParticleState, nbrs, fc: Optional[Forcing]):
+    """The DEM half of a step: ``s.substeps`` substeps under ``fc`` (``None``: no fluid forces),
+    the drag recomputed every substep from the particle's own velocity with ``params.drag``.
+    ``ps`` carries its mass (:func:`with_mass`); returns ``(ps, nbrs, drag impulse (N, 3) N s)``."""
+    fp = params.fluid
+    if fc is None:
+        drive = jnp.stack([0.0, 0.0, s.drive(params)]).astype(ps.velocity.dtype)
+        constant = ps.mass[:, None] * params.gravity + sphere_volume(ps.radius)[:, None] * drive
+        u_p = jnp.zeros_like(ps.velocity)
+
+        def drag_coefficient(v):
+            return jnp.zeros_like(ps.radius)
+    else:
+        ps = dataclasses.replace(ps, velocity=ps.velocity + fc.kick / ps.mass[:, None])
+        constant = ps.mass[:, None] * params.gravity + fc.force
+        u_p = fc.u
+
+        def drag_coefficient(v):
+            return params.drag.coefficient(u_p - v, fc.eps, ps.radius, fp.rho, fp.mu)
+
+    def body(carry, _):
+        p_state, nb, impulse = carry
+        p_state, nb, kick = dem.substep(s.box, params.contact, p_state, nb, s.dt_dem, constant,
+                                        drag_coefficient, u_p, s.implicit_drag)
+        return (p_state, nb, impulse + kick), None
+
+    init = (ps, nbrs, jnp.zeros_like(ps.velocity))
+    (ps, nbrs, impulse), _ = lax.scan(body, init, None, length=s.substeps)
+    return ps, nbrs, impulse
+
+
+def fluid_interval(s: Static, params: Params, fl: FluidState, st0, st1, volume, impulse):
+    """The fluid half of a step: the voidage of particles of kernel ``st1`` (at x^{k+1}), the drag
+    impulse (N s) they received deposited with ``st0`` (at x^k), one fluid step. Returns the new
+    fluid state, the number of clamped cells and the impulse (N, 3) N s each particle receives
+    from the pressure increment (the kick of the module's step 5; zero without ``pressure_kick``)."""
+    lay, fp, dp = s.layout, params.fluid, params.domain
+    eps_new, clamped = s.voidage(st1, volume)
+    f_cell = -exchange.deposit(st0, impulse, lay.shape) / (s.dt * s.cell_volume)
+    force = fluid.drag_to_faces(lay, f_cell, fl.eps)
+    fl_new, phi = fluid.advance(lay, fl, eps_new, force, s.dt, fp, dp, s.fluid_gravity(params), s.advection,
+                                s.cg_tol, s.cg_maxiter)
+    g_phi = fluid.gradient(lay, phi, 0.0, fixed_faces="extrapolate")
+    kick = exchange.interpolate(st1, s.cell_vector(g_phi))
+    # drag_to_faces gives the fluid the pressure force of the gradient f / eps inside each
+    # cell; the particles there feel it too, or the fluid would gain momentum they do not lose.
+    sub = exchange.interpolate(st0, fluid.pressure_gradient_correction(lay, f_cell, fl.eps))
+    kick = fp.rho * kick if s.pressure_kick else jnp.zeros_like(kick)
+    return fl_new, clamped, -s.dt * volume[:, None] * (kick + sub)
+
+
 def _step_fn(s: Static, state: State, params: Params) -> State:
     lay = s.layout
     fl, ps, nbrs = state.fluid, state.particles, state.neighbors
@@ -207,60 +288,29 @@ def _step_fn(s: Static, state: State, params: Params) -> State:
     dtype = fl.p.dtype
     params = cast_params(params, dtype)
     fp, dp = params.fluid, params.domain
-    g_fluid = s.fluid_gravity(params)
     if n == 0:
         zero = fluid.zero_faces(lay, dtype)
-        fl_new, _ = fluid.advance(lay, fl, fl.eps, zero, s.dt, fp, dp, g_fluid, s.advection, s.cg_tol, s.cg_maxiter)
+        fl_new, _ = fluid.advance(lay, fl, fl.eps, zero, s.dt, fp, dp, s.fluid_gravity(params), s.advection,
+                                  s.cg_tol, s.cg_maxiter)
         clamped = jnp.zeros((), jnp.int32)
     else:
         ps = with_mass(ps, params)
         volume = sphere_volume(ps.radius)
         st0 = s.stencil(ps.position)
-        drive = jnp.stack([0.0, 0.0, s.drive(params)]).astype(dtype)
-        constant = ps.mass[:, None] * params.gravity + volume[:, None] * drive
-        if s.fluid_forces:
-            u_p, eps_p, grad_p = s.samples(fl, st0, dp.outlet_pressure)
-            constant = constant - volume[:, None] * grad_p
-
-            def drag_coefficient(v):
-                return params.drag.coefficient(u_p - v, eps_p, ps.radius, fp.rho, fp.mu)
-        else:
-            u_p = jnp.zeros_like(ps.velocity)
-
-            def drag_coefficient(v):
-                return jnp.zeros_like(ps.radius)
-
-        def body(carry, _):
-            p_state, nb, impulse = carry
-            p_state, nb, kick = dem.substep(s.box, params.contact, p_state, nb, s.dt_dem, constant,
-                                            drag_coefficient, u_p, s.implicit_drag)
-            return (p_state, nb, impulse + kick), None
-
+        fc = forcing(s, params, fl, st0, ps.velocity, ps.radius) if s.fluid_forces else None
         if s.fixed:
             # A fixed bed: no motion, the fluid feels the drag of particles at rest.
-            f_d = drag_coefficient(jnp.zeros_like(ps.velocity))[:, None] * u_p
+            f_d = (jnp.zeros_like(ps.velocity) if fc is None else
+                   params.drag.coefficient(fc.u, fc.eps, ps.radius, fp.rho, fp.mu)[:, None] * fc.u)
             impulse = s.dt * f_d
             ps = dataclasses.replace(ps, drag=f_d, force=f_d)
         else:
-            init = (ps, nbrs, jnp.zeros_like(ps.velocity))
-            (ps, nbrs, impulse), _ = lax.scan(body, init, None, length=s.substeps)
-
+            ps, nbrs, impulse = particles_interval(s, params, ps, nbrs, fc)
         if s.two_way:
             st1 = st0 if s.fixed else s.stencil(ps.position)
-            eps_new, clamped = s.voidage(st1, volume)
-            f_cell = -exchange.deposit(st0, impulse, lay.shape) / (s.dt * s.cell_volume)
-            force = fluid.drag_to_faces(lay, f_cell, fl.eps)
-            fl_new, phi = fluid.advance(lay, fl, eps_new, force, s.dt, fp, dp, g_fluid, s.advection, s.cg_tol,
-                                        s.cg_maxiter)
+            fl_new, clamped, kick = fluid_interval(s, params, fl, st0, st1, volume, impulse)
             if not s.fixed:
-                g_phi = fluid.gradient(lay, phi, 0.0, fixed_faces="extrapolate")
-                kick = exchange.interpolate(st1, s.cell_vector(g_phi))
-                # drag_to_faces gives the fluid the pressure force of the gradient f / eps inside each
-                # cell; the particles there feel it too, or the fluid would gain momentum they do not lose.
-                sub = exchange.interpolate(st0, fluid.pressure_gradient_correction(lay, f_cell, fl.eps))
-                kick = fp.rho * kick if s.pressure_kick else jnp.zeros_like(kick)
-                dv = -s.dt * volume[:, None] * (kick + sub) / ps.mass[:, None]
-                ps = dataclasses.replace(ps, velocity=ps.velocity + dv)
+                ps = dataclasses.replace(ps, velocity=ps.velocity + kick / ps.mass[:, None])
         else:
             fl_new = fl  # at rest, eps = 1, hydrostatic: the uncoupled fluid never changes
             clamped = jnp.zeros((), jnp.int32)
@@ -271,8 +321,8 @@ def _step_fn(s: Static, state: State, params: Params) -> State:
     diag = dataclasses.replace(
         d, max_cfl=jnp.maximum(d.max_cfl, fluid.cfl_number(lay, fl_new.u, s.dt)),
         eps_clamped=d.eps_clamped + clamped,
-        nonfinite=d.nonfinite | _nonfinite(ps.position, ps.velocity, fl_new.p, *fl_new.u),
-        escaped=d.escaped | _escaped(s.box, ps),
+        nonfinite=d.nonfinite | nonfinite(ps.position, ps.velocity, fl_new.p, *fl_new.u),
+        escaped=d.escaped | escaped(s.box, ps.position),
         overflow=overflow)
     steps = state.steps + 1
     return State(fluid=fl_new, particles=ps, neighbors=nbrs, time=(steps * s.dt).astype(dtype), steps=steps,
@@ -453,11 +503,16 @@ def _grow_neighbours(state: State) -> State:
     if members(state):
         grown = [_grow_neighbours(_member(state, m)) for m in range(members(state))]
         return _put_members(_stack(common_capacity(grown)))
-    nbrs, ps = state.neighbors, state.particles
+    ps, nbrs = grow_neighbours(state.particles, state.neighbors)
+    return dataclasses.replace(state, neighbors=nbrs, particles=ps)
+
+
+def grow_neighbours(ps: ParticleState, nbrs):
+    """``(ps, nbrs)`` with a reallocated, larger neighbour list (outside jit), histories carried over."""
     # Room for the old capacity (at least 8 slots) on top of what the current packing needs.
     new = dem.reallocate_neighbours(nbrs, ps.position, extra_capacity=max(8, dem.neighbour_capacity(nbrs)))
     history = dem.remap_history(nbrs.idx, new.idx, ps.history, ps.position.shape[0])
-    return dataclasses.replace(state, neighbors=new, particles=dataclasses.replace(ps, history=history))
+    return dataclasses.replace(ps, history=history), new
 
 
 def _chunk_key(step):

@@ -1,0 +1,213 @@
+"""The coordinator: our fluid and a DEM side taking turns (serial) or running at once (parallel).
+
+Each coupling interval is one fluid step of ``time.dt`` (the DEM's ``coupling.substeps``
+substeps). With x^k, v^k the particles and F^k the fluid at t^k:
+
+* **serial**: the forcing of F^k at x^k goes to the DEM, which advances to t^{k+1}; the fluid
+  then steps with the voidage at x^{k+1} and the drag impulse of the interval deposited at x^k.
+  This is the monolithic step (:mod:`cfddem_jax.step`) cut in two at the same place: with our own
+  DEM (:class:`~cfddem_jax.partitioned.dem_side.OwnDem`) it reproduces it to round-off.
+* **parallel**: at t^k the forcing of F^k at x^k goes to the DEM, and while the DEM advances to
+  t^{k+1} the fluid steps from F^k with the particles of the interval before (the voidage at x^k,
+  the impulse of interval k - 1 deposited at x^{k-1}). The fluid lags the particles by one
+  interval; the momentum exchanged is the same, one interval late.
+
+In both, the pressure-increment impulse of a fluid step (the monolithic step's kick) travels with
+the next forcing and the DEM applies it first; the particle velocities this side reports include
+it. The DEM's clock is read back every interval and must equal the fluid's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time as _time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import fluid, io
+from .. import step as _step
+from ..dem import ParticleState
+from ..drag import sphere_volume
+from .messages import FORCING, PartitionError
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _forcing(s, params, fl, position, velocity, radius, mass, kick):
+    params = _step.cast_params(params, fl.p.dtype)
+    st0 = s.stencil(position)
+    return _step.forcing(s, params, fl, st0, velocity + kick / mass[:, None], radius, kick)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _fluid(s, params, fl, x0, x1, radius, impulse):
+    params = _step.cast_params(params, fl.p.dtype)
+    return _step.fluid_interval(s, params, fl, s.stencil(x0), s.stencil(x1), sphere_volume(radius), impulse)
+
+
+@dataclasses.dataclass
+class Timing:
+    """Wall seconds of a partitioned run: ``fluid`` (this side computing), ``wait`` (waiting for the
+    DEM beyond the fluid's own work), ``exchange`` (building, sending and unpacking messages)."""
+
+    fluid: float = 0.0
+    wait: float = 0.0
+    exchange: float = 0.0
+    intervals: int = 0
+
+
+class Coupled:
+    """A partitioned run of the validated configuration ``cfg`` over ``link`` (a transport of
+    :mod:`cfddem_jax.partitioned.transport`); ``scheme``: ``serial`` or ``parallel`` (default: the
+    configuration's ``coupling.scheme``; ``monolithic`` there means serial).
+
+    ``advance(n)`` runs n coupling intervals and returns a :class:`cfddem_jax.step.State` (the
+    particles as the DEM reported them, for output and checks); ``state`` is the latest one.
+    """
+
+    def __init__(self, cfg, link, scheme=None):
+        from ..setup import init, static_of
+
+        self.cfg, self.link = cfg, link
+        self.scheme = scheme or (cfg.coupling.scheme if cfg.coupling.scheme != "monolithic" else "serial")
+        if self.scheme not in ("serial", "parallel"):
+            raise PartitionError(f"scheme {self.scheme!r}: serial or parallel")
+        self.static = static_of(cfg)
+        state0, self.params = init(cfg)
+        self.dtype = state0.fluid.p.dtype
+        self.timing = Timing()
+        self.remote = link.start(dict(config=io.config_json(cfg), dt=self.static.dt))
+        dt_dem = float(self.remote.get("dt_dem", 0.0))
+        if abs(dt_dem * self.static.substeps - self.static.dt) > 1e-9 * self.static.dt:
+            raise PartitionError(f"the DEM steps {dt_dem:g} s, but time.dt / coupling.substeps = "
+                                 f"{self.static.dt_dem:g} s: make them equal")
+        t, p = link.particles()
+        self._p = self._particles(p, t, 0)
+        self.fl = state0.fluid
+        self.steps = 0
+        self.kick = np.zeros_like(self._p["velocity"])
+        self.previous = None  # (x^{k-1}, impulse of interval k-1): what the parallel fluid steps with
+        self.diagnostics = state0.diagnostics
+        self.state = self._state()
+
+    # -- what arrives from the DEM
+
+    def _particles(self, arrays, t, steps):
+        expected = steps * self.static.dt
+        if abs(t - expected) > 1e-9 * max(self.static.dt, abs(expected)):
+            raise PartitionError(f"the DEM's clock reads t = {t:.9g} s where the fluid is at {expected:.9g} s")
+        p = {k: np.asarray(arrays[k], self.dtype) for k in ("position", "velocity", "radius", "mass", "impulse")}
+        if p["position"].ndim != 2 or p["position"].shape[1] != 3:
+            raise PartitionError(f"the DEM sent positions of shape {p['position'].shape}, not (N, 3)")
+        return p
+
+    def _state(self):
+        """A :class:`State` of the fluid and the particles as reported (velocities with the kick)."""
+        p = self._p
+        n = p["position"].shape[0]
+        z3 = jnp.zeros((n, 3), self.dtype)
+        v = p["velocity"] + self.kick / p["mass"][:, None]
+        ps = ParticleState(position=jnp.asarray(p["position"]), velocity=jnp.asarray(v), omega=z3, force=z3,
+                           drag=z3, torque=z3, history=jnp.zeros((n, 0, 3), self.dtype),
+                           wall_history=jnp.zeros((n, 0, 3), self.dtype), radius=jnp.asarray(p["radius"]),
+                           mass=jnp.asarray(p["mass"]))
+        return _step.State(fluid=self.fl, particles=ps, neighbors=None, time=jnp.asarray(self.steps * self.static.dt,
+                                                                                         self.dtype),
+                           steps=jnp.asarray(self.steps, jnp.int32), diagnostics=self.diagnostics)
+
+    def _diagnose(self, clamped):
+        d, s, fl = self.diagnostics, self.static, self.fl
+        x = jnp.asarray(self._p["position"])
+        self.diagnostics = dataclasses.replace(
+            d, max_cfl=jnp.maximum(d.max_cfl, fluid.cfl_number(s.layout, fl.u, s.dt).astype(self.dtype)),
+            eps_clamped=d.eps_clamped + clamped,
+            nonfinite=d.nonfinite | _step.nonfinite(x, jnp.asarray(self._p["velocity"]), fl.p, *fl.u),
+            escaped=d.escaped | _step.escaped(s.box, x))
+
+    # -- one interval
+
+    def _forcing_of(self, fl, p):
+        fc = _forcing(self.static, self.params, fl, jnp.asarray(p["position"]), jnp.asarray(p["velocity"]),
+                      jnp.asarray(p["radius"]), jnp.asarray(p["mass"]), jnp.asarray(self.kick, self.dtype))
+        return {k: np.asarray(getattr(fc, k)) for k in FORCING}
+
+    def _fluid_step(self, x0, x1, radius, impulse):
+        fl, clamped, kick = _fluid(self.static, self.params, self.fl, jnp.asarray(x0), jnp.asarray(x1),
+                                   jnp.asarray(radius), jnp.asarray(impulse))
+        jax.block_until_ready(fl.p)
+        return fl, clamped, np.asarray(kick)
+
+    def interval(self):
+        tm = self.timing
+        t0 = _time.perf_counter()
+        p = self._p
+        forcing = self._forcing_of(self.fl, p)
+        to_time = (self.steps + 1) * self.static.dt
+        t1 = _time.perf_counter()
+        pending = self.link.submit(to_time, forcing)
+        t2 = _time.perf_counter()
+        if self.scheme == "parallel":
+            x0, impulse = self.previous if self.previous is not None else (p["position"], np.zeros_like(p["impulse"]))
+            fl, clamped, kick = self._fluid_step(x0, p["position"], p["radius"], impulse)
+            t3 = _time.perf_counter()
+            t, arrays = pending.wait()
+            t4 = _time.perf_counter()
+            new = self._particles(arrays, t, self.steps + 1)
+            self.previous = (p["position"], new["impulse"])
+        else:
+            t, arrays = pending.wait()
+            t3 = _time.perf_counter()
+            new = self._particles(arrays, t, self.steps + 1)
+            fl, clamped, kick = self._fluid_step(p["position"], new["position"], new["radius"], new["impulse"])
+            t4 = _time.perf_counter()
+        self.fl, self.kick, self._p = fl, kick, new
+        self.steps += 1
+        tm.exchange += (t1 - t0) + (t2 - t1)
+        if self.scheme == "parallel":
+            tm.fluid += t3 - t2
+            tm.wait += t4 - t3
+        else:
+            tm.wait += t3 - t2
+            tm.fluid += t4 - t3
+        tm.intervals += 1
+        self._diagnose(clamped)
+
+    def advance(self, n: int):
+        """``n`` coupling intervals; the :class:`State` after them (checked: CFL, NaN, walls)."""
+        for _ in range(n):
+            self.interval()
+        self.state = self._state()
+        _step.check(self.state, self.cfg)
+        return self.state
+
+    def close(self):
+        self.link.close()
+
+
+def link_for(dem: str, process: bool = False, connect=None, timeout: float = 60.0):
+    """The link to the DEM named ``dem`` (``own``, ``liggghts``, ``liggghts:IN_FILE``): in this
+    process, in a child process (``process``) or at the address of a running ``cfddem dem-serve``
+    (``connect``)."""
+    from . import transport
+
+    if connect:
+        return transport.ZmqLink(connect, timeout=timeout)
+    if process:
+        return transport.spawn(dem, timeout)
+    return transport.InProcess(dem_factory(dem), timeout=max(timeout, 600.0))
+
+
+def dem_factory(dem: str):
+    """``cfg -> DEM side`` for ``own`` or ``liggghts[:IN_FILE]``."""
+    name, _, path = dem.partition(":")
+    if name == "own" and not path:
+        from .dem_side import OwnDem
+
+        return OwnDem
+    if name == "liggghts":
+        from .liggghts import LiggghtsDem
+
+        return lambda cfg: LiggghtsDem(cfg, input_file=path or None)
+    raise PartitionError(f"--dem {dem}: own or liggghts[:IN_FILE]")
