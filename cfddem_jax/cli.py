@@ -1,4 +1,5 @@
-"""The ``cfddem`` command: ``cases``, ``run``, ``sweep``, ``info``, ``plot``, ``reference``, ``validate``, ``bench``.
+"""The ``cfddem`` command: ``cases``, ``run``, ``sweep``, ``info``, ``plot``, ``reference``, ``validate``, ``bench``,
+``dem-serve``.
 
 Errors in what the user asked for print one line on stderr
 (``cfddem: error: KEY = VALUE: allowed range``) and exit with status 2; a
@@ -32,6 +33,20 @@ def _parser():
     run.add_argument("--json", action="store_true", help="print the summary as JSON on the last stdout line")
     run.add_argument("--force", action="store_true", help="replace an existing output file")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--dem", default=None, metavar="own|liggghts[:IN_FILE]",
+                     help="a partitioned run (coupling.scheme serial unless set to parallel) with this DEM: our own, "
+                          "or LIGGGHTS with an input file written for the case or IN_FILE (its particles are the "
+                          "run's)")
+    run.add_argument("--dem-process", action="store_true", help="run the DEM in a child process over ZeroMQ")
+    run.add_argument("--dem-connect", default=None, metavar="ADDRESS",
+                     help="use the DEM served at ADDRESS (tcp://host:port) by cfddem dem-serve")
+    run.add_argument("--dem-timeout", type=float, default=60.0, metavar="S",
+                     help="seconds to wait for the DEM side before stopping (default 60)")
+    serve = sub.add_parser("dem-serve", help="serve a DEM for a partitioned cfddem run on another process/machine")
+    serve.add_argument("--bind", required=True, metavar="ADDRESS", help="e.g. tcp://*:5555 or ipc:///tmp/dem")
+    serve.add_argument("--dem", default="own", metavar="own|liggghts[:IN_FILE]")
+    serve.add_argument("--timeout", type=float, default=60.0, metavar="S",
+                       help="stop when the fluid side sends nothing for S seconds (default 60)")
     show = sub.add_parser("show", help="print a built-in case as a TOML case file (every key, units, ranges)")
     show.add_argument("case", help="built-in case (cfddem cases)")
     show.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
@@ -175,14 +190,20 @@ def _prepare(args):
             raise OutputError(f"output file {cfg.output.path} already exists; pass --force to replace it "
                               f"or --out to write elsewhere")
         check_output(cfg.output.path, force=True, option="--out" if args.out else "output.path")
-        state, params = init(cfg)
+        if (args.dem or args.dem_process or args.dem_connect) and cfg.coupling.scheme == "monolithic":
+            cfg = with_updates(cfg, {"coupling.scheme": "serial"})
+        coupled = _partitioned(args, cfg)
+        state, params = (coupled.state, coupled.params) if coupled is not None else init(cfg)
         writer = Writer(cfg.output.path, cfg, state, force=args.force)
         writer.append(state)
-        return cfg, state, params, writer, cfg.n_steps
+        return cfg, state, params, writer, cfg.n_steps, coupled
     if args.sets or args.out or args.case or args.force:
         raise _UsageError("--restart continues a file as it was written: only --t-end, --json and --quiet "
                           "may be given with it")
     cfg = read_config(args.restart)
+    if args.dem or args.dem_process or args.dem_connect or cfg.coupling.scheme != "monolithic":
+        raise _UsageError("--restart continues a monolithic run only: a partitioned run's DEM state lives in "
+                          "the DEM")
     if args.t_end is not None:
         cfg = with_updates(cfg, {"time.t_end": args.t_end})
     cfg = with_updates(cfg, {"output.path": args.restart})
@@ -194,7 +215,25 @@ def _prepare(args):
                           f"pass --t-end")
     writer = Writer(args.restart, cfg, state, append=True)
     writer.update_config(cfg)
-    return cfg, state, params, writer, remaining
+    return cfg, state, params, writer, remaining, None
+
+
+def _partitioned(args, cfg):
+    """The :class:`~cfddem_jax.partitioned.Coupled` run of a partitioned ``cfg``; None for a monolithic one."""
+    if cfg.coupling.scheme == "monolithic":
+        return None
+    if args.dem_process and args.dem_connect:
+        raise _UsageError("--dem-process starts a DEM, --dem-connect uses a running one: give one of them")
+    if not args.dem_timeout > 0:
+        raise _UsageError(f"--dem-timeout {args.dem_timeout}: must be > 0 seconds")
+    from .partitioned import Coupled, link_for
+
+    link = link_for(args.dem or "own", process=args.dem_process, connect=args.dem_connect, timeout=args.dem_timeout)
+    try:
+        return Coupled(cfg, link)
+    except BaseException:
+        link.close()
+        raise
 
 
 def cmd_run(args) -> int:
@@ -203,9 +242,11 @@ def cmd_run(args) -> int:
     from .io import OutputError
 
     wall0 = time.perf_counter()
+    from .partitioned import PartitionError
+
     try:
-        cfg, state, params, writer, n_steps = _prepare(args)
-    except (ConfigError, OutputError, _UsageError) as err:
+        cfg, state, params, writer, n_steps, coupled = _prepare(args)
+    except (ConfigError, OutputError, _UsageError, PartitionError) as err:
         return _fail(str(err))
     except OSError as err:
         return _fail(f"cannot write the output: {err.strerror or err} ({getattr(err, 'filename', None) or ''})")
@@ -216,26 +257,37 @@ def cmd_run(args) -> int:
     from .setup import make_step
     from .step import SimulationError, advance_chunk, check, frame_of
 
-    step = make_step(cfg)
+    if coupled is None:
+        step = make_step(cfg)
+
+        def advance(state, n):
+            return advance_chunk(step, state, params, n)
+    else:
+        def advance(state, n):
+            return coupled.advance(n)
     frames = [frame_of(state)]
     bar = tqdm(total=n_steps, unit="step", file=sys.stderr, disable=args.quiet,
                desc=f"{cfg.name}", dynamic_ncols=True)
     try:
         for n in _chunks(n_steps, cfg.save_every):
-            state = advance_chunk(step, state, params, n)
+            state = advance(state, n)
             check(state, cfg)  # before writing: a frame that failed a check is not kept
             writer.append(state)
             frames.append(frame_of(state))
             bar.update(n)
             bar.set_postfix_str(f"t={float(state.time):.3f} s", refresh=False)
-    except SimulationError as err:
+    except (SimulationError, PartitionError) as err:
         bar.close()
         writer.close(complete=False)
+        if coupled is not None:
+            coupled.close()
         print(f"cfddem: stopped: {err}; {writer.frames} frames kept in {writer.written_path}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         bar.close()
         writer.close(complete=False)
+        if coupled is not None:
+            coupled.close()
         print(f"cfddem: interrupted; {writer.frames} frames kept in {writer.written_path}", file=sys.stderr)
         return 130
     except OSError as err:
@@ -249,10 +301,16 @@ def cmd_run(args) -> int:
     bar.close()
     writer.close(complete=True)
     wall = time.perf_counter() - wall0
+    if coupled is not None:
+        coupled.close()
 
     stacked = jax.tree_util.tree_map(lambda *xs: jax.numpy.stack(xs), *frames)
     summary = cases.summarize(cfg, state, stacked)
     summary["wall_time_s"] = wall
+    if coupled is not None:
+        tm = coupled.timing
+        summary.update(scheme=coupled.scheme, dem=coupled.remote.get("name"), fluid_s=tm.fluid, dem_wait_s=tm.wait,
+                       exchange_s=tm.exchange)
     summary["output"] = cfg.output.path
     summary["frames"] = writer.frames
     if summary["eps_floor_hits"]:
@@ -587,6 +645,19 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_dem_serve(args) -> int:
+    from .partitioned import PartitionError, dem_factory, serve
+
+    if not args.timeout > 0:
+        return _fail(f"--timeout {args.timeout}: must be > 0 seconds")
+    try:
+        return serve(dem_factory(args.dem), args.bind, timeout=args.timeout)
+    except PartitionError as err:
+        return _fail(str(err), 1)
+    except Exception as err:  # a bind that fails (address in use, bad address) and the like
+        return _fail(f"dem-serve at {args.bind}: {err}", 1)
+
+
 def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
@@ -594,7 +665,8 @@ def main(argv=None) -> int:
         parser.print_help()
         return 0
     handler = {"cases": cmd_cases, "show": cmd_show, "run": cmd_run, "sweep": cmd_sweep, "info": cmd_info, "plot": cmd_plot,
-               "reference": cmd_reference, "validate": cmd_validate, "bench": cmd_bench}[args.command]
+               "reference": cmd_reference, "validate": cmd_validate, "bench": cmd_bench,
+               "dem-serve": cmd_dem_serve}[args.command]
     try:
         return handler(args)
     except KeyboardInterrupt:  # while starting up (imports, compiling) or anywhere not handled nearer

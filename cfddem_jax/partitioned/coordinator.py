@@ -47,6 +47,11 @@ def _fluid(s, params, fl, x0, x1, radius, impulse):
     return _step.fluid_interval(s, params, fl, s.stencil(x0), s.stencil(x1), sphere_volume(radius), impulse)
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _voidage(s, position, radius):
+    return s.voidage(s.stencil(position), sphere_volume(radius))[0]
+
+
 @dataclasses.dataclass
 class Timing:
     """Wall seconds of a partitioned run: ``fluid`` (this side computing), ``wait`` (waiting for the
@@ -85,7 +90,9 @@ class Coupled:
                                  f"{self.static.dt_dem:g} s: make them equal")
         t, p = link.particles()
         self._p = self._particles(p, t, 0)
-        self.fl = state0.fluid
+        # The voidage of the DEM's particles (a user's LIGGGHTS input brings its own).
+        self.fl = dataclasses.replace(state0.fluid, eps=_voidage(self.static, jnp.asarray(self._p["position"]),
+                                                                 jnp.asarray(self._p["radius"])))
         self.steps = 0
         self.kick = np.zeros_like(self._p["velocity"])
         self.previous = None  # (x^{k-1}, impulse of interval k-1): what the parallel fluid steps with
