@@ -22,3 +22,19 @@ def run(cfg, n_steps, save_every=None, state=None, params=None):
         state, params = cd.init(cfg)
     step = cd.make_step(cfg)
     return cd.rollout(step, state, params, n_steps=n_steps, save_every=save_every or n_steps)
+
+
+def monolithic(cfg, n_steps=None, save_every=None):
+    """(final state, frames) of the monolithic run of ``cfg`` (default: to its t_end)."""
+    state, params = cd.init(cfg)
+    n = n_steps or cfg.n_steps
+    return cd.rollout(cd.make_step(cfg), state, params, n_steps=n, save_every=save_every or n)
+
+
+def partitioned(cfg, link, scheme="serial", n_steps=None, save_every=None):
+    """(final state, frames) of ``cfg`` run partitioned over ``link``."""
+    from cfddem_jax import partitioned as pt
+
+    n = n_steps or cfg.n_steps
+    with pt.Coupled(cfg, link, scheme=scheme) as c:
+        return c.rollout(n, save_every or n)

@@ -189,8 +189,27 @@ class Coupled:
         _step.check(self.state, self.cfg)
         return self.state
 
+    def rollout(self, n_steps: int, save_every=None, callback=None):
+        """``(final_state, frames)`` as :func:`cfddem_jax.rollout` returns them: frames after every
+        ``save_every`` intervals (default: the end only)."""
+        save_every = int(save_every or n_steps)
+        if n_steps < 1 or save_every < 1 or n_steps % save_every:
+            raise ValueError(f"n_steps = {n_steps} must be a positive multiple of save_every = {save_every}")
+        frames = []
+        for _ in range(n_steps // save_every):
+            frames.append(_step.frame_of(self.advance(save_every)))
+            if callback is not None:
+                callback(self.state)
+        return self.state, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *frames)
+
     def close(self):
         self.link.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 def link_for(dem: str, process: bool = False, connect=None, timeout: float = 60.0):

@@ -27,10 +27,12 @@ and the drag impulse the fluid receives is dt beta (u - <v>).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import math
 import os
+import sys
 import tempfile
 
 import numpy as np
@@ -62,6 +64,20 @@ def _library():
     lib.lammps_get_natoms.argtypes = [vp]
     lib.lammps_get_natoms.restype = ctypes.c_int
     return lib
+
+
+@contextlib.contextmanager
+def _stdout_to(path):
+    """File descriptor 1 (which the C library writes to) redirected to ``path`` for a while."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with open(path, "w") as f:
+        os.dup2(f.fileno(), 1)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
 
 
 def _materials(cfg, masses):
@@ -145,7 +161,8 @@ class LiggghtsDem:
         args = [b"liggghts", b"-log", log.encode(), b"-screen", b"none"]
         argv = (ctypes.c_char_p * len(args))(*args)
         self.handle = ctypes.c_void_p()
-        lib.lammps_open_no_mpi(len(args), argv, ctypes.byref(self.handle))
+        with _stdout_to(log + ".open"):  # the library's start-up warnings (style table) go to a file
+            lib.lammps_open_no_mpi(len(args), argv, ctypes.byref(self.handle))
         if input_file is not None:
             if not os.path.isfile(input_file):
                 raise PartitionError(f"--dem liggghts:{input_file}: no such input file")

@@ -1,0 +1,185 @@
+"""Partitioned coupling: our fluid beside our own DEM, serial and parallel, in one process and over
+ZeroMQ; refusals and faults (LIGGGHTS as the DEM: test_partitioned_liggghts.py).
+
+The reference is the monolithic step, which the serial scheme with our own DEM must reproduce to
+round-off: both call the same two halves of the step.
+"""
+
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import cfddem_jax as cd
+from cfddem_jax import cases, io, partitioned as pt
+from cfddem_jax.partitioned import messages, transport
+from util import monolithic, partitioned
+
+
+def f64(name, **updates):
+    return cd.with_updates(cases.get(name), {"precision": "float64", **updates})
+
+
+def assert_same_run(a, b, tol=1e-11):
+    for name in ("position", "velocity"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        assert np.abs(x - y).max() <= tol * max(np.abs(x).max(), 1e-30), name
+    p, q = np.asarray(a.fluid.p), np.asarray(b.fluid.p)
+    assert np.abs(p - q).max() <= tol * np.abs(p).max()
+    for d in range(3):
+        u, w = np.asarray(a.fluid.u[d]), np.asarray(b.fluid.u[d])
+        assert np.abs(u - w).max() <= tol * max(np.abs(u).max(), 1e-12) + 1e-15
+
+
+# ---------------------------------------------------------------------------
+# our own DEM: the monolithic run to round-off
+
+
+@pytest.mark.parametrize("name, steps", [("single-sphere", 40), ("small-cloud", 60)])
+def test_serial_own_dem_in_process_is_the_monolithic_run(name, steps):
+    cfg = f64(name)
+    mono, _ = monolithic(cfg, steps)
+    part, _ = partitioned(cfg, pt.InProcess(pt.OwnDem), n_steps=steps)
+    assert_same_run(mono, part)
+    assert float(part.time) == pytest.approx(float(mono.time), rel=1e-12)
+
+
+def test_serial_own_dem_over_zeromq_is_the_monolithic_run():
+    cfg = f64("small-cloud")
+    mono, _ = monolithic(cfg, 30)
+    part, _ = partitioned(cfg, transport.spawn("own", timeout=120.0), n_steps=30)
+    assert_same_run(mono, part)
+
+
+def test_parallel_scheme_lags_by_one_interval_and_stays_close():
+    """The parallel fluid steps with the particles one interval old: not the serial run, but
+    within the lag error (measured here: 1e-4 of the mean velocity at 0.2 s)."""
+    cfg = f64("small-cloud")
+    serial, _ = partitioned(cfg, pt.InProcess(pt.OwnDem), n_steps=100)
+    parallel, _ = partitioned(cfg, pt.InProcess(pt.OwnDem), "parallel", n_steps=100)
+    vs, vp = (float(np.asarray(s.velocity)[:, 2].mean()) for s in (serial, parallel))
+    assert vs != vp
+    assert vp == pytest.approx(vs, rel=0.01)
+
+
+# ---------------------------------------------------------------------------
+# refusals and faults
+
+
+def test_missing_liggghts_says_what_to_install(monkeypatch):
+    import ctypes
+
+    from cfddem_jax.partitioned import liggghts
+
+    monkeypatch.setattr(liggghts.ctypes.util, "find_library", lambda name: None)
+
+    def no_library(name):
+        raise OSError(f"{name}: cannot open shared object file")
+
+    monkeypatch.setattr(ctypes, "CDLL", no_library)
+    with pytest.raises(pt.PartitionError, match="apt-get install liggghts libliggghts3"):
+        liggghts._library()
+
+
+def test_hello_of_another_protocol_or_units_is_refused():
+    endpoint = transport.Endpoint(pt.OwnDem)
+    cfg_json = io.config_json(cases.get("single-sphere"))
+    kind, fields, _ = endpoint.handle("hello", dict(protocol=pt.PROTOCOL + 1, units="SI", config=cfg_json), {})
+    assert kind == "error" and "protocol" in fields["message"] and endpoint.dem is None
+    kind, fields, _ = endpoint.handle("hello", dict(protocol=pt.PROTOCOL, units="cgs", config=cfg_json), {})
+    assert kind == "error" and "units 'cgs'" in fields["message"]
+    with pytest.raises(pt.PartitionError, match="units 'cgs'"):
+        messages.check_hello(dict(protocol=pt.PROTOCOL, units="cgs"), "DEM")
+
+
+def test_a_dem_on_another_clock_is_refused():
+    class Late(pt.OwnDem):
+        def particles(self):
+            t, arrays = super().particles()
+            return t + 1e-3, arrays
+
+    with pytest.raises(pt.PartitionError, match="clock"):
+        pt.Coupled(f64("single-sphere"), pt.InProcess(Late))
+
+
+def test_dem_serve_refuses_a_bad_hello_then_stops_when_the_fluid_goes_quiet(tmp_path):
+    address = f"ipc://{tmp_path}/dem"
+    server = subprocess.Popen([sys.executable, "-m", "cfddem_jax.cli", "dem-serve", "--bind", address, "--timeout",
+                               "3"], stderr=subprocess.PIPE, text=True)
+    try:
+        link = pt.ZmqLink(address, timeout=120.0, process=server)
+        cfg_json = io.config_json(cases.get("single-sphere"))
+        kind, fields, _ = link._call("hello", dict(protocol=99, units="SI", config=cfg_json), {}, "the hello")
+        assert kind == "error" and "protocol 99" in fields["message"]
+        link.start(dict(config=cfg_json, dt=0.005))  # a good hello: the DEM starts, then nothing more
+        t0 = time.monotonic()
+        code = server.wait(timeout=60)
+        assert code == 1 and time.monotonic() - t0 < 30
+        assert "the fluid side sent nothing for 3 s" in server.stderr.read()
+    finally:
+        server.kill()
+
+
+def test_killed_dem_process_stops_the_fluid_with_a_message_and_a_readable_file(tmp_path):
+    address = f"ipc://{tmp_path}/dem"
+    out = tmp_path / "run.h5"
+    server = subprocess.Popen([sys.executable, "-m", "cfddem_jax.cli", "dem-serve", "--bind", address],
+                              stderr=subprocess.DEVNULL)
+    fluid = subprocess.Popen([sys.executable, "-m", "cfddem_jax.cli", "run", "single-sphere", "--dem-connect", address,
+                              "--dem-timeout", "5", "--t-end", "50", "--out", str(out), "--quiet"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 180
+        while not out.exists() and time.monotonic() < deadline and fluid.poll() is None:
+            time.sleep(0.2)
+        time.sleep(5.0)  # intervals are running
+        assert fluid.poll() is None, fluid.stderr.read()
+        server.kill()
+        killed = time.monotonic()
+        _, err = fluid.communicate(timeout=60)
+        assert fluid.returncode == 1
+        assert time.monotonic() - killed < 5 + 15
+        assert f"DEM process at {address}" in err and "within 5 s" in err
+        assert "Traceback" not in err
+        data = io.read(str(out))
+        assert len(data["time"]) >= 2 and np.all(np.isfinite(data["particles/position"]))
+    finally:
+        server.kill()
+        fluid.kill()
+
+
+def test_cli_partitioned_run_writes_the_summary_with_its_timing(tmp_path, capsys):
+    import json
+
+    from cfddem_jax import cli
+
+    out = tmp_path / "p.h5"
+    code = cli.main(["run", "single-sphere", "--dem", "own", "--t-end", "0.05", "--out", str(out), "--quiet", "--json"])
+    stdout, err = capsys.readouterr()
+    assert code == 0, err
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["scheme"] == "serial" and summary["dem"] == "cfddem-jax DEM"
+    assert summary["fluid_s"] > 0 and summary["dem_wait_s"] > 0 and summary["exchange_s"] > 0
+    assert io.read_config(str(out)).coupling.scheme == "serial"
+    assert io.read(str(out))["time"][-1] == pytest.approx(0.05, rel=1e-6)
+    # A partitioned file does not restart: the DEM's state is not in it.
+    code = cli.main(["run", "--restart", str(out), "--t-end", "0.1"])
+    assert code == 2 and "partitioned run's DEM state" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--dem", "bogus"], "--dem bogus: own or liggghts[:IN_FILE]"),
+    (["--dem", "own", "--dem-process", "--dem-connect", "tcp://127.0.0.1:1"], "give one of them"),
+    (["--dem", "own", "--dem-timeout", "0"], "--dem-timeout 0.0: must be > 0"),
+    (["--set", "coupling.scheme=staggered"], "coupling.scheme = 'staggered': must be one of monolithic, serial, parallel"),
+    (["--set", "coupling.scheme=parallel", "--set", "coupling.two_way=false"], "couples moving particles both ways"),
+])
+def test_cli_partitioned_bad_input_is_one_line(args, message, tmp_path, capsys):
+    from cfddem_jax import cli
+
+    code = cli.main(["run", "single-sphere", "--out", str(tmp_path / "x.h5"), "--quiet", *args])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "x.h5").exists()
