@@ -40,13 +40,16 @@ def _parser():
     run.add_argument("--dem-process", action="store_true", help="run the DEM in a child process over ZeroMQ")
     run.add_argument("--dem-connect", default=None, metavar="ADDRESS",
                      help="use the DEM served at ADDRESS (tcp://host:port) by cfddem dem-serve")
-    run.add_argument("--dem-timeout", type=float, default=60.0, metavar="S",
-                     help="seconds to wait for the DEM side before stopping (default 60)")
+    run.add_argument("--dem-timeout", type=float, default=120.0, metavar="S",
+                     help="seconds to wait for the DEM side's answer to each interval before stopping (default "
+                          "120; the start and the first interval, which compile, wait at least 300)")
     serve = sub.add_parser("dem-serve", help="serve a DEM for a partitioned cfddem run on another process/machine")
     serve.add_argument("--bind", required=True, metavar="ADDRESS", help="e.g. tcp://*:5555 or ipc:///tmp/dem")
     serve.add_argument("--dem", default="own", metavar="own|liggghts[:IN_FILE]")
     serve.add_argument("--timeout", type=float, default=60.0, metavar="S",
                        help="stop when the fluid side sends nothing for S seconds (default 60)")
+    serve.add_argument("--quiet", action="store_true", help="no 'listening' line")
+    serve.add_argument("--log", default=None, metavar="FILE", help="LIGGGHTS' log file (default: a temporary one)")
     show = sub.add_parser("show", help="print a built-in case as a TOML case file (every key, units, ranges)")
     show.add_argument("case", help="built-in case (cfddem cases)")
     show.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
@@ -193,9 +196,14 @@ def _prepare(args):
         if (args.dem or args.dem_process or args.dem_connect) and cfg.coupling.scheme == "monolithic":
             cfg = with_updates(cfg, {"coupling.scheme": "serial"})
         coupled = _partitioned(args, cfg)
-        state, params = (coupled.state, coupled.params) if coupled is not None else init(cfg)
-        writer = Writer(cfg.output.path, cfg, state, force=args.force)
-        writer.append(state)
+        try:
+            state, params = (coupled.state, coupled.params) if coupled is not None else init(cfg)
+            writer = Writer(cfg.output.path, cfg, state, force=args.force)
+            writer.append(state)
+        except BaseException:
+            if coupled is not None:
+                coupled.close()
+            raise
         return cfg, state, params, writer, cfg.n_steps, coupled
     if args.sets or args.out or args.case or args.force:
         raise _UsageError("--restart continues a file as it was written: only --t-end, --json and --quiet "
@@ -224,6 +232,8 @@ def _partitioned(args, cfg):
         return None
     if args.dem_process and args.dem_connect:
         raise _UsageError("--dem-process starts a DEM, --dem-connect uses a running one: give one of them")
+    if args.dem and args.dem_connect:
+        raise _UsageError("--dem-connect uses the DEM that cfddem dem-serve --dem runs there: leave out --dem")
     if not args.dem_timeout > 0:
         raise _UsageError(f"--dem-timeout {args.dem_timeout}: must be > 0 seconds")
     from .partitioned import Coupled, link_for
@@ -240,10 +250,9 @@ def cmd_run(args) -> int:
     from . import cases
     from .config import ConfigError
     from .io import OutputError
-
-    wall0 = time.perf_counter()
     from .partitioned import PartitionError
 
+    wall0 = time.perf_counter()
     try:
         cfg, state, params, writer, n_steps, coupled = _prepare(args)
     except (ConfigError, OutputError, _UsageError, PartitionError) as err:
@@ -279,15 +288,11 @@ def cmd_run(args) -> int:
     except (SimulationError, PartitionError) as err:
         bar.close()
         writer.close(complete=False)
-        if coupled is not None:
-            coupled.close()
         print(f"cfddem: stopped: {err}; {writer.frames} frames kept in {writer.written_path}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         bar.close()
         writer.close(complete=False)
-        if coupled is not None:
-            coupled.close()
         print(f"cfddem: interrupted; {writer.frames} frames kept in {writer.written_path}", file=sys.stderr)
         return 130
     except OSError as err:
@@ -298,11 +303,12 @@ def cmd_run(args) -> int:
         except OSError:
             pass
         return _fail(f"writing {writer.written_path} failed: {err.strerror or err}; {kept} frames kept there", 1)
+    finally:
+        if coupled is not None:
+            coupled.close()  # after the message: a DEM that hangs is not waited for
     bar.close()
     writer.close(complete=True)
     wall = time.perf_counter() - wall0
-    if coupled is not None:
-        coupled.close()
 
     stacked = jax.tree_util.tree_map(lambda *xs: jax.numpy.stack(xs), *frames)
     summary = cases.summarize(cfg, state, stacked)
@@ -651,7 +657,10 @@ def cmd_dem_serve(args) -> int:
     if not args.timeout > 0:
         return _fail(f"--timeout {args.timeout}: must be > 0 seconds")
     try:
-        return serve(dem_factory(args.dem), args.bind, timeout=args.timeout)
+        return serve(dem_factory(args.dem, log=args.log), args.bind, timeout=args.timeout, quiet=args.quiet)
+    except KeyboardInterrupt:
+        print("cfddem dem-serve: interrupted", file=sys.stderr)
+        return 130
     except PartitionError as err:
         return _fail(str(err), 1)
     except Exception as err:  # a bind that fails (address in use, bad address) and the like

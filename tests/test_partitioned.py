@@ -22,6 +22,9 @@ def f64(name, **updates):
     return cd.with_updates(cases.get(name), {"precision": "float64", **updates})
 
 
+LAG_TOLERANCE = 6e-4
+
+
 def assert_same_run(a, b, tol=1e-11):
     for name in ("position", "velocity"):
         x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
@@ -53,15 +56,51 @@ def test_serial_own_dem_over_zeromq_is_the_monolithic_run():
     assert_same_run(mono, part)
 
 
-def test_parallel_scheme_lags_by_one_interval_and_stays_close():
-    """The parallel fluid steps with the particles one interval old: not the serial run, but
-    within the lag error (measured here: 1e-4 of the mean velocity at 0.2 s)."""
+def test_parallel_scheme_is_the_lagged_sequence_of_the_two_halves():
+    """Parallel, written out by hand: at each sync point the forcing of F^k at x^k goes to the DEM,
+    and the fluid steps from F^k with eps(x^k) and the impulse of interval k-1 deposited at x^{k-1}."""
+    import jax.numpy as jnp
+
+    from cfddem_jax.partitioned import coordinator
+
+    cfg = f64("small-cloud", **{"coupling.scheme": "parallel"})
+    n = 20
+    parallel, _ = partitioned(cfg, pt.InProcess(pt.OwnDem), "parallel", n_steps=n)
+    dem = pt.OwnDem(cfg)
+    s, params = dem.static, dem.params
+    _, p = dem.particles()
+    fl = cd.init(cfg)[0].fluid
+    kick, x_prev, impulse_prev = np.zeros_like(p["velocity"]), p["position"], np.zeros_like(p["velocity"])
+    for k in range(n):
+        fc = coordinator._forcing(s, params, fl, *(jnp.asarray(p[q]) for q in ("position", "velocity", "radius",
+                                                                               "mass")), jnp.asarray(kick))
+        fl, _, kick = coordinator._fluid(s, params, fl, jnp.asarray(x_prev), jnp.asarray(p["position"]),
+                                         jnp.asarray(p["radius"]), jnp.asarray(impulse_prev))
+        kick = np.asarray(kick)
+        x_prev = p["position"]
+        _, p = dem.advance((k + 1) * s.dt, {q: np.asarray(getattr(fc, q)) for q in messages.FORCING})
+        impulse_prev = p["impulse"]
+    np.testing.assert_allclose(np.asarray(parallel.position), p["position"], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(parallel.velocity), p["velocity"] + kick / p["mass"][:, None], rtol=1e-12,
+                               atol=1e-14)
+    np.testing.assert_allclose(np.asarray(parallel.fluid.p), np.asarray(fl.p), rtol=1e-12)
+
+
+def test_parallel_scheme_lag_error_is_small():
+    """The lag error against the serial run: 3.3e-4 of the small cloud's mean velocity after 0.2 s
+    (measured); the test allows 6e-4."""
     cfg = f64("small-cloud")
     serial, _ = partitioned(cfg, pt.InProcess(pt.OwnDem), n_steps=100)
     parallel, _ = partitioned(cfg, pt.InProcess(pt.OwnDem), "parallel", n_steps=100)
     vs, vp = (float(np.asarray(s.velocity)[:, 2].mean()) for s in (serial, parallel))
-    assert vs != vp
-    assert vp == pytest.approx(vs, rel=0.01)
+    assert 1e-7 < abs(vp / vs - 1) < LAG_TOLERANCE
+
+
+def test_parallel_over_zeromq_is_the_parallel_run_in_process():
+    cfg = f64("single-sphere")
+    here, _ = partitioned(cfg, pt.InProcess(pt.OwnDem), "parallel", n_steps=30)
+    there, _ = partitioned(cfg, transport.spawn("own", timeout=120.0), "parallel", n_steps=30)
+    assert_same_run(here, there)
 
 
 # ---------------------------------------------------------------------------
@@ -94,6 +133,36 @@ def test_hello_of_another_protocol_or_units_is_refused():
         messages.check_hello(dict(protocol=pt.PROTOCOL, units="cgs"), "DEM")
 
 
+def test_a_second_hello_is_refused():
+    endpoint = transport.Endpoint(pt.OwnDem)
+    hello = messages.hello(config=io.config_json(cases.get("single-sphere")), dt=0.005)
+    assert endpoint.handle(*hello)[0] == "hello"
+    kind, fields, _ = endpoint.handle(*hello)
+    assert kind == "error" and "second hello" in fields["message"]
+
+
+def test_a_dem_sending_the_wrong_count_is_refused():
+    class Short(pt.OwnDem):
+        def particles(self):
+            t, arrays = super().particles()
+            return t, {k: v[:-1] for k, v in arrays.items()}
+
+    with pytest.raises(pt.PartitionError, match=r"position of shape \(149, 3\), not \(150, 3\)"):
+        pt.Coupled(f64("small-cloud"), pt.InProcess(Short))
+
+
+def test_a_dem_child_that_exits_is_named_with_its_code():
+    link = transport.spawn("own", timeout=120.0)
+    try:
+        link.start(dict(config=io.config_json(f64("single-sphere")), dt=0.005))
+        link.process.kill()
+        link.process.wait()
+        with pytest.raises(pt.PartitionError, match=r"DEM process at ipc://.* exited \(code -9\)"):
+            link.particles()
+    finally:
+        link.close()
+
+
 def test_a_dem_on_another_clock_is_refused():
     class Late(pt.OwnDem):
         def particles(self):
@@ -123,26 +192,34 @@ def test_dem_serve_refuses_a_bad_hello_then_stops_when_the_fluid_goes_quiet(tmp_
 
 
 def test_killed_dem_process_stops_the_fluid_with_a_message_and_a_readable_file(tmp_path):
+    import re
+    import threading
+
     address = f"ipc://{tmp_path}/dem"
     out = tmp_path / "run.h5"
     server = subprocess.Popen([sys.executable, "-m", "cfddem_jax.cli", "dem-serve", "--bind", address],
                               stderr=subprocess.DEVNULL)
     fluid = subprocess.Popen([sys.executable, "-m", "cfddem_jax.cli", "run", "single-sphere", "--dem-connect", address,
-                              "--dem-timeout", "5", "--t-end", "50", "--out", str(out), "--quiet"],
+                              "--dem-timeout", "5", "--t-end", "50", "--out", str(out)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    err = []
+    reader = threading.Thread(target=lambda: err.extend(iter(lambda: fluid.stderr.read(1), "")), daemon=True)
+    reader.start()
     try:
-        deadline = time.monotonic() + 180
-        while not out.exists() and time.monotonic() < deadline and fluid.poll() is None:
+        # Past the first output interval (both sides compiled): the progress bar has counted steps.
+        deadline = time.monotonic() + 300
+        while not re.search(r"\s[1-9]\d*/\d+", "".join(err)) and time.monotonic() < deadline:
+            assert fluid.poll() is None, "".join(err)
             time.sleep(0.2)
-        time.sleep(5.0)  # intervals are running
-        assert fluid.poll() is None, fluid.stderr.read()
         server.kill()
         killed = time.monotonic()
-        _, err = fluid.communicate(timeout=60)
-        assert fluid.returncode == 1
+        fluid.wait(timeout=60)
+        reader.join(timeout=10)
+        text = "".join(err)
+        assert fluid.returncode == 1, text
         assert time.monotonic() - killed < 5 + 15
-        assert f"DEM process at {address}" in err and "within 5 s" in err
-        assert "Traceback" not in err
+        assert f"DEM process at {address}" in text and "within 5 s" in text
+        assert "Traceback" not in text
         data = io.read(str(out))
         assert len(data["time"]) >= 2 and np.all(np.isfinite(data["particles/position"]))
     finally:
@@ -173,6 +250,8 @@ def test_cli_partitioned_run_writes_the_summary_with_its_timing(tmp_path, capsys
     (["--dem", "bogus"], "--dem bogus: own or liggghts[:IN_FILE]"),
     (["--dem", "own", "--dem-process", "--dem-connect", "tcp://127.0.0.1:1"], "give one of them"),
     (["--dem", "own", "--dem-timeout", "0"], "--dem-timeout 0.0: must be > 0"),
+    (["--dem", "own", "--dem-connect", "tcp://127.0.0.1:1"], "leave out --dem"),
+    (["--dem-connect", "nonsense"], "cannot reach a DEM at 'nonsense'"),
     (["--set", "coupling.scheme=staggered"], "coupling.scheme = 'staggered': must be one of monolithic, serial, parallel"),
     (["--set", "coupling.scheme=parallel", "--set", "coupling.two_way=false"], "couples moving particles both ways"),
 ])

@@ -65,16 +65,56 @@ def test_liggghts_small_cloud_mean_velocity_within_5_percent():
     assert final.position.shape == (150, 3)
 
 
-def test_liggghts_own_input_file_brings_its_particles(tmp_path):
-    """A user's input file replaces the written one; its particles are the run's."""
+def _two_spheres(tmp_path, cfg, ids=(1, 2), extra=()):
+    """A user's input file with two spheres under ids ``ids`` (the first at x = 0.03 m)."""
     from cfddem_jax.partitioned import liggghts
 
-    cfg = cases.get("single-sphere")
     data = tmp_path / "two.data"
     liggghts.write_data(str(data), cfg, np.array([[0.03, 0.04, 0.2], [0.05, 0.04, 0.25]]), np.zeros((2, 3)),
-                        np.array([0.001, 0.001]))
-    lines = liggghts.input_commands(cfg, str(data))
-    (tmp_path / "in.two").write_text("\n".join(lines) + "\n")
-    final, _ = partitioned(cfg, pt.InProcess(pt.dem_factory(f"liggghts:{tmp_path / 'in.two'}")), n_steps=10)
-    assert final.particles.position.shape == (2, 3)
-    assert np.all(np.asarray(final.velocity)[:, 2] < 0)
+                        np.array([0.001, 0.0008]))
+    lines = data.read_text().split("\n")
+    for i, line in enumerate(lines):  # the Atoms and Velocities rows: seven words, the id first
+        words = line.split()
+        if len(words) == 7:
+            lines[i] = " ".join([str(ids[int(words[0]) - 1])] + words[1:])
+    data.write_text("\n".join(lines))
+    commands = liggghts.input_commands(cfg, str(data)) + list(extra)
+    path = tmp_path / "in.two"
+    path.write_text("\n".join(commands) + "\n")
+    return path
+
+
+def test_liggghts_own_input_file_brings_its_particles_in_id_order(tmp_path):
+    """A user's input file replaces the written one: its particles are the run's, reported by id
+    whatever LIGGGHTS' own storage order (ids swapped, atom sorting on)."""
+    cfg = cases.get("single-sphere")
+    runs = {}
+    for ids, sort in (((1, 2), "sort 0 0"), ((2, 1), "sort 1 0.001")):
+        path = _two_spheres(tmp_path, cfg, ids)
+        path.write_text(path.read_text().replace("sort 0 0", sort))
+        runs[ids], _ = partitioned(cfg, pt.InProcess(pt.dem_factory(f"liggghts:{path}")), n_steps=20)
+    a, b = runs[(1, 2)], runs[(2, 1)]
+    assert a.position.shape == (2, 3)
+    np.testing.assert_allclose(np.asarray(b.position)[::-1], np.asarray(a.position), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(b.particles.radius), [0.0008, 0.001])
+    # The bigger sphere falls faster (Re ~ 10: v_t grows with r), so the ids followed their spheres.
+    va, vb = np.asarray(a.velocity)[:, 2]
+    assert va < vb < 0
+
+
+def test_liggghts_input_in_other_units_is_refused(tmp_path):
+    cfg = cases.get("single-sphere")
+    path = _two_spheres(tmp_path, cfg)
+    path.write_text(path.read_text().replace("units si", "units cgs"))
+    with pytest.raises(pt.PartitionError, match="units 'LIGGGHTS units cgs'"):
+        partitioned(cfg, pt.InProcess(pt.dem_factory(f"liggghts:{path}")), n_steps=1)
+
+
+def test_liggghts_error_in_a_child_process_is_reported_with_its_line(tmp_path):
+    """LIGGGHTS ends its process on an error: in a child, the fluid side says so with LIGGGHTS' line."""
+    from cfddem_jax.partitioned import transport
+
+    cfg = cases.get("single-sphere")
+    path = _two_spheres(tmp_path, cfg, extra=["fix broken all nonexistent/style"])
+    with pytest.raises(pt.PartitionError, match=r"exited \(code \d+\) during the hello: ERROR"):
+        pt.Coupled(cfg, transport.spawn(f"liggghts:{path}", timeout=60.0))

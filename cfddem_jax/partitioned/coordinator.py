@@ -29,6 +29,8 @@ import numpy as np
 
 from .. import fluid, io
 from .. import step as _step
+from ..config import with_updates
+from ..setup import init, static_of
 from ..dem import ParticleState
 from ..drag import sphere_volume
 from .messages import FORCING, PartitionError
@@ -54,13 +56,20 @@ def _voidage(s, position, radius):
 
 @dataclasses.dataclass
 class Timing:
-    """Wall seconds of a partitioned run: ``fluid`` (this side computing), ``wait`` (waiting for the
-    DEM beyond the fluid's own work), ``exchange`` (building, sending and unpacking messages)."""
+    """Wall seconds of a partitioned run's intervals: ``fluid`` (this side computing), ``wait``
+    (waiting for the DEM's answer beyond the fluid's own work), ``exchange`` (building and sending
+    the forcing), ``dem`` (the DEM's own compute, as it reports it). ``transfer`` is what the wait
+    held beyond the DEM's compute: the messages' way there and back (serial scheme)."""
 
     fluid: float = 0.0
     wait: float = 0.0
     exchange: float = 0.0
+    dem: float = 0.0
     intervals: int = 0
+
+    @property
+    def transfer(self) -> float:
+        return max(self.wait - self.dem, 0.0)
 
 
 class Coupled:
@@ -73,14 +82,22 @@ class Coupled:
     """
 
     def __init__(self, cfg, link, scheme=None):
-        from ..setup import init, static_of
-
-        self.cfg, self.link = cfg, link
         self.scheme = scheme or (cfg.coupling.scheme if cfg.coupling.scheme != "monolithic" else "serial")
         if self.scheme not in ("serial", "parallel"):
             raise PartitionError(f"scheme {self.scheme!r}: serial or parallel")
+        cfg = with_updates(cfg, {"coupling.scheme": self.scheme})  # validated: what a partitioned run needs
+        self.cfg, self.link = cfg, link
+        try:
+            self._start()
+        except BaseException:
+            link.close()  # a DEM child that refused, or a DEM that sent nonsense, is not left running
+            raise
+
+    def _start(self):
+        cfg, link = self.cfg, self.link
         self.static = static_of(cfg)
         state0, self.params = init(cfg)
+        self.diagnostics = state0.diagnostics
         self.dtype = state0.fluid.p.dtype
         self.timing = Timing()
         self.remote = link.start(dict(config=io.config_json(cfg), dt=self.static.dt))
@@ -88,6 +105,7 @@ class Coupled:
         if abs(dt_dem * self.static.substeps - self.static.dt) > 1e-9 * self.static.dt:
             raise PartitionError(f"the DEM steps {dt_dem:g} s, but time.dt / coupling.substeps = "
                                  f"{self.static.dt_dem:g} s: make them equal")
+        self.count = int(self.remote.get("count", -1))
         t, p = link.particles()
         self._p = self._particles(p, t, 0)
         # The voidage of the DEM's particles (a user's LIGGGHTS input brings its own).
@@ -96,7 +114,6 @@ class Coupled:
         self.steps = 0
         self.kick = np.zeros_like(self._p["velocity"])
         self.previous = None  # (x^{k-1}, impulse of interval k-1): what the parallel fluid steps with
-        self.diagnostics = state0.diagnostics
         self.state = self._state()
 
     # -- what arrives from the DEM
@@ -105,9 +122,19 @@ class Coupled:
         expected = steps * self.static.dt
         if abs(t - expected) > 1e-9 * max(self.static.dt, abs(expected)):
             raise PartitionError(f"the DEM's clock reads t = {t:.9g} s where the fluid is at {expected:.9g} s")
-        p = {k: np.asarray(arrays[k], self.dtype) for k in ("position", "velocity", "radius", "mass", "impulse")}
-        if p["position"].ndim != 2 or p["position"].shape[1] != 3:
-            raise PartitionError(f"the DEM sent positions of shape {p['position'].shape}, not (N, 3)")
+        shapes = dict(position=(self.count, 3), velocity=(self.count, 3), radius=(self.count,), mass=(self.count,),
+                      impulse=(self.count, 3))
+        p = {}
+        for key, shape in shapes.items():
+            if key not in arrays:
+                raise PartitionError(f"the DEM sent no {key}")
+            p[key] = np.asarray(arrays[key], self.dtype)
+            if p[key].shape != shape:
+                raise PartitionError(f"the DEM sent {key} of shape {p[key].shape}, not {shape} for the {self.count} "
+                                     "particles of its hello")
+            if not np.all(np.isfinite(p[key])):
+                raise PartitionError(f"the DEM sent a non-finite {key} by t = {t:.6g} s; reduce time.dt or raise "
+                                     "coupling.substeps")
         return p
 
     def _state(self):
@@ -170,6 +197,7 @@ class Coupled:
             fl, clamped, kick = self._fluid_step(p["position"], new["position"], new["radius"], new["impulse"])
             t4 = _time.perf_counter()
         self.fl, self.kick, self._p = fl, kick, new
+        tm.dem += float(arrays.get("dem_s", 0.0))
         self.steps += 1
         tm.exchange += (t1 - t0) + (t2 - t1)
         if self.scheme == "parallel":
@@ -212,7 +240,7 @@ class Coupled:
         self.close()
 
 
-def link_for(dem: str, process: bool = False, connect=None, timeout: float = 60.0):
+def link_for(dem: str, process: bool = False, connect=None, timeout: float = 120.0):
     """The link to the DEM named ``dem`` (``own``, ``liggghts``, ``liggghts:IN_FILE``): in this
     process, in a child process (``process``) or at the address of a running ``cfddem dem-serve``
     (``connect``)."""
@@ -222,11 +250,11 @@ def link_for(dem: str, process: bool = False, connect=None, timeout: float = 60.
         return transport.ZmqLink(connect, timeout=timeout)
     if process:
         return transport.spawn(dem, timeout)
-    return transport.InProcess(dem_factory(dem), timeout=max(timeout, 600.0))
+    return transport.InProcess(dem_factory(dem), timeout=timeout)
 
 
-def dem_factory(dem: str):
-    """``cfg -> DEM side`` for ``own`` or ``liggghts[:IN_FILE]``."""
+def dem_factory(dem: str, log=None):
+    """``cfg -> DEM side`` for ``own`` or ``liggghts[:IN_FILE]`` (``log``: where LIGGGHTS writes its log)."""
     name, _, path = dem.partition(":")
     if name == "own" and not path:
         from .dem_side import OwnDem
@@ -235,5 +263,5 @@ def dem_factory(dem: str):
     if name == "liggghts":
         from .liggghts import LiggghtsDem
 
-        return lambda cfg: LiggghtsDem(cfg, input_file=path or None)
+        return lambda cfg: LiggghtsDem(cfg, input_file=path or None, log=log)
     raise PartitionError(f"--dem {dem}: own or liggghts[:IN_FILE]")

@@ -147,26 +147,46 @@ def input_commands(cfg, data_path):
     return lines + ["fix integrate all nve/sphere"]
 
 
+def _units_of(path) -> str:
+    """``"SI"`` for an input whose ``units`` command is ``si``; otherwise the style it names (or
+    "none given"), which the fluid side refuses."""
+    style = None
+    with open(path) as f:
+        for line in f:
+            words = line.split("#", 1)[0].split()
+            if len(words) >= 2 and words[0] == "units":
+                style = words[1]
+    return "SI" if style == "si" else f"LIGGGHTS units {style or 'none given'}"
+
+
 class LiggghtsDem:
     """LIGGGHTS driven through ``libliggghts`` for the validated configuration ``cfg``, from the
     input :func:`input_commands` writes for it or from ``input_file``."""
 
-    def __init__(self, cfg, input_file=None):
-        from ..setup import initial_particles
-
+    def __init__(self, cfg, input_file=None, log=None):
         self.lib = lib = _library()
         self.cfg = cfg
         self._tmp = tempfile.TemporaryDirectory(prefix="cfddem-liggghts-")
-        log = os.path.join(self._tmp.name, "log.liggghts")
+        # The log outlives the run only where LIGGGHTS ends the process on an error (then it holds why).
+        log = log or os.path.join(self._tmp.name, "log.liggghts")
         args = [b"liggghts", b"-log", log.encode(), b"-screen", b"none"]
         argv = (ctypes.c_char_p * len(args))(*args)
         self.handle = ctypes.c_void_p()
-        with _stdout_to(log + ".open"):  # the library's start-up warnings (style table) go to a file
+        # The library prints warnings of its own (its style table) past -screen none: to a file.
+        with _stdout_to(log + ".stdout"):
             lib.lammps_open_no_mpi(len(args), argv, ctypes.byref(self.handle))
+            self._setup(cfg, input_file, log)
+
+    def _setup(self, cfg, input_file, log):
+        from ..setup import initial_particles
+
+        self.log = log
+        self.units = "SI"
         if input_file is not None:
             if not os.path.isfile(input_file):
                 raise PartitionError(f"--dem liggghts:{input_file}: no such input file")
             self.name = f"LIGGGHTS 3.8 ({os.path.basename(input_file)})"
+            self.units = _units_of(input_file)
             self._file(input_file)
         else:
             self.name = "LIGGGHTS 3.8"
@@ -187,7 +207,12 @@ class LiggghtsDem:
             self._command(line)
         self.count = self.lib.lammps_get_natoms(self.handle)
         self.start_step = self._global("ntimestep", ctypes.c_int64)
+        if self.start_step % self.substeps:
+            # fix ave/atom averages over the steps ending at multiples of the substep count.
+            raise PartitionError(f"{self.name}: its step count starts at {self.start_step}, not a multiple of "
+                                 f"coupling.substeps = {self.substeps} (reset_timestep 0 in the input)")
         self.impulse = np.zeros((self.count, 3))
+        self._order()  # refuse ids that are not 1..N before anything runs
 
     # -- the library
 
@@ -230,6 +255,8 @@ class LiggghtsDem:
         ids = np.ctypeslib.as_array(ctypes.cast(ptr, ctypes.POINTER(ctypes.c_int)), shape=(self._nlocal(),)).copy()
         if len(ids) != self.count:
             raise PartitionError(f"LIGGGHTS holds {len(ids)} of the {self.count} particles: some left the box")
+        if ids.min() != 1 or ids.max() != self.count or len(np.unique(ids)) != self.count:
+            raise PartitionError(f"LIGGGHTS' atom ids are not 1..{self.count}: number the particles 1..N")
         order = np.empty(self.count, int)
         order[ids - 1] = np.arange(self.count)
         return order
@@ -241,7 +268,8 @@ class LiggghtsDem:
         return (self._global("ntimestep", ctypes.c_int64) - self.start_step) * self.dt_dem
 
     def hello(self) -> dict:
-        return dict(name=self.name, count=int(self.count), dt_dem=float(self.dt_dem), time=self.time)
+        return dict(name=self.name, count=int(self.count), dt_dem=float(self.dt_dem), time=self.time, units=self.units,
+                    log=self.log)
 
     def particles(self):
         o = self._order()

@@ -38,7 +38,8 @@ class PartitionError(RuntimeError):
 
 
 def hello(**fields) -> Tuple[str, Dict, Dict]:
-    return "hello", dict(protocol=PROTOCOL, units=UNITS, **fields), {}
+    """A ``hello`` message; ``fields`` may claim other ``units`` (a DEM whose input is not SI)."""
+    return "hello", {"protocol": PROTOCOL, "units": UNITS, **fields}, {}
 
 
 def check_hello(fields: Dict, side: str) -> None:

@@ -7,26 +7,31 @@ The fluid side holds a link (:class:`InProcess` or :class:`ZmqLink`) with
 * ``start(hello_fields) -> dict``: the handshake (the DEM's ``hello`` fields);
 * ``particles() -> (time, arrays)``;
 * ``submit(to_time, forcing) -> Pending``: the DEM starts the interval; ``Pending.wait()``
-  returns ``(time, arrays)`` when it is done, so the fluid may compute meanwhile (the parallel
-  scheme);
+  returns ``(time, arrays)`` when it is done (``arrays["dem_s"]``: the DEM's own seconds on it),
+  so the fluid may compute meanwhile (the parallel scheme);
 * ``close()``.
 
 Every wait has a timeout (s): a DEM that dies or stops answering becomes a
 :class:`~cfddem_jax.partitioned.messages.PartitionError` naming it, and a DEM process whose fluid
-stops asking exits with one too (:func:`serve`).
+stops asking exits with one too (:func:`serve`). The hello and the first interval, which start
+the DEM and compile both sides, wait at least :data:`STARTUP` seconds.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import os
+import queue
+import shutil
 import subprocess
 import sys
+import threading
 import time
 from typing import Callable, Optional
 
 from . import messages
 from .messages import PartitionError
+
+STARTUP = 300.0  # s: the least a link waits for the hello and the first interval (imports, compilation)
 
 
 class Endpoint:
@@ -44,6 +49,8 @@ class Endpoint:
 
     def _handle(self, kind, fields, arrays):
         if kind == "hello":
+            if self.dem is not None:
+                raise PartitionError("a second hello: this DEM already serves a run")
             messages.check_hello(fields, "fluid side")
             from ..config import from_dict, validate
             import json
@@ -59,8 +66,9 @@ class Endpoint:
             missing = [k for k in messages.FORCING if k not in arrays]
             if missing:
                 raise PartitionError(f"advance without {', '.join(missing)}")
+            t0 = time.perf_counter()
             t, out = self.dem.advance(float(fields["to_time"]), arrays)
-            return "particles", dict(time=t), out
+            return "particles", dict(time=t, dem_s=time.perf_counter() - t0), out
         if kind == "close":
             self.dem.close()
             return "closed", {}, {}
@@ -74,9 +82,11 @@ def _one_line(err) -> str:
 
 def _answer(kind, fields, arrays, side):
     if kind == "error":
-        raise PartitionError(f"the {side} refused: {fields.get('message', '?')}")
+        raise PartitionError(f"the {side} failed: {fields.get('message', '?')}")
     if kind != "particles":
         raise PartitionError(f"the {side} answered {kind!r} where particles were expected")
+    if "dem_s" in fields:  # the DEM's own compute time of the interval (s), for the timing split
+        arrays = dict(arrays, dem_s=fields["dem_s"])
     return float(fields["time"]), arrays
 
 
@@ -89,44 +99,64 @@ class Pending:
 
 
 class InProcess:
-    """The DEM in this process; an interval runs on a worker thread (XLA and LIGGGHTS release the
-    GIL), so the parallel scheme's two halves overlap."""
+    """The DEM in this process. Every call runs on one worker thread (a daemon: a DEM that hangs
+    cannot hold the process at exit); XLA and LIGGGHTS release the GIL, so the parallel scheme's two
+    halves overlap. ``timeout`` (s) bounds each wait."""
 
     side = "DEM (in-process)"
 
-    def __init__(self, make_dem: Callable, timeout: float = 600.0):
+    def __init__(self, make_dem: Callable, timeout: float = 60.0):
         self.endpoint = Endpoint(make_dem)
         self.timeout = timeout
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dem")
+        self._jobs = queue.Queue()
+        self._hung = False
+        self._answered = 0  # intervals answered: the timeout applies from the second on
+        threading.Thread(target=self._work, name="cfddem-dem", daemon=True).start()
 
-    def _call(self, kind, fields, arrays):
-        return self.endpoint.handle(kind, fields, arrays)
+    def _work(self):
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            call, box, done = job
+            box.append(self.endpoint.handle(*call))
+            done.set()
+
+    def _submit(self, kind, fields, arrays, what):
+        box, done = [], threading.Event()
+        self._jobs.put(((kind, fields, arrays), box, done))
+        timeout = self.timeout if self._answered >= 1 else max(self.timeout, STARTUP)
+
+        def wait():
+            if not done.wait(timeout):
+                self._hung = True
+                raise PartitionError(f"the {self.side} did not finish {what} within {timeout:g} s")
+            self._answered += kind == "advance"
+            return box[0]
+
+        return wait
 
     def start(self, hello_fields):
-        kind, fields, _ = self._call(*messages.hello(**hello_fields))
+        kind, fields, _ = self._submit(*messages.hello(**hello_fields), "the hello")()
         if kind == "error":
-            raise PartitionError(f"the {self.side} refused: {fields['message']}")
+            raise PartitionError(f"the {self.side} refused the hello: {fields['message']}")
         messages.check_hello(fields, self.side)
         return fields
 
     def particles(self):
-        return _answer(*self._call("state", {}, {}), self.side)
+        return _answer(*self._submit("state", {}, {}, "a state request")(), self.side)
 
     def submit(self, to_time, forcing):
-        future = self._pool.submit(self._call, "advance", dict(to_time=to_time), forcing)
-
-        def wait():
-            try:
-                return _answer(*future.result(timeout=self.timeout), self.side)
-            except concurrent.futures.TimeoutError:
-                raise PartitionError(f"the {self.side} did not finish an interval within {self.timeout:g} s") from None
-
-        return Pending(wait)
+        wait = self._submit("advance", dict(to_time=to_time), forcing, f"the interval to t = {to_time:.6g} s")
+        return Pending(lambda: _answer(*wait(), self.side))
 
     def close(self):
-        if self.endpoint.dem is not None:
-            self._call("close", {}, {})
-        self._pool.shutdown(wait=False)
+        if not self._hung and self.endpoint.dem is not None:
+            try:
+                self._submit("close", {}, {}, "closing")()
+            except PartitionError:
+                pass
+        self._jobs.put(None)
 
 
 class ZmqLink:
@@ -134,38 +164,52 @@ class ZmqLink:
     ZeroMQ REQ socket; ``process``: the DEM process if this side started it (its exit is then
     reported with its code)."""
 
-    def __init__(self, address: str, timeout: float = 60.0, process: Optional[subprocess.Popen] = None):
+    def __init__(self, address: str, timeout: float = 60.0, process: Optional[subprocess.Popen] = None,
+                 folder: Optional[str] = None):
         zmq = _zmq()
+        self._folder = folder  # the ipc socket's folder, removed on close
         self.address, self.timeout, self.process = address, timeout, process
         self.side = f"DEM process at {address}"
         self._ctx = zmq.Context.instance()
         self._sock = self._ctx.socket(zmq.REQ)
         self._sock.setsockopt(zmq.LINGER, 0)
-        self._sock.connect(address)
+        # After a timeout the socket may send again (close), and a late answer is not taken for the next.
+        self._sock.setsockopt(zmq.REQ_RELAXED, 1)
+        self._sock.setsockopt(zmq.REQ_CORRELATE, 1)
+        try:
+            self._sock.connect(address)
+        except zmq.ZMQError as err:
+            self._sock.close(0)
+            raise PartitionError(f"cannot reach a DEM at {address!r}: {err} (tcp://HOST:PORT or ipc://PATH)") from None
+        self.log = None  # the DEM's log file, if its hello names one
+        self._started = False  # an interval was asked for
 
     def _send(self, kind, fields, arrays):
         self._sock.send_multipart(messages.encode(kind, fields, arrays), copy=False)
 
-    def _recv(self, what):
+    def _recv(self, what, startup=False):
         zmq = _zmq()
-        deadline = time.monotonic() + self.timeout
+        timeout = max(self.timeout, STARTUP) if startup else self.timeout
+        deadline = time.monotonic() + timeout
         while True:
             if self._sock.poll(200, zmq.POLLIN):
                 return messages.decode(self._sock.recv_multipart())
             if self.process is not None and self.process.poll() is not None:
-                raise PartitionError(f"the {self.side} exited (code {self.process.returncode}) during {what}")
+                raise PartitionError(f"the {self.side} exited (code {self.process.returncode}) during {what}"
+                                     + _last_error(self.log))
             if time.monotonic() > deadline:
-                raise PartitionError(f"the {self.side} did not answer {what} within {self.timeout:g} s")
+                raise PartitionError(f"the {self.side} did not answer {what} within {timeout:g} s")
 
-    def _call(self, kind, fields, arrays, what):
+    def _call(self, kind, fields, arrays, what, startup=False):
         self._send(kind, fields, arrays)
-        return self._recv(what)
+        return self._recv(what, startup)
 
     def start(self, hello_fields):
-        kind, fields, _ = self._call(*messages.hello(**hello_fields), "the hello")
+        kind, fields, _ = self._call(*messages.hello(**hello_fields), "the hello", startup=True)
         if kind == "error":
-            raise PartitionError(f"the {self.side} refused: {fields.get('message', '?')}")
+            raise PartitionError(f"the {self.side} refused the hello: {fields.get('message', '?')}")
         messages.check_hello(fields, self.side)
+        self.log = fields.get("log") or self.log
         return fields
 
     def particles(self):
@@ -173,7 +217,12 @@ class ZmqLink:
 
     def submit(self, to_time, forcing):
         self._send("advance", dict(to_time=to_time), forcing)
-        return Pending(lambda: _answer(*self._recv(f"the interval to t = {to_time:.6g} s"), self.side))
+        first, self._started = not self._started, True
+
+        def wait():
+            return _answer(*self._recv(f"the interval to t = {to_time:.6g} s", startup=first), self.side)
+
+        return Pending(wait)
 
     def close(self):
         try:
@@ -188,17 +237,30 @@ class ZmqLink:
                 self.process.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 self.process.kill()
+        if self._folder is not None:
+            shutil.rmtree(self._folder, ignore_errors=True)
+
+
+def _last_error(log) -> str:
+    """``": ERROR ..."``, the last error line of the DEM's log file (LIGGGHTS writes one before it
+    exits), or ``""``."""
+    try:
+        with open(log) as f:
+            lines = [line.strip() for line in f if line.startswith("ERROR")]
+    except (OSError, TypeError):
+        return ""
+    return f": {lines[-1]}" if lines else ""
 
 
 def _zmq():
     try:
         import zmq
     except ImportError:
-        raise PartitionError("a DEM in another process needs pyzmq: pip install 'cfddem-jax[partitioned]'") from None
+        raise PartitionError("a DEM in another process needs pyzmq: pip install pyzmq") from None
     return zmq
 
 
-def serve(make_dem: Callable, address: str, timeout: float = 60.0, log=sys.stderr) -> int:
+def serve(make_dem: Callable, address: str, timeout: float = 60.0, log=sys.stderr, quiet: bool = False) -> int:
     """Answer one fluid side at ``address`` (bound) until it closes; 0 on a clean close, 1 when the
     fluid stops asking for ``timeout`` s after the hello (the message names it)."""
     zmq = _zmq()
@@ -206,7 +268,8 @@ def serve(make_dem: Callable, address: str, timeout: float = 60.0, log=sys.stder
     sock = ctx.socket(zmq.REP)
     sock.setsockopt(zmq.LINGER, 0)
     sock.bind(address)
-    print(f"cfddem dem-serve: listening at {address}", file=log, flush=True)
+    if not quiet:
+        print(f"cfddem dem-serve: listening at {address}", file=log, flush=True)
     endpoint = Endpoint(make_dem)
     started = False
     try:
@@ -233,11 +296,16 @@ def serve(make_dem: Callable, address: str, timeout: float = 60.0, log=sys.stder
 def spawn(dem: str, timeout: float, address: Optional[str] = None):
     """Start ``cfddem dem-serve`` for ``dem`` (``own``, ``liggghts[:FILE]``) as a child process and
     return a :class:`ZmqLink` to it (``address``: default a fresh ``ipc://`` path)."""
-    if address is None:
-        import tempfile
+    import tempfile
 
-        address = "ipc://" + os.path.join(tempfile.mkdtemp(prefix="cfddem-dem-"), "socket")
+    folder = None
+    if address is None:
+        folder = tempfile.mkdtemp(prefix="cfddem-dem-")
+        address = "ipc://" + os.path.join(folder, "socket")
+    log = os.path.join(folder or tempfile.gettempdir(), "dem.log")
     cmd = [sys.executable, "-m", "cfddem_jax.cli", "dem-serve", "--bind", address, "--dem", dem,
-           "--timeout", f"{timeout:g}"]
+           "--timeout", f"{timeout:g}", "--quiet", "--log", log]
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
-    return ZmqLink(address, timeout=timeout, process=proc)
+    link = ZmqLink(address, timeout=timeout, process=proc, folder=folder)
+    link.log = log
+    return link
