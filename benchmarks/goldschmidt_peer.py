@@ -28,9 +28,12 @@ inflow, the face average of eps u, and rescales ``domain.inlet_velocity`` (a tra
 recompilation). ``centroid`` bins particle volume into the cell holding each centre
 (``coupling.kernel = centroid``), the voidage DPMFoam's drag sees. ``substeps-24`` resolves each
 contact twice as finely, ``no-kick`` gives the particles the pressure gradient one fluid step old
-(``coupling.pressure_kick = false``). ``perturbed-N`` moves each centre of the tutorial's exactly
+(``coupling.pressure_kick = false``). ``liggghts`` runs our fluid with LIGGGHTS 3.8 as the DEM
+(``cfddem_jax.partitioned``, serial scheme): the same Hertz law in another code. ``perturbed-N`` moves each centre of the tutorial's exactly
 regular lattice by up to 1 µm (random, seed N): the spread of those runs is the problem's own
-sensitivity, the band a peer's result can be judged against.
+sensitivity, the band a peer's result can be judged against; ``--peer-perturbed N`` runs DPMFoam
+on the lattice of perturbed-N too (the same displacements), to see whether the peer is as
+sensitive to it.
 
 The JSON's ``runs`` feed ``cfddem validate --peer FILE`` (``cfddem_jax.peer``), which adds the
 comparison to the validation report without rerunning it.
@@ -43,7 +46,8 @@ set, and ``blockMesh`` and ``DPMFoam`` run there. On the 2-core development mach
 7 for substeps-24, compilation included); loaded machines take up to twice that.
 
     python benchmarks/goldschmidt_peer.py [--time 0.1] [--every 100] [--write-interval 0.01]
-        [--variants configured,face-velocity,centroid,substeps-24,no-kick,perturbed-1,...] [--skip-peer | --peer-json FILE | --peer-from DIR]
+        [--variants configured,face-velocity,centroid,substeps-24,no-kick,perturbed-1,...,liggghts]
+        [--skip-peer | --peer-json FILE | --peer-from DIR] [--peer-perturbed SEEDS]
         [--peer-dir DIR] [--merge FILE] [--out goldschmidt_peer.json] [--plot goldschmidt_peer.png] [--force]
     python benchmarks/goldschmidt_peer.py --from-json goldschmidt_peer.json --plot goldschmidt_peer.png
 """
@@ -267,7 +271,7 @@ SETUP = ("24,750 glass spheres (d = 2.5 mm, rho 2526 kg/m^3) on the tutorial's l
          "step.")
 PERTURBATION = 1.0e-6  # m: each centre moved by up to this in each direction (0.04% of d), seed N
 VARIANTS = ("configured", "face-velocity", "centroid", "substeps-24", "no-kick",
-            "perturbed-1", "perturbed-2", "perturbed-3")
+            "perturbed-1", "perturbed-2", "perturbed-3", "liggghts")
 UPDATES = {"centroid": {"coupling.kernel": "centroid"}, "substeps-24": {"coupling.substeps": 24},
            "no-kick": {"coupling.pressure_kick": False}}
 
@@ -295,6 +299,12 @@ def run_ours(t_end, every, write_every, variant):
             cfg = cd.with_updates(cfg, UPDATES[part])
     state, params = cd.init(cfg)
     step = cd.make_step(cfg)
+    coupled = None
+    if "liggghts" in parts:
+        # Our fluid with LIGGGHTS as the DEM (partitioned, serial): the same Hertz law, another code.
+        from cfddem_jax import partitioned as pt
+
+        coupled = pt.Coupled(cfg, pt.InProcess(pt.dem_factory("liggghts"), timeout=600.0))
     eps0 = np.asarray(state.fluid.eps)  # (x, y, z)
     n = int(state.position.shape[0])
     nominal = float(cfg.domain.inlet_velocity)
@@ -321,7 +331,10 @@ def run_ours(t_end, every, write_every, variant):
             params = cd.with_params(params, {"domain.inlet_velocity": u_in})
         t0 = time.perf_counter()
         sub = k // 10 if k % 10 == 0 else k
-        state, saved = cd.rollout(step, state, params, n_steps=k, save_every=sub)
+        if coupled is not None:
+            state, saved = coupled.rollout(k, sub)
+        else:
+            state, saved = cd.rollout(step, state, params, n_steps=k, save_every=sub)
         jax.block_until_ready(state.position)
         p_saved = np.asarray(saved.p)  # (frames, x, y, z)
         drops = [inlet_drop(np.moveaxis(q, 2, 0), float(params.domain.outlet_pressure)) for q in p_saved]
@@ -343,6 +356,8 @@ def run_ours(t_end, every, write_every, variant):
         print(f"  ours ({variant}) t = {t:.4f} s  vz = {series[-1]['vz']:+.5f}  "
               f"inlet superficial = {held:.3f} m/s", file=sys.stderr, flush=True)
     wall = time.perf_counter() - t_start
+    if coupled is not None:
+        coupled.close()
     cd.check(state, cfg)
     return dict(code=f"cfddem-jax ({variant})", wall_s=wall, first_block_s=compile_s, fluid_steps=n_steps,
                 substeps=cfg.coupling.substeps, kernel=cfg.coupling.kernel, simulated_s=t_end, particles=n,
@@ -401,8 +416,8 @@ def main(argv=None):
                     help="our runs, any of: configured (as goldschmidt_config; always run), face-velocity (inflow "
                          "held at 1.875 m/s times the inlet cells' voidage), centroid (cell-binned voidage), "
                          "substeps-24 (twice the DEM substeps), no-kick (coupling.pressure_kick = false), "
-                         "perturbed-N (each centre moved by up to 1 µm, random seed N); join two with + "
-                         "(perturbed-1+substeps-24)")
+                         "perturbed-N (each centre moved by up to 1 µm, random seed N), liggghts (LIGGGHTS as "
+                         "the DEM); join two with + (perturbed-1+substeps-24)")
     ap.add_argument("--merge", metavar="FILE", help="start from the runs of an earlier --out file (its DPMFoam run "
                                                     "too, unless a peer option is given) and run only --variants")
     ap.add_argument("--skip-peer", action="store_true")

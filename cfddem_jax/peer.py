@@ -154,6 +154,10 @@ def _section(result: dict) -> Section:
     if len(perturbed) >= 2:
         rows.append(_row(f"mean particle v_z at t = {t:g} s (m/s), ours on {len(perturbed)} perturbed lattices "
                          "(their mean)", sum(perturbed) / len(perturbed), at(peer["series"], t, "vz")))
+    peer_perturbed = peer_perturbed_ends(runs, t)
+    if perturbed and peer_perturbed:
+        rows.append(_row(f"mean particle v_z at t = {t:g} s (m/s), ours and DPMFoam on perturbed lattices (means)",
+                         sum(perturbed) / len(perturbed), sum(peer_perturbed) / len(peer_perturbed)))
     t_end = ours["frames"][-1]["t"]
     for key, what in (("h90", "bed height, 90th percentile of centres"), ("z_mean", "mean centre height")):
         a, b = at(ours["frames"], t_end, key), at(peer["frames"], t_end, key)
@@ -220,6 +224,12 @@ def _notes(result: dict, shares: dict) -> List[str]:
 def perturbed_ends(runs: Dict[str, dict], t: float) -> List[float]:
     """Mean v_z at ``t`` of each perturbed-lattice variant alone (``ours-perturbed-N``, not combined)."""
     vals = (at(r["series"], t, "vz") for n, r in runs.items() if n.startswith("ours-perturbed-") and "+" not in n)
+    return [v for v in vals if v is not None]
+
+
+def peer_perturbed_ends(runs: Dict[str, dict], t: float) -> List[float]:
+    """Mean v_z at ``t`` of DPMFoam on perturbed lattices (runs ``DPMFoam-perturbed-N``)."""
+    vals = (at(r["series"], t, "vz") for n, r in runs.items() if n.startswith("DPMFoam-perturbed-"))
     return [v for v in vals if v is not None]
 
 
@@ -321,6 +331,42 @@ def _explanation(result: dict, shares: dict) -> str:
                "So the compaction phase is sensitive to the start itself, and DPMFoam's ")
             + f"{c_end:+.4f} lies " + ("inside their spread." if lo <= c_end <= hi else
                                      f"{_pct(lo if c_end < lo else hi, c_end)} beyond them."))
+    lattice_ours = False  # the exact lattice's special case is ours alone (DPMFoam is not sensitive to it)
+    peer_pert = peer_perturbed_ends(runs, t_end)
+    if peer_pert and c_end:
+        d = sum(peer_pert) / len(peer_pert)
+        moved_peer = abs(d / c_end - 1)
+        text = (f"**DPMFoam on a perturbed lattice.** DPMFoam run from {len(peer_pert)} perturbed lattice"
+                f"{'s' if len(peer_pert) > 1 else ''} (the same displacements as ours) ends at {d:+.4f} m/s at "
+                f"{t_end:g} s, {moved_peer:.1%} from its exact lattice ({c_end:+.4f})")
+        if spread is not None:
+            mid = 0.5 * (spread[0] + spread[1])
+            ours_moved = abs(mid / b_end - 1)
+            lattice_ours = moved_peer < ours_moved / 3
+            text += (f", where ours moves {ours_moved:.1%}. On perturbed lattices both, the difference is "
+                     f"{_pct(mid, d)} (ours {mid:+.4f}). "
+                     + ("So the exact lattice's sensitivity is mostly our code's, not the problem's, and the "
+                        "difference between the codes is not the lattice." if lattice_ours else
+                        "Both codes are sensitive to the lattice."))
+        parts.append(text + ("" if spread is not None else "."))
+    for name in ("ours-perturbed-1+liggghts", "ours-liggghts"):
+        lig = runs.get(name)
+        base = runs.get("ours-perturbed-1" if "perturbed" in name else "ours-configured")
+        if lig is not None and base is not None:
+            a, b = at(lig["series"], t_end, "vz"), at(base["series"], t_end, "vz")
+            ref = (sum(peer_pert) / len(peer_pert)) if peer_pert and "perturbed" in name else c_end
+            if None not in (a, b, ref):
+                near_ours = abs(a - b) < abs(a - ref)
+                parts.append(
+                    f"**Another DEM.** Our fluid with LIGGGHTS 3.8 as the DEM (*{name}*: the partitioned "
+                    "coupling, serial scheme, the same Hertz law in another code) ends at "
+                    f"{a:+.4f} m/s at {t_end:g} s, against {b:+.4f} with our DEM on the same lattice "
+                    f"({_pct(a, b)}) and {ref:+.4f} for DPMFoam ({_pct(a, ref)}). "
+                    + ("So the contact implementation is not the cause: the difference lies in what the two "
+                       "DEMs share here, the Hertz law and our fluid, or in DPMFoam's own DEM (its "
+                       "spring-slider-dashpot, its rebound walls, three collision subcycles per fluid step)."
+                       if near_ours else "So our DEM's implementation accounts for much of the difference."))
+            break
     # Convergence in the substep count: on a perturbed lattice where that pair was run (the exact
     # lattice's collapse hangs on round-off, which the substep count changes).
     pair = ("ours-perturbed-1+substeps-24", "ours-perturbed-1")
@@ -364,6 +410,12 @@ def _explanation(result: dict, shares: dict) -> str:
                      "That has to be understood before the contact models (DPMFoam's spring-slider-dashpot "
                      "with a rebound patch model at the walls, our Hertz contact) or the formulations can be "
                      "blamed.")
+        elif spread is not None and lattice_ours:
+            text += (" DPMFoam's end lies beyond our perturbed lattices too, and DPMFoam on a perturbed lattice "
+                     "stays near its exact one: the lattice's symmetry explains only our own exact-lattice run. "
+                     "The candidates left are the contact models (DPMFoam's spring-slider-dashpot with a "
+                     "rebound patch model at the walls, our Hertz contact) and the formulations during the "
+                     "compaction; neither was isolated.")
         elif spread is not None:
             text += (" DPMFoam's end lies beyond our perturbed lattices too, so the exact lattice's symmetry "
                      "explains only part of it. The candidates left are the contact models (DPMFoam's "
@@ -391,7 +443,9 @@ def plot(result: dict, path: str) -> str:
               "ours-face-velocity": dict(color="tab:red"), "ours-centroid": dict(color="tab:green"),
               "ours-substeps-24": dict(color="tab:purple", ls="--"), "ours-no-kick": dict(color="tab:orange", ls=":", lw=1)}
     for name, run in result["runs"].items():
-        st = styles.get(name, dict(color="0.55", lw=0.8) if name.startswith("ours-perturbed") else {})
+        st = styles.get(name, dict(color="tab:brown") if "liggghts" in name else
+                        dict(color="k", ls="--", lw=1.2) if name.startswith("DPMFoam-perturbed") else
+                        dict(color="0.55", lw=0.8) if name.startswith("ours-perturbed") else {})
         s = run["series"]
         axes[0].plot([0.0] + [r["t"] for r in s], [0.0] + [r["vz"] for r in s], label=name, **st)
         m = [r for r in s if r.get("dp_mean") is not None]

@@ -134,3 +134,28 @@ def test_perturbed_spread_judges_the_peer_end():
         assert "**The problem's own sensitivity.**" in text and "special case" not in text
         assert ("**What remains.**" in text) == inside and ("**What is not explained.**" in text) != inside
     assert peer.perturbed_spread(_result()["runs"], 0.1) is None
+
+
+def test_peer_on_a_perturbed_lattice_and_another_dem_are_judged_from_their_numbers():
+    # Ours 0.6 g carried on the exact lattice, 0.5 g on perturbed ones (v = -0.4905 at 0.1 s: they
+    # move 25%); DPMFoam at 0.4 g on both lattices (-0.5886): the lattice is ours alone. Our fluid
+    # with LIGGGHTS on perturbed-1 at 0.49 g (-0.4807) is 2% from our DEM and 18.3% from DPMFoam.
+    result = _result(ours_share=0.6, peer_share=0.4)
+    runs = result["runs"]
+    runs["ours-perturbed-1"] = _run(0.5, 505.0)
+    runs["ours-perturbed-2"] = _run(0.5, 505.0)
+    runs["DPMFoam-perturbed-1"] = _run(0.4, 405.0)
+    runs["ours-perturbed-1+liggghts"] = _run(0.51, 505.0)
+    text = peer._explanation(result, {n: peer.weight_shares(r, 1000.0, 5.0) for n, r in runs.items()})
+    assert "ends at -0.5886 m/s at 0.1 s, 0.0% from its exact lattice (-0.5886), where ours moves 25.0%" in text
+    assert "the difference between the codes is not the lattice" in text
+    assert "ends at -0.4807 m/s at 0.1 s, against -0.4905 with our DEM on the same lattice (2.0%)" in text
+    assert "(18.3%). So the contact implementation is not the cause" in text
+    assert "DPMFoam on a perturbed lattice stays near its exact one" in text
+    rows = {r.quantity: r for r in peer._section(result).rows}
+    both = rows["mean particle v_z at t = 0.1 s (m/s), ours and DPMFoam on perturbed lattices (means)"]
+    assert both.simulated == pytest.approx(-0.5 * G * 0.1) and both.reference == pytest.approx(-0.6 * G * 0.1)
+    # A LIGGGHTS run nearer DPMFoam than our DEM says so instead.
+    runs["ours-perturbed-1+liggghts"] = _run(0.41, 505.0)
+    text = peer._explanation(result, {n: peer.weight_shares(r, 1000.0, 5.0) for n, r in runs.items()})
+    assert "So our DEM's implementation accounts for much of the difference." in text
