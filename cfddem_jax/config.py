@@ -616,9 +616,9 @@ def validate(cfg: Config) -> Config:
         raise ConfigError("coupling.pressure_kick", k.pressure_kick, "must be true or false")
     _choice("coupling.scheme", k.scheme, SCHEMES)
     if k.scheme != "monolithic" and not (k.two_way and k.fluid_forces and not cfg.particles.fixed):
-        raise ConfigError("coupling.scheme", k.scheme, "a partitioned run couples moving particles both ways: "
-                          "needs coupling.two_way = true, coupling.fluid_forces = true and particles.fixed = "
-                          "false (or scheme = monolithic)")
+        raise ConfigError("coupling.scheme", k.scheme, "a partitioned run (coupling.scheme serial or parallel, "
+                          "which --dem implies) couples moving particles both ways: needs coupling.two_way = true, "
+                          "coupling.fluid_forces = true and particles.fixed = false (or scheme = monolithic)")
 
     t = cfg.time
     _positive("time.dt", t.dt, "s")

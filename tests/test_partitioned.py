@@ -218,7 +218,7 @@ def test_killed_dem_process_stops_the_fluid_with_a_message_and_a_readable_file(t
         text = "".join(err)
         assert fluid.returncode == 1, text
         assert time.monotonic() - killed < 5 + 15
-        assert f"DEM process at {address}" in text and "within 5 s" in text
+        assert f"the DEM at {address} did not answer" in text and "within 5 s" in text
         assert "Traceback" not in text
         data = io.read(str(out))
         assert len(data["time"]) >= 2 and np.all(np.isfinite(data["particles/position"]))

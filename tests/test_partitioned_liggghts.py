@@ -118,3 +118,18 @@ def test_liggghts_error_in_a_child_process_is_reported_with_its_line(tmp_path):
     path = _two_spheres(tmp_path, cfg, extra=["fix broken all nonexistent/style"])
     with pytest.raises(pt.PartitionError, match=r"exited \(code \d+\) during the hello: ERROR"):
         pt.Coupled(cfg, transport.spawn(f"liggghts:{path}", timeout=60.0))
+
+
+def test_liggghts_error_in_process_still_says_one_line(tmp_path):
+    """In this process LIGGGHTS' exit ends the run; an exit handler still names the cause."""
+    import subprocess
+    import sys
+
+    cfg = cases.get("single-sphere")
+    path = _two_spheres(tmp_path, cfg, extra=["fix broken all nonexistent/style"])
+    p = subprocess.run([sys.executable, "-m", "cfddem_jax.cli", "run", "single-sphere", "--dem", f"liggghts:{path}",
+                        "--out", str(tmp_path / "x.h5"), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert p.returncode != 0
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "LIGGGHTS ended the process" in lines[0] and "ERROR" in lines[0], p.stderr
+    assert "--dem-process" in lines[0]

@@ -40,6 +40,32 @@ import numpy as np
 from .messages import PartitionError
 
 FIXES = ("cfd_force", "cfd_beta", "cfd_u")
+_BUSY = {}  # id(instance) -> its log, while a library call runs: LIGGGHTS may end the process in it
+_EXIT_HOOK = []
+
+
+def _on_exit_message():
+    """Register (once) a C exit handler that, when LIGGGHTS ends the process inside one of our calls
+    (it exits on an error), prints one line with its ERROR line: Python's own exit handlers do not
+    run then. glibc only (``on_exit``); elsewhere nothing is printed."""
+    if _EXIT_HOOK:
+        return
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        hook = ctypes.CFUNCTYPE(None, ctypes.c_int, ctypes.c_void_p)(_said_goodbye)
+        libc.on_exit(hook, None)
+    except (OSError, AttributeError):
+        return
+    _EXIT_HOOK.append(hook)  # kept alive: the C library holds the pointer
+
+
+def _said_goodbye(code, _arg):
+    for log in list(_BUSY.values()):
+        from .transport import _last_error
+
+        sys.stderr.write(f"cfddem: error: LIGGGHTS ended the process (status {code}){_last_error(log)} (its log: "
+                         f"{log}); run with --dem-process to keep this side running and get the message\n")
+        sys.stderr.flush()
 
 
 def _library():
@@ -165,6 +191,7 @@ class LiggghtsDem:
 
     def __init__(self, cfg, input_file=None, log=None):
         self.lib = lib = _library()
+        _on_exit_message()
         self.cfg = cfg
         self._tmp = tempfile.TemporaryDirectory(prefix="cfddem-liggghts-")
         # The log outlives the run only where LIGGGHTS ends the process on an error (then it holds why).
@@ -217,10 +244,18 @@ class LiggghtsDem:
     # -- the library
 
     def _command(self, line):
-        self.lib.lammps_command(self.handle, line.encode())
+        _BUSY[id(self)] = self.log
+        try:
+            self.lib.lammps_command(self.handle, line.encode())
+        finally:
+            _BUSY.pop(id(self), None)
 
     def _file(self, path):
-        self.lib.lammps_file(self.handle, path.encode())
+        _BUSY[id(self)] = self.log
+        try:
+            self.lib.lammps_file(self.handle, path.encode())
+        finally:
+            _BUSY.pop(id(self), None)
 
     def _global(self, name, ctype):
         ptr = self.lib.lammps_extract_global(self.handle, name.encode())

@@ -103,7 +103,7 @@ class InProcess:
     cannot hold the process at exit); XLA and LIGGGHTS release the GIL, so the parallel scheme's two
     halves overlap. ``timeout`` (s) bounds each wait."""
 
-    side = "DEM (in-process)"
+    side = "DEM (in this process)"
 
     def __init__(self, make_dem: Callable, timeout: float = 60.0):
         self.endpoint = Endpoint(make_dem)
@@ -139,7 +139,7 @@ class InProcess:
     def start(self, hello_fields):
         kind, fields, _ = self._submit(*messages.hello(**hello_fields), "the hello")()
         if kind == "error":
-            raise PartitionError(f"the {self.side} refused the hello: {fields['message']}")
+            raise PartitionError(f"the {self.side} could not start: {fields['message']}")
         messages.check_hello(fields, self.side)
         return fields
 
@@ -169,7 +169,7 @@ class ZmqLink:
         zmq = _zmq()
         self._folder = folder  # the ipc socket's folder, removed on close
         self.address, self.timeout, self.process = address, timeout, process
-        self.side = f"DEM process at {address}"
+        self.side = f"DEM process at {address}" if process is not None else f"DEM at {address}"
         self._ctx = zmq.Context.instance()
         self._sock = self._ctx.socket(zmq.REQ)
         self._sock.setsockopt(zmq.LINGER, 0)
@@ -207,7 +207,7 @@ class ZmqLink:
     def start(self, hello_fields):
         kind, fields, _ = self._call(*messages.hello(**hello_fields), "the hello", startup=True)
         if kind == "error":
-            raise PartitionError(f"the {self.side} refused the hello: {fields.get('message', '?')}")
+            raise PartitionError(f"the {self.side} could not start: {fields.get('message', '?')}")
         messages.check_hello(fields, self.side)
         self.log = fields.get("log") or self.log
         return fields
@@ -245,7 +245,7 @@ def _last_error(log) -> str:
     """``": ERROR ..."``, the last error line of the DEM's log file (LIGGGHTS writes one before it
     exits), or ``""``."""
     try:
-        with open(log) as f:
+        with open(log, errors="replace") as f:  # LIGGGHTS' log may hold bytes of no encoding
             lines = [line.strip() for line in f if line.startswith("ERROR")]
     except (OSError, TypeError):
         return ""
@@ -261,8 +261,9 @@ def _zmq():
 
 
 def serve(make_dem: Callable, address: str, timeout: float = 60.0, log=sys.stderr, quiet: bool = False) -> int:
-    """Answer one fluid side at ``address`` (bound) until it closes; 0 on a clean close, 1 when the
-    fluid stops asking for ``timeout`` s after the hello (the message names it)."""
+    """Answer one fluid side at ``address`` (bound) until it closes, then return: one run per
+    ``serve``. Waits for the hello as long as it takes; 0 on a clean close, 1 when the fluid stops
+    asking for ``timeout`` s after the hello (the message names it)."""
     zmq = _zmq()
     ctx = zmq.Context.instance()
     sock = ctx.socket(zmq.REP)
@@ -291,6 +292,11 @@ def serve(make_dem: Callable, address: str, timeout: float = 60.0, log=sys.stder
                 return 0
     finally:
         sock.close(0)
+        if address.startswith("ipc://"):  # the socket file, so that the address can serve again
+            try:
+                os.remove(address[len("ipc://"):])
+            except OSError:
+                pass
 
 
 def spawn(dem: str, timeout: float, address: Optional[str] = None):
@@ -302,10 +308,16 @@ def spawn(dem: str, timeout: float, address: Optional[str] = None):
     if address is None:
         folder = tempfile.mkdtemp(prefix="cfddem-dem-")
         address = "ipc://" + os.path.join(folder, "socket")
-    log = os.path.join(folder or tempfile.gettempdir(), "dem.log")
+    log = os.path.join(folder or tempfile.mkdtemp(prefix="cfddem-dem-"), "dem.log")
+    name, sep, path = dem.partition(":")
+    if path:
+        dem = f"{name}{sep}{os.path.abspath(path)}"  # the child starts elsewhere (below)
     cmd = [sys.executable, "-m", "cfddem_jax.cli", "dem-serve", "--bind", address, "--dem", dem,
            "--timeout", f"{timeout:g}", "--quiet", "--log", log]
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
+    # Started in this package's parent folder: ``-m`` puts the working folder first on the import
+    # path, where another checkout of cfddem_jax may lie.
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, cwd=os.path.dirname(here))
     link = ZmqLink(address, timeout=timeout, process=proc, folder=folder)
     link.log = log
     return link
