@@ -349,6 +349,7 @@ def _explanation(result: dict, shares: dict) -> str:
                         "difference between the codes is not the lattice." if lattice_ours else
                         "Both codes are sensitive to the lattice."))
         parts.append(text + ("" if spread is not None else "."))
+    dem_not_cause = False  # our fluid with LIGGGHTS ends near our own DEM, far from DPMFoam
     for name in ("ours-perturbed-1+liggghts", "ours-liggghts"):
         lig = runs.get(name)
         base = runs.get("ours-perturbed-1" if "perturbed" in name else "ours-configured")
@@ -356,7 +357,7 @@ def _explanation(result: dict, shares: dict) -> str:
             a, b = at(lig["series"], t_end, "vz"), at(base["series"], t_end, "vz")
             ref = (sum(peer_pert) / len(peer_pert)) if peer_pert and "perturbed" in name else c_end
             if None not in (a, b, ref):
-                near_ours = abs(a - b) < abs(a - ref)
+                near_ours = dem_not_cause = abs(a - b) < abs(a - ref)
                 parts.append(
                     f"**Another DEM.** Our fluid with LIGGGHTS 3.8 as the DEM (*{name}*: the partitioned "
                     "coupling, serial scheme, the same Hertz law in another code) ends at "
@@ -413,9 +414,14 @@ def _explanation(result: dict, shares: dict) -> str:
         elif spread is not None and lattice_ours:
             text += (" DPMFoam's end lies beyond our perturbed lattices too, and DPMFoam on a perturbed lattice "
                      "stays near its exact one: the lattice's symmetry explains only our own exact-lattice run. "
-                     "The candidates left are the contact models (DPMFoam's spring-slider-dashpot with a "
-                     "rebound patch model at the walls, our Hertz contact) and the formulations during the "
-                     "compaction; neither was isolated.")
+                     + ("LIGGGHTS as our DEM ends near ours, so the DEM's implementation is not the cause either. "
+                        "The candidates left are DPMFoam's own DEM (its spring-slider-dashpot, its rebound walls, "
+                        "its collision subcycles) against the Hertz law both our DEMs use, and the formulations "
+                        "during the compaction (DPMFoam's model B, our model A); neither was isolated."
+                        if dem_not_cause else
+                        "The candidates left are the contact models (DPMFoam's spring-slider-dashpot with a "
+                        "rebound patch model at the walls, our Hertz contact) and the formulations during the "
+                        "compaction; neither was isolated."))
         elif spread is not None:
             text += (" DPMFoam's end lies beyond our perturbed lattices too, so the exact lattice's symmetry "
                      "explains only part of it. The candidates left are the contact models (DPMFoam's "

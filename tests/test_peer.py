@@ -152,6 +152,7 @@ def test_peer_on_a_perturbed_lattice_and_another_dem_are_judged_from_their_numbe
     assert "ends at -0.4807 m/s at 0.1 s, against -0.4905 with our DEM on the same lattice (2.0%)" in text
     assert "(18.3%). So the contact implementation is not the cause" in text
     assert "DPMFoam on a perturbed lattice stays near its exact one" in text
+    assert "LIGGGHTS as our DEM ends near ours, so the DEM's implementation is not the cause either" in text
     rows = {r.quantity: r for r in peer._section(result).rows}
     both = rows["mean particle v_z at t = 0.1 s (m/s), ours and DPMFoam on perturbed lattices (means)"]
     assert both.simulated == pytest.approx(-0.5 * G * 0.1) and both.reference == pytest.approx(-0.6 * G * 0.1)
