@@ -244,16 +244,15 @@ class LiggghtsDem:
     # -- the library
 
     def _command(self, line):
-        _BUSY[id(self)] = self.log
-        try:
-            self.lib.lammps_command(self.handle, line.encode())
-        finally:
-            _BUSY.pop(id(self), None)
+        self._library_call(self.lib.lammps_command, line)
 
     def _file(self, path):
-        _BUSY[id(self)] = self.log
+        self._library_call(self.lib.lammps_file, path)
+
+    def _library_call(self, fn, text):
+        _BUSY[id(self)] = self.log  # LIGGGHTS may end the process in here: _said_goodbye says why
         try:
-            self.lib.lammps_file(self.handle, path.encode())
+            fn(self.handle, text.encode())
         finally:
             _BUSY.pop(id(self), None)
 
