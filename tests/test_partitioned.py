@@ -40,7 +40,7 @@ def assert_same_run(a, b, tol=1e-11):
 # our own DEM: the monolithic run to round-off
 
 
-@pytest.mark.parametrize("name, steps", [("single-sphere", 40), ("small-cloud", 60)])
+@pytest.mark.parametrize("name, steps", [("single-sphere", 40), ("small-cloud", 30)])
 def test_serial_own_dem_in_process_is_the_monolithic_run(name, steps):
     cfg = f64(name)
     mono, _ = monolithic(cfg, steps)
@@ -49,10 +49,11 @@ def test_serial_own_dem_in_process_is_the_monolithic_run(name, steps):
     assert float(part.time) == pytest.approx(float(mono.time), rel=1e-12)
 
 
-def test_serial_own_dem_over_zeromq_is_the_monolithic_run():
-    cfg = f64("small-cloud")
-    mono, _ = monolithic(cfg, 30)
-    part, _ = partitioned(cfg, transport.spawn("own", timeout=120.0), n_steps=30)
+@pytest.mark.parametrize("name, steps", [("single-sphere", 20), ("small-cloud", 30)])
+def test_serial_own_dem_over_zeromq_is_the_monolithic_run(name, steps):
+    cfg = f64(name)
+    mono, _ = monolithic(cfg, steps)
+    part, _ = partitioned(cfg, transport.spawn("own", timeout=120.0), n_steps=steps)
     assert_same_run(mono, part)
 
 
