@@ -237,18 +237,13 @@ def _partitioned(args, cfg):
     if not args.dem_timeout > 0:
         raise _UsageError(f"--dem-timeout {args.dem_timeout}: must be > 0 seconds")
     from .partitioned import Coupled, link_for
-
     from .partitioned.transport import STARTUP
 
     if args.dem_connect and not args.quiet:
         print(f"cfddem: connecting to the DEM at {args.dem_connect} (cfddem dem-serve --bind ... there); the start "
               f"waits up to {max(args.dem_timeout, STARTUP):g} s", file=sys.stderr)
     link = link_for(args.dem or "own", process=args.dem_process, connect=args.dem_connect, timeout=args.dem_timeout)
-    try:
-        return Coupled(cfg, link)
-    except BaseException:
-        link.close()
-        raise
+    return Coupled(cfg, link)  # which closes the link if it cannot start
 
 
 def cmd_run(args) -> int:

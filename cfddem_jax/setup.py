@@ -379,13 +379,17 @@ def init(cfg: Config, capacity: Optional[int] = None, static: Optional[Static] =
     params = params_of(cfg, dtype)
     fl, ps = _fields_and_forces(static, ps, nbrs, initial_velocity(cfg, dtype), hydrostatic_pressure(cfg, dtype),
                                 params)
-    diag = Diagnostics(max_cfl=jnp.zeros((), dtype), eps_clamped=jnp.zeros((), jnp.int32),
+    state = State(fluid=fl, particles=ps, neighbors=nbrs, time=jnp.zeros((), dtype), steps=jnp.zeros((), jnp.int32),
+                  diagnostics=initial_diagnostics(cfg, dtype))
+    return state, params
+
+
+def initial_diagnostics(cfg: Config, dtype) -> Diagnostics:
+    """No check tripped yet, with the configuration's limits."""
+    return Diagnostics(max_cfl=jnp.zeros((), dtype), eps_clamped=jnp.zeros((), jnp.int32),
                        nonfinite=jnp.zeros((), bool), escaped=jnp.zeros((), bool), overflow=jnp.zeros((), bool),
                        cfl_max=float(cfg.fluid.cfl_max), eps_floor=float(cfg.coupling.eps_floor),
                        on_eps_floor=cfg.coupling.on_eps_floor, spacing=tuple(float(h) for h in cfg.domain.spacing))
-    state = State(fluid=fl, particles=ps, neighbors=nbrs, time=jnp.zeros((), dtype), steps=jnp.zeros((), jnp.int32),
-                  diagnostics=diag)
-    return state, params
 
 
 # ---------------------------------------------------------------------------

@@ -165,6 +165,10 @@ class Static:
         """The imposed mean pressure gradient dp/L along periodic z (Pa/m)."""
         return params.domain.pressure_difference / self.length_z
 
+    def drive_vector(self, params: Params, dtype):
+        """The imposed dp/L as a vector along z (Pa/m): the force per particle volume it drives with."""
+        return jnp.stack([0.0, 0.0, self.drive(params)]).astype(dtype)
+
     def fluid_gravity(self, params: Params):
         """Body force per mass on the fluid: gravity plus the imposed dp/L / rho_f along z (m/s^2)."""
         return params.gravity + jnp.stack([0.0, 0.0, self.drive(params) / params.fluid.rho]).astype(
@@ -223,8 +227,7 @@ def forcing(s: Static, params: Params, fl: FluidState, st0, velocity, radius, ki
     """The fluid's :class:`Forcing` on particles of kernel ``st0`` (at x^k) moving at ``velocity``."""
     fp, dp = params.fluid, params.domain
     u_p, eps_p, grad_p = s.samples(fl, st0, dp.outlet_pressure)
-    drive = jnp.stack([0.0, 0.0, s.drive(params)]).astype(u_p.dtype)
-    force = sphere_volume(radius)[:, None] * (drive - grad_p)
+    force = sphere_volume(radius)[:, None] * (s.drive_vector(params, u_p.dtype) - grad_p)
     beta = params.drag.coefficient(u_p - velocity, eps_p, radius, fp.rho, fp.mu)
     return Forcing(u=u_p, eps=eps_p, force=force, beta=beta,
                    kick=jnp.zeros_like(force) if kick is None else kick)
@@ -236,7 +239,7 @@ def particles_interval(s: Static, params: Params, ps: ParticleState, nbrs, fc: O
     ``ps`` carries its mass (:func:`with_mass`); returns ``(ps, nbrs, drag impulse (N, 3) N s)``."""
     fp = params.fluid
     if fc is None:
-        drive = jnp.stack([0.0, 0.0, s.drive(params)]).astype(ps.velocity.dtype)
+        drive = s.drive_vector(params, ps.velocity.dtype)
         constant = ps.mass[:, None] * params.gravity + sphere_volume(ps.radius)[:, None] * drive
         u_p = jnp.zeros_like(ps.velocity)
 

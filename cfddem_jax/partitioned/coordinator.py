@@ -30,9 +30,10 @@ import numpy as np
 from .. import fluid, io
 from .. import step as _step
 from ..config import with_updates
-from ..setup import init, static_of
+from .. import setup
 from ..dem import ParticleState
 from ..drag import sphere_volume
+from ..fluid import FluidState
 from .messages import FORCING, PartitionError
 
 
@@ -82,23 +83,24 @@ class Coupled:
     """
 
     def __init__(self, cfg, link, scheme=None):
-        self.scheme = scheme or (cfg.coupling.scheme if cfg.coupling.scheme != "monolithic" else "serial")
-        if self.scheme not in ("serial", "parallel"):
-            raise PartitionError(f"scheme {self.scheme!r}: serial or parallel")
-        cfg = with_updates(cfg, {"coupling.scheme": self.scheme})  # validated: what a partitioned run needs
-        self.cfg, self.link = cfg, link
+        self.link = link
         try:
-            self._start()
+            self._start(cfg, scheme)
         except BaseException:
             link.close()  # a DEM child that refused, or a DEM that sent nonsense, is not left running
             raise
 
-    def _start(self):
-        cfg, link = self.cfg, self.link
-        self.static = static_of(cfg)
-        state0, self.params = init(cfg)
-        self.diagnostics = state0.diagnostics
-        self.dtype = state0.fluid.p.dtype
+    def _start(self, cfg, scheme):
+        self.scheme = scheme or (cfg.coupling.scheme if cfg.coupling.scheme != "monolithic" else "serial")
+        if self.scheme not in ("serial", "parallel"):
+            raise PartitionError(f"scheme {self.scheme!r}: serial or parallel")
+        self.cfg = cfg = with_updates(cfg, {"coupling.scheme": self.scheme})  # validated for a partitioned run
+        link = self.link
+        # This side holds the fluid only: the particles are the DEM's, so none are built here.
+        self.static = setup.static_of(cfg)
+        self.dtype = setup.dtype_of(cfg)
+        self.params = setup.params_of(cfg, self.dtype)
+        self.diagnostics = setup.initial_diagnostics(cfg, self.dtype)
         self.timing = Timing()
         self.remote = link.start(dict(config=io.config_json(cfg), dt=self.static.dt))
         dt_dem = float(self.remote.get("dt_dem", 0.0))
@@ -108,9 +110,9 @@ class Coupled:
         self.count = int(self.remote.get("count", -1))
         t, p = link.particles()
         self._p = self._particles(p, t, 0)
-        # The voidage of the DEM's particles (a user's LIGGGHTS input brings its own).
-        self.fl = dataclasses.replace(state0.fluid, eps=_voidage(self.static, jnp.asarray(self._p["position"]),
-                                                                 jnp.asarray(self._p["radius"])))
+        # The fluid at rest, with the voidage of the DEM's particles (a user's LIGGGHTS input brings its own).
+        self.fl = FluidState(u=setup.initial_velocity(cfg, self.dtype), p=setup.hydrostatic_pressure(cfg, self.dtype),
+                             eps=_voidage(self.static, jnp.asarray(self._p["position"]), jnp.asarray(self._p["radius"])))
         self.steps = 0
         self.kick = np.zeros_like(self._p["velocity"])
         self.previous = None  # (x^{k-1}, impulse of interval k-1): what the parallel fluid steps with
@@ -153,12 +155,11 @@ class Coupled:
 
     def _diagnose(self, clamped):
         d, s, fl = self.diagnostics, self.static, self.fl
-        x = jnp.asarray(self._p["position"])
         self.diagnostics = dataclasses.replace(
             d, max_cfl=jnp.maximum(d.max_cfl, fluid.cfl_number(s.layout, fl.u, s.dt).astype(self.dtype)),
             eps_clamped=d.eps_clamped + clamped,
-            nonfinite=d.nonfinite | _step.nonfinite(x, jnp.asarray(self._p["velocity"]), fl.p, *fl.u),
-            escaped=d.escaped | _step.escaped(s.box, x))
+            nonfinite=d.nonfinite | _step.nonfinite(fl.p, *fl.u),  # the particles' arrays: _particles
+            escaped=d.escaped | _step.escaped(s.box, jnp.asarray(self._p["position"])))
 
     # -- one interval
 
@@ -174,39 +175,29 @@ class Coupled:
         return fl, clamped, np.asarray(kick)
 
     def interval(self):
-        tm = self.timing
+        tm, p = self.timing, self._p
         t0 = _time.perf_counter()
-        p = self._p
-        forcing = self._forcing_of(self.fl, p)
-        to_time = (self.steps + 1) * self.static.dt
+        pending = self.link.submit((self.steps + 1) * self.static.dt, self._forcing_of(self.fl, p))
         t1 = _time.perf_counter()
-        pending = self.link.submit(to_time, forcing)
-        t2 = _time.perf_counter()
+        tm.exchange += t1 - t0
         if self.scheme == "parallel":
             x0, impulse = self.previous if self.previous is not None else (p["position"], np.zeros_like(p["impulse"]))
             fl, clamped, kick = self._fluid_step(x0, p["position"], p["radius"], impulse)
-            t3 = _time.perf_counter()
+            t2 = _time.perf_counter()
             t, arrays = pending.wait()
-            t4 = _time.perf_counter()
+            tm.fluid, tm.wait = tm.fluid + t2 - t1, tm.wait + _time.perf_counter() - t2
             new = self._particles(arrays, t, self.steps + 1)
             self.previous = (p["position"], new["impulse"])
         else:
             t, arrays = pending.wait()
-            t3 = _time.perf_counter()
+            t2 = _time.perf_counter()
             new = self._particles(arrays, t, self.steps + 1)
             fl, clamped, kick = self._fluid_step(p["position"], new["position"], new["radius"], new["impulse"])
-            t4 = _time.perf_counter()
+            tm.wait, tm.fluid = tm.wait + t2 - t1, tm.fluid + _time.perf_counter() - t2
         self.fl, self.kick, self._p = fl, kick, new
         tm.dem += float(arrays.get("dem_s", 0.0))
-        self.steps += 1
-        tm.exchange += (t1 - t0) + (t2 - t1)
-        if self.scheme == "parallel":
-            tm.fluid += t3 - t2
-            tm.wait += t4 - t3
-        else:
-            tm.wait += t3 - t2
-            tm.fluid += t4 - t3
         tm.intervals += 1
+        self.steps += 1
         self._diagnose(clamped)
 
     def advance(self, n: int):

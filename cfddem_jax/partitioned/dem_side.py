@@ -35,6 +35,13 @@ def _advance(s, ps, nbrs, fc, params):
     return _step.particles_interval(s, params, ps, nbrs, fc)
 
 
+def check_interval(name: str, time: float, to_time: float, dt: float) -> None:
+    """Refuse an ``advance`` that is not one coupling interval ``dt`` (s) on from ``time``."""
+    if abs(to_time - (time + dt)) > 1e-9 * max(dt, abs(to_time)):
+        raise PartitionError(f"{name}: asked to advance from t = {time:.9g} s to {to_time:.9g} s; it advances "
+                             f"one coupling interval of {dt:g} s at a time")
+
+
 def _arrays(ps, impulse):
     return dict(position=np.asarray(ps.position), velocity=np.asarray(ps.velocity), radius=np.asarray(ps.radius),
                 mass=np.asarray(ps.mass), impulse=np.asarray(impulse))
@@ -67,10 +74,7 @@ class OwnDem:
         return self.time, _arrays(self.ps, self.impulse)
 
     def advance(self, to_time: float, forcing: dict):
-        dt = self.static.dt
-        if abs(to_time - (self.time + dt)) > 1e-9 * max(dt, abs(to_time)):
-            raise PartitionError(f"{self.name}: asked to advance from t = {self.time:.9g} s to {to_time:.9g} s; "
-                                 f"it advances one coupling interval of {dt:g} s at a time")
+        check_interval(self.name, self.time, to_time, self.static.dt)
         dtype = self.ps.position.dtype
         fc = Forcing(**{k: jnp.asarray(forcing[k], dtype) for k in FORCING})
         ps, nbrs = self.ps, self.nbrs

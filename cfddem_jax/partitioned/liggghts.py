@@ -37,6 +37,7 @@ import tempfile
 
 import numpy as np
 
+from .dem_side import check_interval
 from .messages import PartitionError
 
 FIXES = ("cfd_force", "cfd_beta", "cfd_u")
@@ -313,9 +314,7 @@ class LiggghtsDem:
 
     def advance(self, to_time: float, forcing: dict):
         dt = self.substeps * self.dt_dem
-        if abs(to_time - (self.time + dt)) > 1e-9 * max(dt, abs(to_time)):
-            raise PartitionError(f"{self.name}: asked to advance from t = {self.time:.9g} s to {to_time:.9g} s; it "
-                                 f"advances one coupling interval of {dt:g} s at a time")
+        check_interval(self.name, self.time, to_time, dt)
         o = self._order()
         v = self._per_atom("v", 3)
         v[o] += np.asarray(forcing["kick"]) / self._per_atom("rmass", 0)[o][:, None]

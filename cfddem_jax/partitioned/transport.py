@@ -80,6 +80,14 @@ def _one_line(err) -> str:
     return f"{type(err).__name__}: {text[0] if text else ''}" if not isinstance(err, PartitionError) else text[0]
 
 
+def _hello_answer(kind, fields, arrays, side):
+    """The DEM's hello fields, checked (protocol, units); its error as a :class:`PartitionError`."""
+    if kind == "error":
+        raise PartitionError(f"the {side} could not start: {fields.get('message', '?')}")
+    messages.check_hello(fields, side)
+    return fields
+
+
 def _answer(kind, fields, arrays, side):
     if kind == "error":
         raise PartitionError(f"the {side} failed: {fields.get('message', '?')}")
@@ -137,11 +145,7 @@ class InProcess:
         return wait
 
     def start(self, hello_fields):
-        kind, fields, _ = self._submit(*messages.hello(**hello_fields), "the hello")()
-        if kind == "error":
-            raise PartitionError(f"the {self.side} could not start: {fields['message']}")
-        messages.check_hello(fields, self.side)
-        return fields
+        return _hello_answer(*self._submit(*messages.hello(**hello_fields), "the hello")(), self.side)
 
     def particles(self):
         return _answer(*self._submit("state", {}, {}, "a state request")(), self.side)
@@ -205,10 +209,7 @@ class ZmqLink:
         return self._recv(what, startup)
 
     def start(self, hello_fields):
-        kind, fields, _ = self._call(*messages.hello(**hello_fields), "the hello", startup=True)
-        if kind == "error":
-            raise PartitionError(f"the {self.side} could not start: {fields.get('message', '?')}")
-        messages.check_hello(fields, self.side)
+        fields = _hello_answer(*self._call(*messages.hello(**hello_fields), "the hello", startup=True), self.side)
         self.log = fields.get("log") or self.log
         return fields
 
