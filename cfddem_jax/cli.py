@@ -242,7 +242,15 @@ def _partitioned(args, cfg):
     if args.dem_connect and not args.quiet:
         print(f"cfddem: connecting to the DEM at {args.dem_connect} (cfddem dem-serve --bind ... there); the start "
               f"waits up to {max(args.dem_timeout, STARTUP):g} s", file=sys.stderr)
-    link = link_for(args.dem or "own", process=args.dem_process, connect=args.dem_connect, timeout=args.dem_timeout)
+    log = None
+    if (args.dem or "").startswith("liggghts") and not (args.dem_process or args.dem_connect):
+        # LIGGGHTS ends this process on an error (no message of ours then): its log says why.
+        log = os.path.abspath(cfg.output.path) + ".liggghts.log"
+        if not args.quiet:
+            print(f"cfddem: LIGGGHTS runs in this process and logs to {log} (--dem-process to keep its errors "
+                  "apart)", file=sys.stderr)
+    link = link_for(args.dem or "own", process=args.dem_process, connect=args.dem_connect, timeout=args.dem_timeout,
+                    log=log)
     return Coupled(cfg, link)  # which closes the link if it cannot start
 
 

@@ -120,16 +120,23 @@ def test_liggghts_error_in_a_child_process_is_reported_with_its_line(tmp_path):
         pt.Coupled(cfg, transport.spawn(f"liggghts:{path}", timeout=60.0))
 
 
-def test_liggghts_error_in_process_still_says_one_line(tmp_path):
-    """In this process LIGGGHTS' exit ends the run; an exit handler still names the cause."""
+def test_liggghts_error_in_process_leaves_its_log_beside_the_output(tmp_path):
+    """In this process LIGGGHTS' exit ends the run (no message of ours can follow it): the run says
+    where LIGGGHTS logs, and the log beside the output holds LIGGGHTS' ERROR line. A normal run's
+    process exits cleanly (status 0, no crash at exit)."""
     import subprocess
     import sys
 
     cfg = cases.get("single-sphere")
     path = _two_spheres(tmp_path, cfg, extra=["fix broken all nonexistent/style"])
+    out = tmp_path / "x.h5"
     p = subprocess.run([sys.executable, "-m", "cfddem_jax.cli", "run", "single-sphere", "--dem", f"liggghts:{path}",
-                        "--out", str(tmp_path / "x.h5"), "--quiet"], capture_output=True, text=True, timeout=300)
+                        "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert p.returncode != 0
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and "LIGGGHTS ended the process" in lines[0] and "ERROR" in lines[0], p.stderr
-    assert "--dem-process" in lines[0]
+    log = f"{out}.liggghts.log"
+    assert f"logs to {log}" in p.stderr and "Traceback" not in p.stderr
+    assert 'ERROR: Invalid fix style: "nonexistent/style"' in open(log, errors="replace").read()
+    good = subprocess.run([sys.executable, "-m", "cfddem_jax.cli", "run", "single-sphere", "--dem", "liggghts",
+                           "--t-end", "0.02", "--out", str(tmp_path / "ok.h5"), "--quiet"], capture_output=True,
+                          text=True, timeout=300)
+    assert good.returncode == 0, good.stderr

@@ -231,17 +231,17 @@ class Coupled:
         self.close()
 
 
-def link_for(dem: str, process: bool = False, connect=None, timeout: float = 120.0):
+def link_for(dem: str, process: bool = False, connect=None, timeout: float = 120.0, log=None):
     """The link to the DEM named ``dem`` (``own``, ``liggghts``, ``liggghts:IN_FILE``): in this
     process, in a child process (``process``) or at the address of a running ``cfddem dem-serve``
-    (``connect``)."""
+    (``connect``); ``log``: where LIGGGHTS in this process writes its log."""
     from . import transport
 
     if connect:
         return transport.ZmqLink(connect, timeout=timeout)
     if process:
         return transport.spawn(dem, timeout)
-    return transport.InProcess(dem_factory(dem), timeout=timeout)
+    return transport.InProcess(dem_factory(dem, log=log), timeout=timeout)
 
 
 def dem_factory(dem: str, log=None):

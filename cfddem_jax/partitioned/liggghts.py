@@ -41,32 +41,6 @@ from .dem_side import check_interval
 from .messages import PartitionError
 
 FIXES = ("cfd_force", "cfd_beta", "cfd_u")
-_BUSY = {}  # id(instance) -> its log, while a library call runs: LIGGGHTS may end the process in it
-_EXIT_HOOK = []
-
-
-def _on_exit_message():
-    """Register (once) a C exit handler that, when LIGGGHTS ends the process inside one of our calls
-    (it exits on an error), prints one line with its ERROR line: Python's own exit handlers do not
-    run then. glibc only (``on_exit``); elsewhere nothing is printed."""
-    if _EXIT_HOOK:
-        return
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        hook = ctypes.CFUNCTYPE(None, ctypes.c_int, ctypes.c_void_p)(_said_goodbye)
-        libc.on_exit(hook, None)
-    except (OSError, AttributeError):
-        return
-    _EXIT_HOOK.append(hook)  # kept alive: the C library holds the pointer
-
-
-def _said_goodbye(code, _arg):
-    for log in list(_BUSY.values()):
-        from .transport import _last_error
-
-        sys.stderr.write(f"cfddem: error: LIGGGHTS ended the process (status {code}){_last_error(log)} (its log: "
-                         f"{log}); run with --dem-process to keep this side running and get the message\n")
-        sys.stderr.flush()
 
 
 def _library():
@@ -192,7 +166,6 @@ class LiggghtsDem:
 
     def __init__(self, cfg, input_file=None, log=None):
         self.lib = lib = _library()
-        _on_exit_message()
         self.cfg = cfg
         self._tmp = tempfile.TemporaryDirectory(prefix="cfddem-liggghts-")
         # The log outlives the run only where LIGGGHTS ends the process on an error (then it holds why).
@@ -251,11 +224,7 @@ class LiggghtsDem:
         self._library_call(self.lib.lammps_file, path)
 
     def _library_call(self, fn, text):
-        _BUSY[id(self)] = self.log  # LIGGGHTS may end the process in here: _said_goodbye says why
-        try:
-            fn(self.handle, text.encode())
-        finally:
-            _BUSY.pop(id(self), None)
+        fn(self.handle, text.encode())  # LIGGGHTS ends the process on an error: its log says why
 
     def _global(self, name, ctype):
         ptr = self.lib.lammps_extract_global(self.handle, name.encode())
