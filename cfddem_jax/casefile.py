@@ -12,7 +12,7 @@ import dataclasses
 import re
 from typing import Dict, Tuple
 
-from .config import (ADVECTION_SCHEMES, CONTACT_MODELS, DRAG_COUPLINGS, DRAG_LAWS, FACE_KINDS, FORMULATIONS, KERNELS,
+from .config import (ADVECTION_SCHEMES, PRECONDITIONERS, CONTACT_MODELS, DRAG_COUPLINGS, DRAG_LAWS, FACE_KINDS, FORMULATIONS, KERNELS,
                      PRECISIONS, SCHEMES, SLIP_CONVENTIONS,
                      Config, ConfigError, keys, with_updates)
 
@@ -35,6 +35,7 @@ KEYS: Dict[str, Tuple[str, str]] = {
     "fluid.cfl_max": ("-", "(0, 1]"),
     "fluid.cg_tol": ("-", "(0, 0.01]"),
     "fluid.cg_maxiter": ("-", "integer >= 1"),
+    "fluid.preconditioner": ("-", " | ".join(PRECONDITIONERS)),
     "particles.count": ("-", "integer >= 0 (random, rsa packings)"),
     "particles.radius": ("m", "> 0, diameter < the smallest box side"),
     "particles.radius_range": ("m", "[r_min, r_max], 0 < r_min <= r_max; leave out for equal spheres"),

@@ -30,6 +30,7 @@ KERNELS = ("trilinear", "centroid")
 SCHEMES = ("monolithic", "serial", "parallel")
 FORMULATIONS = ("A", "B")
 ADVECTION_SCHEMES = ("upwind", "central")
+PRECONDITIONERS = ("multigrid", "jacobi")
 PRECISIONS = ("float32", "float64")
 BCC_MAX_SOLID_FRACTION = 0.68  # sqrt(3) pi / 8 = 0.6802 when neighbours touch
 RELAXED_MAX_SOLID_FRACTION = 0.6  # below random close packing (~0.64), where relaxation reaches zero overlap
@@ -96,6 +97,7 @@ class FluidConfig:
     cfl_max: float = 0.5
     cg_tol: float = 1.0e-6
     cg_maxiter: int = 400
+    preconditioner: str = "multigrid"
 
 
 @dataclass(frozen=True)
@@ -559,6 +561,7 @@ def validate(cfg: Config) -> Config:
     _in_range("fluid.cg_tol", f.cg_tol, 0.0, 1e-2, lo_open=True)
     if not isinstance(f.cg_maxiter, int) or f.cg_maxiter < 1:
         raise ConfigError("fluid.cg_maxiter", f.cg_maxiter, "must be an integer >= 1")
+    _choice("fluid.preconditioner", f.preconditioner, PRECONDITIONERS)
 
     p = cfg.particles
     if not isinstance(p.count, int) or isinstance(p.count, bool) or p.count < 0:
@@ -754,5 +757,6 @@ def reference_markdown() -> str:
     lines += ["", "Allowed values: boundary faces " + ", ".join(FACE_KINDS) + "; drag laws " + ", ".join(DRAG_LAWS)
               + "; slip conventions " + ", ".join(SLIP_CONVENTIONS) + "; contact models " + ", ".join(CONTACT_MODELS)
               + "; kernels " + ", ".join(KERNELS) + "; advection " + ", ".join(ADVECTION_SCHEMES)
+              + "; pressure preconditioners " + ", ".join(PRECONDITIONERS)
               + "; precision " + ", ".join(PRECISIONS) + ".", ""]
     return "\n".join(lines)

@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from . import multigrid
 from ._pytree import pytree_dataclass
 
 
@@ -337,32 +338,41 @@ def _poisson_operator(lay: Layout, eps_f):
     return op
 
 
-def _poisson_diagonal(lay: Layout, eps_f):
-    """Diagonal of div(eps grad .) (negative), for the Jacobi preconditioner."""
-    diag = 0.0
+def face_conductances(lay: Layout, eps_f):
+    """The projection's face conductances, eps_f / h^2 (1/m^2 per unit weight), on the faces of each
+    axis: 0 on wall and inlet faces (no gradient there), doubled on outlet faces (half a cell from
+    phi = 0). div(eps_f grad phi) = -L phi for the operator L of :mod:`cfddem_jax.multigrid`."""
+    out = []
     for d in range(3):
-        h2 = lay.spacing[d] ** 2
-        w = eps_f[d] / h2
+        w = eps_f[d] / lay.spacing[d] ** 2
         if not lay.periodic[d]:
             n = lay.shape[d]
             idx = jnp.arange(n + 1).reshape([-1 if a == d else 1 for a in range(3)])
-            lo_kind, hi_kind = lay.kinds[d]
-            # Wall/inlet faces carry no gradient; outlet faces sit half a cell from phi = 0.
-            lo_s = 2.0 if lo_kind == "outlet" else 0.0
-            hi_s = 2.0 if hi_kind == "outlet" else 0.0
+            lo_s, hi_s = (2.0 if kind == "outlet" else 0.0 for kind in lay.kinds[d])
             w = w * jnp.where(idx == 0, lo_s, jnp.where(idx == n, hi_s, 1.0)).astype(w.dtype)
-        lower = w if lay.periodic[d] else _lo(w, d)
-        upper = jnp.roll(w, -1, d) if lay.periodic[d] else _hi(w, d)
-        diag = diag - (lower + upper)
-    return diag
+        out.append(w)
+    return tuple(out)
 
 
-def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter):
-    """Solve div(eps_f grad phi) = rhs by Jacobi-preconditioned CG (phi = 0 on outlets)."""
+def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter, preconditioner="multigrid"):
+    """Solve div(eps_f grad phi) = rhs by preconditioned CG (phi = 0 on outlets).
+
+    ``preconditioner``: ``"jacobi"`` (the operator's diagonal) or ``"multigrid"`` (one V-cycle of
+    :mod:`cfddem_jax.multigrid`, fewer and dearer iterations)."""
     if not lay.has_outlet:
         rhs = rhs - jnp.mean(rhs)  # the all-Neumann problem is solvable for zero-mean rhs only
     op = _poisson_operator(lay, eps_f)
-    inv_diag = 1.0 / _poisson_diagonal(lay, eps_f)
+    conductances = face_conductances(lay, eps_f)
+    if preconditioner == "multigrid":
+        levels = multigrid.hierarchy(conductances, lay.shape, lay.periodic)
+
+        def precondition(r):
+            return multigrid.v_cycle(levels, r, lay.periodic)
+    else:
+        inv_diag = multigrid.inverse_diagonal(conductances, lay.shape, lay.periodic)
+
+        def precondition(r):
+            return inv_diag * r
 
     def positive(x):
         return -op(x)
@@ -375,7 +385,7 @@ def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter):
         scale = jnp.max(jnp.abs(b))
         scale = jnp.where(scale > 0, scale, 1.0)
         x, _ = jax.scipy.sparse.linalg.cg(matvec, b / scale, x0=jnp.zeros_like(b), tol=tol, maxiter=maxiter,
-                                          M=lambda r: inv_diag * r)
+                                          M=precondition)
         return x * scale
 
     phi = jax.lax.custom_linear_solve(positive, -rhs, solve=cg, symmetric=True)
@@ -404,7 +414,7 @@ def _boundary_momentum(lay: Layout, d, inner, eps_f_new, inlet_velocity):
 
 
 def advance(lay: Layout, state: FluidState, eps_new, force, dt, fp: FluidParams, dp: DomainParams, gravity,
-            scheme="upwind", cg_tol=1e-6, cg_maxiter=400, formulation="A"):
+            scheme="upwind", cg_tol=1e-6, cg_maxiter=400, formulation="A", preconditioner="multigrid"):
     """One fluid step.
 
     ``force``: particle source f_pf on the faces (N/m^3), a 3-tuple of face
@@ -436,7 +446,7 @@ def advance(lay: Layout, state: FluidState, eps_new, force, dt, fp: FluidParams,
                          + interior_faces(force[d], d, lay) / rho))
         q.append(_boundary_momentum(lay, d, inner, eps_f_new[d], dp.inlet_velocity))
     rhs = (divergence(lay, q) + (eps_new - state.eps) / dt) / dt
-    phi = solve_pressure(lay, w_new, rhs, cg_tol, cg_maxiter)
+    phi = solve_pressure(lay, w_new, rhs, cg_tol, cg_maxiter, preconditioner)
     g_phi = gradient(lay, phi, 0.0)
     u_new = tuple((q[d] - dt * w_new[d] * g_phi[d]) / eps_f_new[d] for d in range(3))
     return FluidState(u=u_new, p=state.p + rho * phi, eps=eps_new), phi

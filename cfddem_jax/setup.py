@@ -68,7 +68,7 @@ def static_of(cfg: Config) -> Static:
     k, f = cfg.coupling, cfg.fluid
     return Static(layout=layout(cfg), box=box(cfg), dt=float(cfg.time.dt), substeps=int(k.substeps), kernel=k.kernel,
                   eps_floor=float(k.eps_floor), advection=f.advection, cg_tol=float(f.cg_tol),
-                  cg_maxiter=int(f.cg_maxiter), fluid_forces=bool(k.fluid_forces),
+                  cg_maxiter=int(f.cg_maxiter), preconditioner=f.preconditioner, fluid_forces=bool(k.fluid_forces),
                   two_way=bool(k.two_way) and bool(k.fluid_forces), fixed=bool(cfg.particles.fixed),
                   implicit_drag=k.drag == "semi_implicit", pressure_kick=bool(k.pressure_kick),
                   formulation=k.formulation)

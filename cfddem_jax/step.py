@@ -118,6 +118,7 @@ class Static:
     advection: str = "upwind"
     cg_tol: float = 1e-6
     cg_maxiter: int = 400
+    preconditioner: str = "multigrid"
     fluid_forces: bool = True
     two_way: bool = True
     fixed: bool = False
@@ -295,7 +296,7 @@ def fluid_interval(s: Static, params: Params, fl: FluidState, st0, st1, volume, 
     model_b = s.formulation == "B"
     force = fluid.drag_to_faces(lay, f_cell, jnp.ones_like(fl.eps) if model_b else fl.eps)
     fl_new, phi = fluid.advance(lay, fl, eps_new, force, s.dt, fp, dp, s.fluid_gravity(params), s.advection,
-                                s.cg_tol, s.cg_maxiter, s.formulation)
+                                s.cg_tol, s.cg_maxiter, s.formulation, s.preconditioner)
     if model_b:
         return fl_new, clamped, jnp.zeros_like(impulse)
     g_phi = fluid.gradient(lay, phi, 0.0, fixed_faces="extrapolate")
@@ -317,7 +318,7 @@ def _step_fn(s: Static, state: State, params: Params) -> State:
     if n == 0:
         zero = fluid.zero_faces(lay, dtype)
         fl_new, _ = fluid.advance(lay, fl, fl.eps, zero, s.dt, fp, dp, s.fluid_gravity(params), s.advection,
-                                  s.cg_tol, s.cg_maxiter, s.formulation)
+                                  s.cg_tol, s.cg_maxiter, s.formulation, s.preconditioner)
         clamped = jnp.zeros((), jnp.int32)
     else:
         ps = with_mass(ps, params)

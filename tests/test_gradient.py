@@ -82,4 +82,6 @@ def test_checkpointing_every_fluid_step_gives_the_same_gradient():
     stored = flat(jax.jit(jax.grad(lambda p: loss(p, False)))(params))
     recomputed = flat(jax.jit(jax.grad(lambda p: loss(p, True)))(params))
     assert (stored != 0.0).any()
-    np.testing.assert_allclose(recomputed, stored, rtol=1e-10, atol=1e-300)
+    # The recomputed forward pass is compiled apart from the stored one, so the pressure solves
+    # round differently; the gradients agree to that round-off, 1e-10 of the largest component.
+    np.testing.assert_allclose(recomputed, stored, rtol=1e-10, atol=1e-10 * np.max(np.abs(stored)))

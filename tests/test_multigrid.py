@@ -1,0 +1,83 @@
+"""The multigrid preconditioner of the pressure CG: its operator is the projection's, its coarse
+levels are Galerkin's, its V-cycle is symmetric positive definite, and CG with it converges in a
+few tens of iterations where Jacobi needs hundreds."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cfddem_jax import fluid, multigrid
+
+LAYOUTS = {
+    # Goldschmidt's column: periodic across, walls, inlet below, outlet above
+    "column": ((2, 30, 90), (True, False, False), (("p", "p"), ("wall", "wall"), ("inlet", "outlet"))),
+    # odd counts, outlets at both ends, one periodic axis
+    "odd": ((5, 6, 7), (False, True, False), (("wall", "wall"), ("p", "p"), ("outlet", "outlet"))),
+    # all periodic: L singular on the constants
+    "periodic": ((6, 8, 10), (True, True, True), (("p", "p"),) * 3),
+}
+
+def _problem(name, seed=0):
+    shape, periodic, kinds = LAYOUTS[name]
+    lay = fluid.Layout(shape=shape, spacing=(0.0075, 0.005, 0.006), periodic=periodic, kinds=kinds)
+    rng = np.random.default_rng(seed)
+    eps = jnp.asarray(rng.uniform(0.35, 1.0, shape))
+    eps_f = fluid.face_voidage(lay, eps)
+    return lay, eps_f, fluid.face_conductances(lay, eps_f), rng
+
+@pytest.mark.parametrize("name", sorted(LAYOUTS))
+def test_operator_is_the_projections(name):
+    lay, eps_f, c, rng = _problem(name)
+    phi = jnp.asarray(rng.normal(size=lay.shape))
+    expected = -fluid._poisson_operator(lay, eps_f)(phi)
+    got = multigrid.apply(c, phi, lay.periodic)
+    assert float(jnp.max(jnp.abs(got - expected)) / jnp.max(jnp.abs(expected))) < 1e-13
+    unit = jnp.zeros(lay.shape).at[1, 2, 3].set(1.0)
+    assert float(multigrid.apply(c, unit, lay.periodic)[1, 2, 3]) == pytest.approx(
+        float(multigrid.diagonal(c, lay.shape, lay.periodic)[1, 2, 3]), rel=1e-13)
+
+@pytest.mark.parametrize("name", sorted(LAYOUTS))
+def test_coarse_operator_is_galerkins(name):
+    """L_coarse = P^T L P for the piecewise-constant P, boundary faces included."""
+    lay, _, c, rng = _problem(name)
+    coarse, shape = multigrid.coarsen(c, lay.shape, lay.periodic)
+    e = jnp.asarray(rng.normal(size=shape))
+    fine = e
+    for a in range(3):
+        fine = multigrid._repeat(fine, a, lay.shape[a])
+    r = multigrid.apply(c, fine, lay.periodic)
+    for a in range(3):
+        r = multigrid._pair_sum(r, a)
+    expected = multigrid.apply(coarse, e, lay.periodic)
+    assert float(jnp.max(jnp.abs(r - expected)) / jnp.max(jnp.abs(expected))) < 1e-13
+
+@pytest.mark.parametrize("name", sorted(LAYOUTS))
+def test_v_cycle_is_symmetric_positive(name):
+    lay, _, c, rng = _problem(name)
+    levels = multigrid.hierarchy(c, lay.shape, lay.periodic)
+    assert levels[-1].shape == (1, 1, 1)
+    x, y = (jnp.asarray(rng.normal(size=lay.shape)) for _ in range(2))
+    if not lay.has_outlet:
+        x, y = x - x.mean(), y - y.mean()
+    mx, my = (multigrid.v_cycle(levels, v, lay.periodic) for v in (x, y))
+    assert float(jnp.vdot(y, mx)) == pytest.approx(float(jnp.vdot(x, my)), rel=1e-12)
+    assert float(jnp.vdot(x, mx)) > 0 and float(jnp.vdot(y, my)) > 0
+
+@pytest.mark.parametrize("name", sorted(LAYOUTS))
+def test_multigrid_cg_converges_in_few_iterations(name):
+    """40 iterations bring the residual to 1e-10 with the V-cycle; Jacobi is far from it then (it
+    needs about 10x as many on the column)."""
+    lay, eps_f, _, rng = _problem(name)
+    rhs = jnp.asarray(rng.normal(size=lay.shape))
+    target = rhs if lay.has_outlet else rhs - rhs.mean()
+    residual = {}
+    for pre in ("multigrid", "jacobi"):
+        phi = fluid.solve_pressure(lay, eps_f, rhs, 1e-12, 40, pre)
+        r = fluid._poisson_operator(lay, eps_f)(phi) - target
+        residual[pre] = float(jnp.linalg.norm(r) / jnp.linalg.norm(target))
+    assert residual["multigrid"] < 1e-10
+    if name == "column":
+        assert residual["jacobi"] > 1e-3
+    converged = fluid.solve_pressure(lay, eps_f, rhs, 1e-12, 2000, "jacobi")
+    mg = fluid.solve_pressure(lay, eps_f, rhs, 1e-12, 40, "multigrid")
+    assert float(jnp.max(jnp.abs(mg - converged)) / jnp.max(jnp.abs(converged))) < 1e-8
