@@ -1,0 +1,158 @@
+"""The pressure CG with each preconditioner, on Goldschmidt's column and on a 64^3 bed.
+
+    python benchmarks/pressure_solver.py [--problems goldschmidt,bed64] [--step-steps 600]
+
+For each problem and preconditioner (``fluid.preconditioner``: jacobi, multigrid) it prints the CG
+iterations to the solver's tolerance (1e-6 of the right-hand side), the median wall time of the
+jitted solve (5 solves after a warm-up) and its compile time. The right-hand side is a fluid step's
+own: the projection of a step taken from the problem's state.
+
+* goldschmidt: ``bench.goldschmidt_config`` (2 x 30 x 90 cells, 24,750 spheres) after 50 coupled
+  steps (1 ms); with ``--step-steps N`` also the whole coupled step, the mean wall time per
+  fluid step over N - 100 steps after 100 (compilation included in those first 100).
+* bed64: 64^3 cells of water in a 0.1 m cube, inlet below (0.01 m/s), outlet above, walls around;
+  a random voidage in [0.38, 0.6] in the lower half, 1 above (no particles: the grid of a
+  fine-resolved bed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cfddem_jax import bench, fluid, multigrid
+from cfddem_jax.config import (Config, CouplingConfig, DomainConfig, OutputConfig, ParticlesConfig, TimeConfig,
+                               validate)
+from cfddem_jax.setup import init, layout, make_step
+from cfddem_jax.step import advance_chunk
+
+TOL = 1e-6
+PRECONDITIONERS = ("jacobi", "multigrid")
+
+
+def cg_iterations(matvec, b, precondition, tol, maxiter=10000):
+    """The iterations jax's CG takes to |r| <= tol |b| (the same recurrences, counted)."""
+    def cond(s):
+        _, r, _, _, k = s
+        return (jnp.vdot(r, r) > tol ** 2 * jnp.vdot(b, b)) & (k < maxiter)
+
+    def body(s):
+        x, r, p, gamma, k = s
+        ap = matvec(p)
+        alpha = gamma / jnp.vdot(p, ap)
+        x, r = x + alpha * p, r - alpha * ap
+        z = precondition(r)
+        gamma_new = jnp.vdot(r, z)
+        return x, r, z + (gamma_new / gamma) * p, gamma_new, k + 1
+
+    z = precondition(b)
+    return int(jax.jit(lambda: jax.lax.while_loop(cond, body, (jnp.zeros_like(b), b, z, jnp.vdot(b, z), 0))[-1])())
+
+
+def _preconditioner(lay, conductances, name):
+    if name == "jacobi":
+        inv = multigrid.inverse_diagonal(conductances, lay.shape, lay.periodic)
+        return lambda r: inv * r
+    levels = multigrid.hierarchy(conductances, lay.shape, lay.periodic)
+    return lambda r: multigrid.v_cycle(levels, r, lay.periodic)
+
+
+def solve_figures(label, lay, eps, rhs):
+    eps_f = fluid.face_voidage(lay, eps)
+    c = fluid.face_conductances(lay, eps_f)
+    rows = []
+    for name in PRECONDITIONERS:
+        its = cg_iterations(lambda x: multigrid.apply(c, x, lay.periodic), -rhs, _preconditioner(lay, c, name), TOL)
+        solve = jax.jit(lambda e, r, name=name: fluid.solve_pressure(lay, fluid.face_voidage(lay, e), r, TOL, 10000,
+                                                                      name))
+        t0 = time.perf_counter()
+        jax.block_until_ready(solve(eps, rhs))
+        first = time.perf_counter() - t0
+        times = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            jax.block_until_ready(solve(eps, rhs))
+            times.append(time.perf_counter() - t0)
+        ms = 1e3 * statistics.median(times)
+        rows.append((label, name, its, ms, ms / its, max(first - ms / 1e3, 0.0)))
+    return rows
+
+
+def _projection_rhs(cfg, state, params):
+    """The right-hand side of the projection of one fluid step from ``state`` (particle force left out)."""
+    lay = layout(cfg)
+    zero = fluid.zero_faces(lay, state.fluid.p.dtype)
+    _, phi = jax.jit(lambda f: fluid.advance(lay, f, f.eps, zero, cfg.time.dt, params.fluid, params.domain,
+                                             params.gravity))(state.fluid)
+    return lay, state.fluid.eps, fluid._poisson_operator(lay, fluid.face_voidage(lay, state.fluid.eps))(phi)
+
+
+def goldschmidt(step_steps):
+    cfg = bench.goldschmidt_config(t_end=0.001)
+    state, params = init(cfg)
+    state = jax.block_until_ready(advance_chunk(make_step(cfg), state, params, 50))
+    rows = solve_figures("Goldschmidt 2x30x90, at 1 ms", *_projection_rhs(cfg, state, params))
+    steps = []
+    if step_steps > 100:
+        for name in PRECONDITIONERS:
+            c = validate(dataclasses.replace(cfg, fluid=dataclasses.replace(cfg.fluid, preconditioner=name)))
+            st, pa = init(c)
+            step = make_step(c)
+            t0 = time.perf_counter()
+            st = jax.block_until_ready(advance_chunk(step, st, pa, 100))
+            t1 = time.perf_counter()
+            st = jax.block_until_ready(advance_chunk(step, st, pa, step_steps - 100))
+            t2 = time.perf_counter()
+            steps.append((name, t1 - t0, 1e3 * (t2 - t1) / (step_steps - 100),
+                          float(jnp.mean(st.particles.velocity[:, 2]))))
+    return rows, steps
+
+
+def bed64(n=64):
+    cfg = validate(Config(
+        name="bed64", domain=DomainConfig(size=(0.1, 0.1, 0.1), cells=(n,) * 3, z_lo="inlet", z_hi="outlet",
+                                          inlet_velocity=0.01),
+        particles=ParticlesConfig(count=0), coupling=CouplingConfig(substeps=1),
+        time=TimeConfig(dt=1e-3, t_end=1e-3), output=OutputConfig(interval=1e-3)))
+    state, params = init(cfg)
+    z = (np.arange(n) + 0.5) / n
+    eps = np.where(z[None, None, :] < 0.5, np.random.default_rng(1).uniform(0.38, 0.6, (n, n, n)), 1.0)
+    state = dataclasses.replace(state, fluid=dataclasses.replace(state.fluid, eps=jnp.asarray(eps, state.fluid.p.dtype)))
+    return solve_figures(f"bed {n}^3", *_projection_rhs(cfg, state, params))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--problems", default="goldschmidt,bed64")
+    ap.add_argument("--step-steps", type=int, default=600,
+                    help="coupled Goldschmidt steps per preconditioner (0: the solve alone)")
+    args = ap.parse_args(argv)
+    print(f"# {bench.machine()}")
+    rows, steps = [], []
+    problems = args.problems.split(",")
+    if "goldschmidt" in problems:
+        r, steps = goldschmidt(args.step_steps)
+        rows += r
+    if "bed64" in problems:
+        rows += bed64()
+    print("| problem | preconditioner | CG iterations to 1e-6 | solve ms | ms per iteration | compile s |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for label, name, its, ms, per, comp in rows:
+        print(f"| {label} | {name} | {its} | {ms:.2f} | {per:.3f} | {comp:.1f} |")
+    if steps:
+        print()
+        print(f"| Goldschmidt coupled step, {args.step_steps} steps | first 100 steps s (compile included) "
+              "| ms per fluid step after them | mean particle v_z at the end (m/s) |")
+        print("| --- | --- | --- | --- |")
+        for name, first, ms, vz in steps:
+            print(f"| {name} | {first:.1f} | {ms:.1f} | {vz:.5f} |")
+
+
+if __name__ == "__main__":
+    main()
