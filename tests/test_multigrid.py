@@ -81,3 +81,20 @@ def test_multigrid_cg_converges_in_few_iterations(name):
     converged = fluid.solve_pressure(lay, eps_f, rhs, 1e-12, 2000, "jacobi")
     mg = fluid.solve_pressure(lay, eps_f, rhs, 1e-12, 40, "multigrid")
     assert float(jnp.max(jnp.abs(mg - converged)) / jnp.max(jnp.abs(converged))) < 1e-8
+
+
+def test_closed_column_in_float32_stays_finite():
+    """A closed 2 x 2 x 8 column at rest in float32: the projection's right-hand side is a
+    constant (removed) plus round-off, as a single settling sphere gives it. The round-off left of
+    the mean must not reach the search directions (it did: NaN within ten iterations)."""
+    lay = fluid.Layout(shape=(2, 2, 8), spacing=(0.04, 0.04, 0.04), periodic=(False,) * 3,
+                       kinds=(("wall", "wall"),) * 3)
+    column = np.array([-2.3842e-4, -4.5300e-4, -1.4305e-4, -3.8147e-4, -2.6226e-4, -3.7710e-4, -2.4410e-4,
+                       -2.8479e-4], np.float32)
+    rhs = jnp.asarray(np.broadcast_to(column, lay.shape))
+    eps_f = fluid.face_voidage(lay, jnp.ones(lay.shape, jnp.float32))
+    phi = fluid.solve_pressure(lay, eps_f, rhs, 1e-6, 400, "multigrid")
+    assert phi.dtype == jnp.float32 and bool(jnp.isfinite(phi).all())
+    target = rhs - jnp.mean(rhs)
+    r = fluid._poisson_operator(lay, eps_f)(phi) - target
+    assert float(jnp.linalg.norm(r) / jnp.linalg.norm(target)) < 1e-5
