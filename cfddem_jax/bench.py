@@ -229,8 +229,23 @@ def dem(path, steps: int = 2000, substeps: int = 100, precision: str = "float32"
     dem_steps = fluid_steps * substeps
     return dict(bench="dem", particles=n, steps=dem_steps, compile_s=compile_s, wall_s=wall,
                 total_s=compile_s + wall, window_steps=per_window * substeps, window_rates=rates,
-                particle_steps_per_s=n * dem_steps / wall, neighbour_slots=int(state.neighbors.idx.shape[1]),
+                particle_steps_per_s=n * dem_steps / wall, **neighbour_occupancy(state),
                 precision=precision, **machine())
+
+
+def neighbour_occupancy(state) -> dict:
+    """The neighbour list at the end of a run: ``neighbour_slots`` per sphere, ``neighbour_entries``
+    filled (each pair within the list's reach appears once for each of its spheres) and
+    ``contact_pairs`` (the pairs that touch, each once)."""
+    idx = np.asarray(state.neighbors.idx)
+    pos = np.asarray(state.particles.position, dtype=float)
+    radius = np.asarray(state.particles.radius, dtype=float)
+    n = len(pos)
+    i, k = np.nonzero(idx < n)
+    j = idx[i, k]
+    gap = np.linalg.norm(pos[i] - pos[j], axis=1) - radius[i] - radius[j]
+    return dict(neighbour_slots=int(idx.shape[1]), neighbour_entries=int(len(i)),
+                contact_pairs=int(np.count_nonzero((gap < 0) & (i < j))))
 
 
 def goldschmidt(positions_path=None, t_end: float = 0.001, repeats: int = 2, precision: str = "float32") -> dict:

@@ -133,3 +133,16 @@ def test_bench_fluid_and_grad_report_their_keys(capsys):
     r = bench.grad(substeps=50, particles=8, repeats=1)
     assert r["substeps"] == 50 and r["particles"] == 8
     assert r["ratio"] == pytest.approx(r["value_and_grad_s"] / r["value_s"])
+
+
+def test_neighbour_occupancy_counts_entries_and_touching_pairs():
+    from types import SimpleNamespace
+
+    from cfddem_jax.bench import neighbour_occupancy
+    # Three spheres of radius 1 on a line at 0, 1.9 and 4: the first two overlap, the last two sit
+    # 0.1 apart within the list's reach; 3 slots each, N = 3 marks an empty slot.
+    idx = np.array([[1, 3, 3], [0, 2, 3], [1, 3, 3]])
+    state = SimpleNamespace(neighbors=SimpleNamespace(idx=idx),
+                            particles=SimpleNamespace(position=np.array([[0.0, 0, 0], [1.9, 0, 0], [4.0, 0, 0]]),
+                                                      radius=np.ones(3)))
+    assert neighbour_occupancy(state) == dict(neighbour_slots=3, neighbour_entries=4, contact_pairs=1)
