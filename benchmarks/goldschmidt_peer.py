@@ -30,7 +30,9 @@ recompilation). ``centroid`` bins particle volume into the cell holding each cen
 contact twice as finely, ``no-kick`` gives the particles the pressure gradient one fluid step old
 (``coupling.pressure_kick = false``). ``model-b`` solves DPMFoam's formulation
 (``coupling.formulation = B``: the particles feel drag over eps and buoyancy, the fluid the whole
-pressure gradient) in place of our model A. ``liggghts`` runs our fluid with LIGGGHTS 3.8 as the DEM
+pressure gradient) in place of our model A. ``jacobi`` runs the pressure CG with the Jacobi
+preconditioner in place of the multigrid one (the same physics to the CG tolerance; the wall time).
+``liggghts`` runs our fluid with LIGGGHTS 3.8 as the DEM
 (``cfddem_jax.partitioned``, serial scheme): the same Hertz law in another code. ``perturbed-N`` moves each centre of the tutorial's exactly
 regular lattice by up to 1 µm (random, seed N): the spread of those runs is the problem's own
 sensitivity, the band a peer's result can be judged against; ``--peer-perturbed N`` runs DPMFoam
@@ -286,9 +288,9 @@ SETUP = ("24,750 glass spheres (d = 2.5 mm, rho 2526 kg/m^3) on the tutorial's l
          "step.")
 PERTURBATION = 1.0e-6  # m: each centre moved by up to this in each direction (0.04% of d), seed N
 VARIANTS = ("configured", "face-velocity", "centroid", "substeps-24", "no-kick", "model-b",
-            "perturbed-1", "perturbed-2", "perturbed-3", "liggghts")
+            "perturbed-1", "perturbed-2", "perturbed-3", "liggghts", "jacobi")
 UPDATES = {"centroid": {"coupling.kernel": "centroid"}, "no-kick": {"coupling.pressure_kick": False},
-           "model-b": {"coupling.formulation": "B"}}  # and substeps-N: coupling.substeps = N (_substeps)
+           "model-b": {"coupling.formulation": "B"}, "jacobi": {"fluid.preconditioner": "jacobi"}}  # and substeps-N: coupling.substeps = N (_substeps)
 
 
 def _substeps(part):
@@ -439,7 +441,7 @@ def main(argv=None):
                     help="our runs, any of: configured (as goldschmidt_config; always run), face-velocity (inflow "
                          "held at 1.875 m/s times the inlet cells' voidage), centroid (cell-binned voidage), "
                          "substeps-N (N DEM substeps, 24: twice as many), no-kick (coupling.pressure_kick = false), "
-                         "model-b (coupling.formulation = B), "
+                         "model-b (coupling.formulation = B), jacobi (fluid.preconditioner = jacobi), "
                          "perturbed-N (each centre moved by up to 1 µm, random seed N), liggghts (LIGGGHTS as "
                          "the DEM); join two with + (perturbed-1+substeps-24)")
     ap.add_argument("--merge", metavar="FILE", action="append", default=[],
