@@ -12,8 +12,8 @@ import dataclasses
 import re
 from typing import Dict, Tuple
 
-from .config import (ADVECTION_SCHEMES, PRECONDITIONERS, CONTACT_MODELS, DRAG_COUPLINGS, DRAG_LAWS, FACE_KINDS, FORMULATIONS, KERNELS,
-                     PRECISIONS, SCHEMES, SLIP_CONVENTIONS,
+from .config import (ADVECTION_SCHEMES, CONTACT_MODELS, DRAG_COUPLINGS, DRAG_LAWS, FACE_KINDS, FORMULATIONS, KERNELS,
+                     PRECISIONS, PRECONDITIONERS, SCHEMES, SLIP_CONVENTIONS,
                      Config, ConfigError, keys, with_updates)
 
 _FACE = ("-", " | ".join(FACE_KINDS))

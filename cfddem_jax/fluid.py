@@ -370,9 +370,9 @@ def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter, preconditioner="multig
             if lay.has_outlet:
                 return multigrid.v_cycle(levels, r, lay.periodic)
             # All-Neumann: the residual keeps the round-off of the mean removal, a constant the
-            # operator cannot reduce. Through the V-cycle it entered the search directions, whose
-            # curvature then fell to round-off (p.Ap ~ 1e-20, NaN in float32: a closed 2 x 2 x 8
-            # column); projected out on both sides, the preconditioner stays symmetric.
+            # operator cannot reduce. Passed through the V-cycle it enters the search directions
+            # and their curvature p.Ap falls to round-off (0/0 in float32); projected out on both
+            # sides, the preconditioner stays symmetric.
             z = multigrid.v_cycle(levels, r - jnp.mean(r), lay.periodic)
             return z - jnp.mean(z)
     else:

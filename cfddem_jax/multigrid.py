@@ -157,7 +157,7 @@ def hierarchy(conductances: Conductances, shape, periodic) -> List[_Level]:
 def _smooth(lv, b, x, periodic, sweeps):
     """``sweeps`` damped Jacobi sweeps on L x = b. A loop, not unrolled: its result is written out,
     where XLA would otherwise fuse each sweep's stencil into every consumer and recompute it
-    there, level after level (CPU, 64^3: a V-cycle of 23 ms against 6 ms)."""
+    there, level after level (docs/design.md)."""
     def sweep(_, x):
         return x + _OMEGA * lv.inv * (b - _apply(lv.lower, lv.upper, lv.diag, x, periodic))
 
