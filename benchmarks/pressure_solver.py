@@ -37,7 +37,8 @@ PRECONDITIONERS = ("jacobi", "multigrid")
 
 
 def cg_iterations(matvec, b, precondition, tol, maxiter=10000):
-    """The iterations jax's CG takes to |r| <= tol |b| (the same recurrences, counted)."""
+    """The iterations jax's CG takes to |r| <= tol |b|: its recurrences, counted (jax's
+    ``cg`` does not report the count)."""
     def cond(s):
         _, r, _, _, k = s
         return (jnp.vdot(r, r) > tol ** 2 * jnp.vdot(b, b)) & (k < maxiter)
@@ -55,20 +56,13 @@ def cg_iterations(matvec, b, precondition, tol, maxiter=10000):
     return int(jax.jit(lambda: jax.lax.while_loop(cond, body, (jnp.zeros_like(b), b, z, jnp.vdot(b, z), 0))[-1])())
 
 
-def _preconditioner(lay, conductances, name):
-    if name == "jacobi":
-        inv = multigrid.inverse_diagonal(conductances, lay.shape, lay.periodic)
-        return lambda r: inv * r
-    levels = multigrid.hierarchy(conductances, lay.shape, lay.periodic)
-    return lambda r: multigrid.v_cycle(levels, r, lay.periodic)
-
-
 def solve_figures(label, lay, eps, rhs):
     eps_f = fluid.face_voidage(lay, eps)
     c = fluid.face_conductances(lay, eps_f)
     rows = []
     for name in PRECONDITIONERS:
-        its = cg_iterations(lambda x: multigrid.apply(c, x, lay.periodic), -rhs, _preconditioner(lay, c, name), TOL)
+        its = cg_iterations(lambda x: multigrid.apply(c, x, lay.periodic), -rhs,
+                            fluid.pressure_preconditioner(lay, eps_f, name), TOL)
         solve = jax.jit(lambda e, r, name=name: fluid.solve_pressure(lay, fluid.face_voidage(lay, e), r, TOL, 10000,
                                                                       name))
         t0 = time.perf_counter()
@@ -90,7 +84,8 @@ def _projection_rhs(cfg, state, params):
     zero = fluid.zero_faces(lay, state.fluid.p.dtype)
     _, phi = jax.jit(lambda f: fluid.advance(lay, f, f.eps, zero, cfg.time.dt, params.fluid, params.domain,
                                              params.gravity))(state.fluid)
-    return lay, state.fluid.eps, fluid._poisson_operator(lay, fluid.face_voidage(lay, state.fluid.eps))(phi)
+    c = fluid.face_conductances(lay, fluid.face_voidage(lay, state.fluid.eps))
+    return lay, state.fluid.eps, -multigrid.apply(c, phi, lay.periodic)
 
 
 def goldschmidt(step_steps):

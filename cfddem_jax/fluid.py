@@ -354,32 +354,39 @@ def face_conductances(lay: Layout, eps_f):
     return tuple(out)
 
 
-def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter, preconditioner="multigrid"):
-    """Solve div(eps_f grad phi) = rhs by preconditioned CG (phi = 0 on outlets).
+def pressure_preconditioner(lay: Layout, eps_f, name="multigrid"):
+    """The approximate inverse of the positive operator -div(eps_f grad .) that the pressure CG
+    uses: ``"jacobi"`` (its diagonal) or ``"multigrid"`` (one V-cycle of
+    :mod:`cfddem_jax.multigrid`: fewer and dearer iterations). Symmetric positive definite (on the
+    zero-mean fields where no face is an outlet)."""
+    conductances = face_conductances(lay, eps_f)
+    if name == "jacobi":
+        inv_diag = multigrid.inverse_diagonal(conductances, lay.shape, lay.periodic)
+        return lambda r: inv_diag * r
+    if name != "multigrid":
+        raise ValueError(f"preconditioner = {name!r}: must be 'multigrid' or 'jacobi'")
+    levels = multigrid.hierarchy(conductances, lay.shape, lay.periodic)
+    if lay.has_outlet:
+        return lambda r: multigrid.v_cycle(levels, r, lay.periodic)
 
-    ``preconditioner``: ``"jacobi"`` (the operator's diagonal) or ``"multigrid"`` (one V-cycle of
-    :mod:`cfddem_jax.multigrid`, fewer and dearer iterations)."""
+    def projected(r):
+        # All-Neumann: the residual keeps the round-off of the mean removal, a constant the
+        # operator cannot reduce. Passed through the V-cycle it enters the search directions and
+        # their curvature p.Ap falls to round-off (0/0 in float32); projected out on both sides,
+        # the preconditioner stays symmetric.
+        z = multigrid.v_cycle(levels, r - jnp.mean(r), lay.periodic)
+        return z - jnp.mean(z)
+
+    return projected
+
+
+def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter, preconditioner="multigrid"):
+    """Solve div(eps_f grad phi) = rhs by CG (phi = 0 on outlets), preconditioned as
+    :func:`pressure_preconditioner` ``preconditioner`` says."""
     if not lay.has_outlet:
         rhs = rhs - jnp.mean(rhs)  # the all-Neumann problem is solvable for zero-mean rhs only
     op = _poisson_operator(lay, eps_f)
-    conductances = face_conductances(lay, eps_f)
-    if preconditioner == "multigrid":
-        levels = multigrid.hierarchy(conductances, lay.shape, lay.periodic)
-
-        def precondition(r):
-            if lay.has_outlet:
-                return multigrid.v_cycle(levels, r, lay.periodic)
-            # All-Neumann: the residual keeps the round-off of the mean removal, a constant the
-            # operator cannot reduce. Passed through the V-cycle it enters the search directions
-            # and their curvature p.Ap falls to round-off (0/0 in float32); projected out on both
-            # sides, the preconditioner stays symmetric.
-            z = multigrid.v_cycle(levels, r - jnp.mean(r), lay.periodic)
-            return z - jnp.mean(z)
-    else:
-        inv_diag = multigrid.inverse_diagonal(conductances, lay.shape, lay.periodic)
-
-        def precondition(r):
-            return inv_diag * r
+    precondition = pressure_preconditioner(lay, eps_f, preconditioner)
 
     def positive(x):
         return -op(x)

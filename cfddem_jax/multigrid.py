@@ -4,7 +4,7 @@ The operator is the positive graph Laplacian of the cell grid,
 
     (L phi)_i = sum over the faces f of cell i of c_f (phi_i - phi_nb(f)),
 
-with one conductance c_f (1/s^2 per unit phi, i.e. w_f / h^2) per face: an interior face joins two
+with one conductance c_f (1/m^2, w_f / h^2 for the face weight w_f) per face: an interior face joins two
 cells, a boundary face joins its cell to a ghost at phi = 0 (c_f = 0 on walls and inlets, where the
 projection's gradient vanishes; 2 w_f / h^2 on outlets, half a cell from phi = 0); along a periodic
 axis face i joins cell i - 1 to cell i. :func:`cfddem_jax.fluid.face_conductances` builds them.
@@ -15,8 +15,9 @@ is Galerkin's, P^T L P for the piecewise-constant prolongation P: a coarse face'
 sum of the fine faces it covers, faces inside an aggregate drop out, and the boundary conditions
 carry over without being restated. Restriction is P^T (the sum over an aggregate). Damped Jacobi
 smooths, the same sweeps before and after the coarse correction, so the V-cycle is a symmetric
-positive definite operator and CG may use it (where L is singular, the all-Neumann problem, it is
-semi-definite on the constants, which CG's zero-mean right-hand side never excites).
+positive definite operator and CG may use it. Where L is singular (no outlet: the all-Neumann
+problem) the caller projects the constants out of the V-cycle's input and output
+(:func:`cfddem_jax.fluid.pressure_preconditioner`).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from jax import lax
 
 Conductances = Tuple  # three face arrays, one per axis
 
-_OMEGA = 0.8  # damping of the Jacobi smoother; the 7-point stencil smooths best near 6/7
+_OMEGA = 0.8  # Jacobi damping, a little under the isotropic 7-point optimum 6/7 (design.md)
 _SWEEPS = 2  # before and after each coarse correction
 
 
@@ -66,8 +67,10 @@ def _coarse_faces(c, d, n, periodic):
     """The faces of axis d that bound aggregates along d: every second face, and the last
     boundary face of a bounded axis."""
     m = (n + 1) // 2
-    index = [2 * j for j in range(m)] if periodic else [2 * j for j in range(m)] + [n]
-    return jnp.take(c, jnp.asarray(index), axis=d)
+    every_second = c[(slice(None),) * d + (slice(0, 2 * m - 1, 2),)]
+    if periodic:
+        return every_second
+    return jnp.concatenate([every_second, c[(slice(None),) * d + (slice(n, n + 1),)]], axis=d)
 
 
 def coarsen(conductances: Conductances, shape, periodic) -> Tuple[Conductances, Tuple[int, int, int]]:

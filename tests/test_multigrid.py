@@ -2,6 +2,7 @@
 levels are Galerkin's, its V-cycle is symmetric positive definite, and CG with it converges in a
 few tens of iterations where Jacobi needs hundreds."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -38,18 +39,44 @@ def test_operator_is_the_projections(name):
 
 @pytest.mark.parametrize("name", sorted(LAYOUTS))
 def test_coarse_operator_is_galerkins(name):
-    """L_coarse = P^T L P for the piecewise-constant P, boundary faces included."""
+    """L_coarse = P^T L P for the piecewise-constant P, boundary faces included, at every level
+    (odd counts, periodic ones among them, appear only on the coarser levels)."""
     lay, _, c, rng = _problem(name)
-    coarse, shape = multigrid.coarsen(c, lay.shape, lay.periodic)
-    e = jnp.asarray(rng.normal(size=shape))
-    fine = e
-    for a in range(3):
-        fine = multigrid._repeat(fine, a, lay.shape[a])
-    r = multigrid.apply(c, fine, lay.periodic)
-    for a in range(3):
-        r = multigrid._pair_sum(r, a)
-    expected = multigrid.apply(coarse, e, lay.periodic)
-    assert float(jnp.max(jnp.abs(r - expected)) / jnp.max(jnp.abs(expected))) < 1e-13
+    shape = lay.shape
+    while any(n > 1 for n in shape):
+        coarse, coarse_shape = multigrid.coarsen(c, shape, lay.periodic)
+        e = jnp.asarray(rng.normal(size=coarse_shape))
+        fine = e
+        for a in range(3):
+            if shape[a] > 1:
+                fine = multigrid._repeat(fine, a, shape[a])
+        r = multigrid.apply(c, fine, lay.periodic)
+        for a in range(3):
+            if shape[a] > 1:
+                r = multigrid._pair_sum(r, a)
+        expected = multigrid.apply(coarse, e, lay.periodic)
+        assert float(jnp.max(jnp.abs(r - expected))) <= 1e-12 * float(jnp.max(jnp.abs(expected))) + 1e-300, shape
+        c, shape = coarse, coarse_shape
+
+@pytest.mark.parametrize("outlet", [True, False])
+def test_preconditioner_matrix_is_symmetric_positive_definite(outlet):
+    """The preconditioner CG gets, as a dense matrix on a 3 x 4 x 5 grid: symmetric, and positive
+    definite (with an outlet) or positive definite on the zero-mean fields with the constants as
+    its null space (closed box)."""
+    kinds = (("wall", "wall"), ("p", "p"), ("inlet", "outlet") if outlet else ("wall", "wall"))
+    lay = fluid.Layout(shape=(3, 4, 5), spacing=(0.01, 0.012, 0.009), periodic=(False, True, False), kinds=kinds)
+    eps_f = fluid.face_voidage(lay, jnp.asarray(np.random.default_rng(3).uniform(0.35, 1.0, lay.shape)))
+    precondition = fluid.pressure_preconditioner(lay, eps_f, "multigrid")
+    n = 60
+    m = np.asarray(jax.vmap(lambda e: precondition(e.reshape(lay.shape)).ravel())(jnp.eye(n)))
+    assert np.max(np.abs(m - m.T)) < 1e-12 * np.max(np.abs(m))
+    w = np.linalg.eigvalsh(0.5 * (m + m.T))
+    if outlet:
+        assert w[0] > 1e-6 * w[-1]
+    else:
+        assert abs(w[0]) < 1e-12 * w[-1] and w[1] > 1e-6 * w[-1]
+        assert np.max(np.abs(m @ np.ones(n))) < 1e-12 * np.max(np.abs(m))
+
 
 @pytest.mark.parametrize("name", sorted(LAYOUTS))
 def test_v_cycle_is_symmetric_positive(name):
@@ -84,9 +111,10 @@ def test_multigrid_cg_converges_in_few_iterations(name):
 
 
 def test_closed_column_in_float32_stays_finite():
-    """A closed 2 x 2 x 8 column at rest in float32: the projection's right-hand side is a
-    constant (removed) plus round-off, as a single settling sphere gives it. The round-off left of
-    the mean must not reach the search directions (it did: NaN within ten iterations)."""
+    """A closed 2 x 2 x 8 column at rest in float32, with the right-hand side a single settling
+    sphere gave it (one value per layer, their mean as large as their spread). The round-off that
+    removing the mean leaves must not reach the search directions (it did: NaN within ten
+    iterations)."""
     lay = fluid.Layout(shape=(2, 2, 8), spacing=(0.04, 0.04, 0.04), periodic=(False,) * 3,
                        kinds=(("wall", "wall"),) * 3)
     column = np.array([-2.3842e-4, -4.5300e-4, -1.4305e-4, -3.8147e-4, -2.6226e-4, -3.7710e-4, -2.4410e-4,
@@ -98,3 +126,9 @@ def test_closed_column_in_float32_stays_finite():
     target = rhs - jnp.mean(rhs)
     r = fluid._poisson_operator(lay, eps_f)(phi) - target
     assert float(jnp.linalg.norm(r) / jnp.linalg.norm(target)) < 1e-5
+
+
+def test_unknown_preconditioner_is_refused():
+    lay, eps_f, _, _ = _problem("odd")
+    with pytest.raises(ValueError, match="preconditioner = 'ilu'"):
+        fluid.pressure_preconditioner(lay, eps_f, "ilu")
