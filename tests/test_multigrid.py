@@ -9,6 +9,9 @@ import pytest
 
 from cfddem_jax import fluid, multigrid
 
+# jitted: eagerly, each of the hierarchy's small operations is dispatched (and compiled) alone
+solve = jax.jit(fluid.solve_pressure, static_argnums=(0, 3, 4, 5))
+
 LAYOUTS = {
     # Goldschmidt's column: periodic across, walls, inlet below, outlet above
     "column": ((2, 30, 90), (True, False, False), (("p", "p"), ("wall", "wall"), ("inlet", "outlet"))),
@@ -99,14 +102,14 @@ def test_multigrid_cg_converges_in_few_iterations(name):
     target = rhs if lay.has_outlet else rhs - rhs.mean()
     residual = {}
     for pre in ("multigrid", "jacobi"):
-        phi = fluid.solve_pressure(lay, eps_f, rhs, 1e-12, 40, pre)
+        phi = solve(lay, eps_f, rhs, 1e-12, 40, pre)
         r = fluid._poisson_operator(lay, eps_f)(phi) - target
         residual[pre] = float(jnp.linalg.norm(r) / jnp.linalg.norm(target))
     assert residual["multigrid"] < 1e-10
     if name == "column":
         assert residual["jacobi"] > 1e-3
-    converged = fluid.solve_pressure(lay, eps_f, rhs, 1e-12, 2000, "jacobi")
-    mg = fluid.solve_pressure(lay, eps_f, rhs, 1e-12, 40, "multigrid")
+    converged = solve(lay, eps_f, rhs, 1e-12, 2000, "jacobi")
+    mg = solve(lay, eps_f, rhs, 1e-12, 40, "multigrid")
     assert float(jnp.max(jnp.abs(mg - converged)) / jnp.max(jnp.abs(converged))) < 1e-8
 
 
@@ -121,7 +124,7 @@ def test_closed_column_in_float32_stays_finite():
                        -2.8479e-4], np.float32)
     rhs = jnp.asarray(np.broadcast_to(column, lay.shape))
     eps_f = fluid.face_voidage(lay, jnp.ones(lay.shape, jnp.float32))
-    phi = fluid.solve_pressure(lay, eps_f, rhs, 1e-6, 400, "multigrid")
+    phi = solve(lay, eps_f, rhs, 1e-6, 400, "multigrid")
     assert phi.dtype == jnp.float32 and bool(jnp.isfinite(phi).all())
     target = rhs - jnp.mean(rhs)
     r = fluid._poisson_operator(lay, eps_f)(phi) - target
