@@ -112,49 +112,61 @@ def _padded(phi, periodic):
     return phi
 
 
-def _apply(lower, upper, diag, phi, periodic):
+def _level(conductances: Conductances, shape, periodic) -> _Level:
+    lower, upper = _neighbour_weights(conductances, shape, periodic)
+    diag = sum(lower) + sum(upper)
+    return _Level(tuple(shape), lower, upper, diag, jnp.where(diag > 0, 1.0 / jnp.where(diag > 0, diag, 1.0), 0.0))
+
+
+def _apply(lv: _Level, phi, periodic):
     p = _padded(phi, periodic)
     n = phi.shape
-    out = diag * phi
+    out = lv.diag * phi
     for d in range(3):
         def shifted(k):
             return p[tuple(slice(k, k + n[a]) if a == d else slice(1, 1 + n[a]) for a in range(3))]
-        out = out - lower[d] * shifted(0) - upper[d] * shifted(2)
+        out = out - lv.lower[d] * shifted(0) - lv.upper[d] * shifted(2)
     return out
 
 
 def apply(conductances: Conductances, phi, periodic):
     """L phi, the positive operator of the module docstring."""
-    lower, upper = _neighbour_weights(conductances, phi.shape, periodic)
-    return _apply(lower, upper, sum(lower) + sum(upper), phi, periodic)
+    return _apply(_level(conductances, phi.shape, periodic), phi, periodic)
 
 
 def diagonal(conductances: Conductances, shape, periodic):
     """The diagonal of L: the sum of the conductances of each cell's faces."""
-    lower, upper = _neighbour_weights(conductances, shape, periodic)
-    return sum(lower) + sum(upper)
+    return _level(conductances, shape, periodic).diag
 
 
 def inverse_diagonal(conductances: Conductances, shape, periodic):
     """1 / diag(L), and 0 for a cell with no conductance at all (the Jacobi preconditioner)."""
-    return _safe_inverse(diagonal(conductances, shape, periodic))
+    return _level(conductances, shape, periodic).inv
 
 
-def _safe_inverse(diag):
-    return jnp.where(diag > 0, 1.0 / jnp.where(diag > 0, diag, 1.0), 0.0)
+def restrict(r, shape):
+    """P^T r: the sum over each aggregate of the grid ``shape`` (the next level's right-hand side)."""
+    for a in range(3):
+        if shape[a] > 1:
+            r = _pair_sum(r, a)
+    return r
+
+
+def prolong(e, shape):
+    """P e: each coarse value copied onto its aggregate of the grid ``shape``."""
+    for a in range(3):
+        if shape[a] > 1:
+            e = _repeat(e, a, shape[a])
+    return e
 
 
 def hierarchy(conductances: Conductances, shape, periodic) -> List[_Level]:
     """The levels, finest first, down to a single cell."""
-    levels = []
-    shape = tuple(shape)
-    while True:
-        lower, upper = _neighbour_weights(conductances, shape, periodic)
-        diag = sum(lower) + sum(upper)
-        levels.append(_Level(shape, lower, upper, diag, _safe_inverse(diag)))
-        if all(n == 1 for n in shape):
-            return levels
-        conductances, shape = coarsen(conductances, shape, periodic)
+    levels = [_level(conductances, shape, periodic)]
+    while any(n > 1 for n in levels[-1].shape):
+        conductances, shape = coarsen(conductances, levels[-1].shape, periodic)
+        levels.append(_level(conductances, shape, periodic))
+    return levels
 
 
 def _smooth(lv, b, x, periodic, sweeps):
@@ -162,7 +174,7 @@ def _smooth(lv, b, x, periodic, sweeps):
     where XLA would otherwise fuse each sweep's stencil into every consumer and recompute it
     there, level after level (docs/design.md)."""
     def sweep(_, x):
-        return x + _OMEGA * lv.inv * (b - _apply(lv.lower, lv.upper, lv.diag, x, periodic))
+        return x + _OMEGA * lv.inv * (b - _apply(lv, x, periodic))
 
     return lax.fori_loop(0, sweeps, sweep, x)
 
@@ -170,16 +182,8 @@ def _smooth(lv, b, x, periodic, sweeps):
 def v_cycle(levels: Sequence[_Level], b, periodic, level: int = 0):
     """One V-cycle from x = 0 for L x = b: an approximation of L^{-1} b (SPD in b)."""
     lv = levels[level]
-    shape = lv.shape
     if level == len(levels) - 1:
         return lv.inv * b  # one cell: L is its diagonal (0 where singular, the all-Neumann case)
     x = _smooth(lv, b, _OMEGA * lv.inv * b, periodic, _SWEEPS - 1)
-    rc = b - _apply(lv.lower, lv.upper, lv.diag, x, periodic)
-    for a in range(3):
-        if shape[a] > 1:
-            rc = _pair_sum(rc, a)
-    ec = v_cycle(levels, rc, periodic, level + 1)
-    for a in range(3):
-        if shape[a] > 1:
-            ec = _repeat(ec, a, shape[a])
-    return _smooth(lv, b, x + ec, periodic, _SWEEPS)
+    ec = v_cycle(levels, restrict(b - _apply(lv, x, periodic), lv.shape), periodic, level + 1)
+    return _smooth(lv, b, x + prolong(ec, lv.shape), periodic, _SWEEPS)

@@ -49,14 +49,7 @@ def test_coarse_operator_is_galerkins(name):
     while any(n > 1 for n in shape):
         coarse, coarse_shape = multigrid.coarsen(c, shape, lay.periodic)
         e = jnp.asarray(rng.normal(size=coarse_shape))
-        fine = e
-        for a in range(3):
-            if shape[a] > 1:
-                fine = multigrid._repeat(fine, a, shape[a])
-        r = multigrid.apply(c, fine, lay.periodic)
-        for a in range(3):
-            if shape[a] > 1:
-                r = multigrid._pair_sum(r, a)
+        r = multigrid.restrict(multigrid.apply(c, multigrid.prolong(e, shape), lay.periodic), shape)
         expected = multigrid.apply(coarse, e, lay.periodic)
         assert float(jnp.max(jnp.abs(r - expected))) <= 1e-12 * float(jnp.max(jnp.abs(expected))) + 1e-300, shape
         c, shape = coarse, coarse_shape
