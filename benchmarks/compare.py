@@ -43,8 +43,10 @@ def ours(kind, *args):
 def liggghts(peers, n, steps):
     out, _ = run(["bash", os.path.join(peers, "liggghts", "run_settle.sh"), str(n), str(steps), "1"])
     m = re.search(r"(\d+) spheres, (\d+) steps, (\d+) ranks, ([0-9.]+) s, ([0-9.e+]+) particle-steps/s", out)
+    windows = re.search(r"windows of (\d+) steps: (.*)", out)
     return dict(particles=int(m.group(1)), steps=int(m.group(2)), wall_s=float(m.group(4)),
-                particle_steps_per_s=float(m.group(5)))
+                particle_steps_per_s=float(m.group(5)), window_steps=int(windows.group(1)),
+                window_rates=[float(x) for x in windows.group(2).split()])
 
 
 def dpmfoam(peers, t_end):
@@ -52,6 +54,11 @@ def dpmfoam(peers, t_end):
     m = re.search(r"([0-9.]+) s wall, ([0-9.]+) wall-s per simulated s, ([0-9.e+]+) particle-fluid-steps/s", out)
     return dict(wall_s=float(m.group(1)), wall_per_sim_second=float(m.group(2)),
                 particle_fluid_steps_per_s=float(m.group(3)))
+
+
+def window_ratios(ours_rows, peer_rows):
+    """Per round, ours / the peer's rate in each window (the windows both runs have)."""
+    return [[a / b for a, b in zip(o["window_rates"], p["window_rates"])] for o, p in zip(ours_rows, peer_rows)]
 
 
 def median(rows, key):
@@ -169,12 +176,20 @@ def write_report(path, r, png, args):
             # The whole run as a user waits for it: ours with the first compilation, LIGGGHTS' loop time.
             total = median(r["rows"]["ours_dem"], "total_s")
             lig_s = n * r["rows"]["ours_dem"][0]["steps"] / lig
-            slowest = statistics.median(min(x["window_rates"]) for x in r["rows"]["ours_dem"])
             lines.append(f"| DEM column, whole run of {r['rows']['ours_dem'][0]['steps']} steps | wall s, compile "
                          f"included | {total:.1f} | LIGGGHTS: {lig_s:.1f} | {lig_s / total:.2f} (speed) | >= 1.5 |")
-            lines.append(f"| DEM column, slowest window of {r['rows']['ours_dem'][0]['window_steps']} steps | "
-                         f"particle-steps/s | {slowest:.3g} | LIGGGHTS' whole-run rate: {lig:.3g} | "
-                         f"{slowest / lig:.2f} | >= 1 |")
+            if "window_rates" in r["rows"]["liggghts"][0]:
+                # Window by window, round by round (ours and LIGGGHTS' run of the same round).
+                ratios = window_ratios(r["rows"]["ours_dem"], r["rows"]["liggghts"])
+                worst = statistics.median(min(x) for x in ratios)
+                where = statistics.median(x.index(min(x)) + 1 for x in ratios)
+                lines.append(f"| DEM column, slowest window of {r['rows']['ours_dem'][0]['window_steps']} steps | "
+                             f"ours / LIGGGHTS in the same window | | | {worst:.2f} (window {where:.0f}) | >= 1 |")
+            else:
+                slowest = statistics.median(min(x["window_rates"]) for x in r["rows"]["ours_dem"])
+                lines.append(f"| DEM column, slowest window of {r['rows']['ours_dem'][0]['window_steps']} steps | "
+                             f"particle-steps/s | {slowest:.3g} | LIGGGHTS' whole-run rate: {lig:.3g} | "
+                             f"{slowest / lig:.2f} | >= 1 |")
     else:
         lines.append(f"| DEM column, N = {n} | particle-steps/s | {dem:.3g} | LIGGGHTS not installed | | >= 1 |")
     if r["rows"]["dpmfoam"]:
@@ -193,7 +208,10 @@ def write_report(path, r, png, args):
     for key, rows in r["rows"].items():
         for row in rows:
             fig = row.get("particle_steps_per_s", row.get("wall_per_sim_second"))
-            lines.append(f"- {key}: {fig:.4g}" + (f" (compile {row['compile_s']:.1f} s)" if "compile_s" in row else ""))
+            windows = (f"; per window (1e6): {', '.join(f'{x / 1e6:.2f}' for x in row['window_rates'])}"
+                       if "window_rates" in row else "")
+            lines.append(f"- {key}: {fig:.4g}" + (f" (compile {row['compile_s']:.1f} s)" if "compile_s" in row else "")
+                         + windows)
     lines += ["", "## DEM scaling", "",
               f"The settling column from {r['scaling'][0]['particles']} to {r['scaling'][-1]['particles']} spheres, "
               f"{r['scaling'][0]['steps']} steps each (goal: cost per particle-step within 1.3x over the range).", "",
