@@ -1,6 +1,6 @@
 """The pressure CG with each preconditioner, on Goldschmidt's column and on a 64^3 bed.
 
-    python benchmarks/pressure_solver.py [--problems goldschmidt,bed64] [--step-steps 600]
+    python benchmarks/pressure_solver.py [--problems goldschmidt,bed64,beds,cases] [--step-steps 600]
 
 For each problem and preconditioner (``fluid.preconditioner``: jacobi, multigrid) it prints the CG
 iterations to the solver's tolerance (1e-6 of the right-hand side), the median wall time of the
@@ -13,6 +13,11 @@ own: the projection of a step taken from the problem's state.
 * bed64: 64^3 cells of water in a 0.1 m cube, inlet below (0.01 m/s), outlet above, walls around;
   a random voidage in [0.38, 0.6] in the lower half, 1 above (no particles: the grid of a
   fine-resolved bed).
+* beds: the same bed on 8^3 to 32^3 cells (where the default ``auto`` changes over).
+* cases: the built-in cases with small grids, 50 coupled fluid steps each (after 50 that
+  compile): the compile time and the wall time per fluid step with each preconditioner.
+
+The default runs goldschmidt and bed64.
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ from cfddem_jax.setup import init, layout, make_step
 from cfddem_jax.step import advance_chunk
 
 TOL = 1e-6
-PRECONDITIONERS = ("jacobi", "multigrid")
+PRECONDITIONERS = ("jacobi", "multigrid")  # "auto" is one of the two, by the grid's size
 
 
 def cg_iterations(matvec, b, precondition, tol, maxiter=10000):
@@ -122,6 +127,19 @@ def bed64(n=64):
     return solve_figures(f"bed {n}^3", *_projection_rhs(cfg, state, params))
 
 
+def cases(names=("small-cloud", "hindered-settling", "packed-bed-inlet", "fluidized-bed", "cloud")):
+    import cfddem_jax
+
+    out = []
+    for case in names:
+        base = cfddem_jax.cases.get(case)
+        for name in PRECONDITIONERS:
+            cfg = validate(dataclasses.replace(base, fluid=dataclasses.replace(base.fluid, preconditioner=name)))
+            compile_s, median, _, _ = bench._time_chunks(cfg, 50, 3)
+            out.append((f"{case} {'x'.join(map(str, cfg.domain.cells))}", name, compile_s, 1e3 * median / 50))
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--problems", default="goldschmidt,bed64")
@@ -136,6 +154,10 @@ def main(argv=None):
         rows += r
     if "bed64" in problems:
         rows += bed64()
+    if "beds" in problems:
+        for n in (8, 12, 16, 20, 24, 32):
+            rows += bed64(n)
+    coupled = cases() if "cases" in problems else []
     print("| problem | preconditioner | CG iterations to 1e-6 | solve ms | ms per iteration | compile s |")
     print("| --- | --- | --- | --- | --- | --- |")
     for label, name, its, ms, per, comp in rows:
@@ -147,6 +169,12 @@ def main(argv=None):
         print("| --- | --- | --- | --- |")
         for name, first, ms, vz in steps:
             print(f"| {name} | {first:.1f} | {ms:.1f} | {vz:.5f} |")
+    if coupled:
+        print()
+        print("| case, cells | preconditioner | compile s (50 steps' chunk) | ms per fluid step |")
+        print("| --- | --- | --- | --- |")
+        for label, name, compile_s, ms in coupled:
+            print(f"| {label} | {name} | {compile_s:.2f} | {ms:.2f} |")
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ KERNELS = ("trilinear", "centroid")
 SCHEMES = ("monolithic", "serial", "parallel")
 FORMULATIONS = ("A", "B")
 ADVECTION_SCHEMES = ("upwind", "central")
-PRECONDITIONERS = ("multigrid", "jacobi")
+PRECONDITIONERS = ("auto", "multigrid", "jacobi")
 PRECISIONS = ("float32", "float64")
 BCC_MAX_SOLID_FRACTION = 0.68  # sqrt(3) pi / 8 = 0.6802 when neighbours touch
 RELAXED_MAX_SOLID_FRACTION = 0.6  # below random close packing (~0.64), where relaxation reaches zero overlap
@@ -89,7 +89,9 @@ class DomainConfig:
 
 @dataclass(frozen=True)
 class FluidConfig:
-    """Newtonian fluid: density rho (kg/m^3), dynamic viscosity mu (Pa s)."""
+    """Newtonian fluid: density rho (kg/m^3), dynamic viscosity mu (Pa s). The pressure CG's
+    preconditioner: ``auto`` is the multigrid V-cycle on grids of 4,096 cells or more and Jacobi
+    below (docs/performance.md, "The pressure preconditioner")."""
 
     rho: float = 1000.0
     mu: float = 1.0e-3
@@ -97,7 +99,7 @@ class FluidConfig:
     cfl_max: float = 0.5
     cg_tol: float = 1.0e-6
     cg_maxiter: int = 400
-    preconditioner: str = "multigrid"
+    preconditioner: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -735,6 +737,7 @@ def reference_markdown() -> str:
 
     def row(key, value):
         unit, allowed = KEYS[key]
+        allowed = allowed.replace("|", r"\|")  # a bare | would split the table's cell
         return f"| `{key}` | `{value!r}` | {unit} | {allowed} |"
 
     lines = ["# Configuration reference", "",

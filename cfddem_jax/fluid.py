@@ -354,17 +354,33 @@ def face_conductances(lay: Layout, eps_f):
     return tuple(out)
 
 
-def pressure_preconditioner(lay: Layout, eps_f, name="multigrid"):
+# From this many cells "auto" picks the V-cycle. A solve on 16^3 cells takes 2.1 ms against
+# Jacobi's 4.3 and the gap widens with the grid; below it the coupled steps of the built-in cases
+# cost the same with either, and the V-cycle only adds 1-3.6 s of compilation to every step function.
+MULTIGRID_FROM_CELLS = 4096
+
+
+def preconditioner_for(lay: Layout, name: str) -> str:
+    """The preconditioner ``name`` stands for on this grid: ``"auto"`` is ``"multigrid"`` from
+    :data:`MULTIGRID_FROM_CELLS` cells on, ``"jacobi"`` below; other names are themselves."""
+    if name != "auto":
+        return name
+    return "multigrid" if math.prod(lay.shape) >= MULTIGRID_FROM_CELLS else "jacobi"
+
+
+def pressure_preconditioner(lay: Layout, eps_f, name="auto"):
     """The approximate inverse of the positive operator -div(eps_f grad .) that the pressure CG
-    uses: ``"jacobi"`` (its diagonal) or ``"multigrid"`` (one V-cycle of
-    :mod:`cfddem_jax.multigrid`: fewer and dearer iterations). Symmetric positive definite (on the
-    zero-mean fields where no face is an outlet)."""
+    uses: ``"jacobi"`` (its diagonal), ``"multigrid"`` (one V-cycle of
+    :mod:`cfddem_jax.multigrid`: fewer and dearer iterations) or ``"auto"`` (by the grid's size,
+    :func:`preconditioner_for`). Symmetric positive definite (on the zero-mean fields where no
+    face is an outlet)."""
+    name = preconditioner_for(lay, name)
     conductances = face_conductances(lay, eps_f)
     if name == "jacobi":
         inv_diag = multigrid.inverse_diagonal(conductances, lay.shape, lay.periodic)
         return lambda r: inv_diag * r
     if name != "multigrid":
-        raise ValueError(f"preconditioner = {name!r}: must be 'multigrid' or 'jacobi'")
+        raise ValueError(f"preconditioner = {name!r}: must be 'auto', 'multigrid' or 'jacobi'")
     levels = multigrid.hierarchy(conductances, lay.shape, lay.periodic)
     if lay.has_outlet:
         return lambda r: multigrid.v_cycle(levels, r, lay.periodic)
@@ -380,7 +396,7 @@ def pressure_preconditioner(lay: Layout, eps_f, name="multigrid"):
     return projected
 
 
-def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter, preconditioner="multigrid"):
+def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter, preconditioner="auto"):
     """Solve div(eps_f grad phi) = rhs by CG (phi = 0 on outlets), preconditioned as
     :func:`pressure_preconditioner` ``preconditioner`` says."""
     if not lay.has_outlet:
@@ -428,7 +444,7 @@ def _boundary_momentum(lay: Layout, d, inner, eps_f_new, inlet_velocity):
 
 
 def advance(lay: Layout, state: FluidState, eps_new, force, dt, fp: FluidParams, dp: DomainParams, gravity,
-            scheme="upwind", cg_tol=1e-6, cg_maxiter=400, formulation="A", preconditioner="multigrid"):
+            scheme="upwind", cg_tol=1e-6, cg_maxiter=400, formulation="A", preconditioner="auto"):
     """One fluid step.
 
     ``force``: particle source f_pf on the faces (N/m^3), a 3-tuple of face

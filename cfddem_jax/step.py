@@ -118,7 +118,7 @@ class Static:
     advection: str = "upwind"
     cg_tol: float = 1e-6
     cg_maxiter: int = 400
-    preconditioner: str = "multigrid"
+    preconditioner: str = "auto"
     fluid_forces: bool = True
     two_way: bool = True
     fixed: bool = False

@@ -15,13 +15,14 @@ from cfddem_jax.config import (Config, ContactConfig, CouplingConfig, DomainConf
 N_STEPS, SUBSTEPS = 10, 20  # 200 DEM substeps over 0.05 s
 
 
-def _config(velocity, drag="explicit"):
+def _config(velocity, drag="explicit", preconditioner="auto"):
     # A 5 mm sphere in 1.5 cm cells: eps ~ 0.92 around it, so eps^-chi (and with it the
-    # constant a) matters, and the fluid is two-way coupled.
+    # constant a) matters, and the fluid is two-way coupled. On 54 cells "auto" is Jacobi; the
+    # V-cycle (the default of grids from 4,096 cells) is asked for by name.
     return cd.validate(Config(
         name="test",
         domain=DomainConfig(size=(0.045, 0.045, 0.09), cells=(3, 3, 6)),
-        fluid=FluidConfig(rho=1000.0, mu=0.01, cg_tol=1e-13, cg_maxiter=2000),
+        fluid=FluidConfig(rho=1000.0, mu=0.01, cg_tol=1e-13, cg_maxiter=2000, preconditioner=preconditioner),
         particles=ParticlesConfig(positions=((0.0225, 0.0225, 0.06),), velocities=(velocity,), radius=0.005,
                                   rho=2500.0),
         contact=ContactConfig(stiffness=100.0),
@@ -29,10 +30,11 @@ def _config(velocity, drag="explicit"):
         time=TimeConfig(dt=5e-3, t_end=1.0), precision="float64"))
 
 
-@functools.lru_cache(maxsize=2)
-def _functions(drag="explicit"):
-    """loss(params, state) -> final mean height, jitted, and its gradient (compiled once per coupling)."""
-    step = cd.make_step(_config((0.0, 0.0, 0.0), drag))
+@functools.lru_cache(maxsize=3)
+def _functions(drag="explicit", preconditioner="auto"):
+    """loss(params, state) -> final mean height, jitted, and its gradient (compiled once per
+    coupling and preconditioner)."""
+    step = cd.make_step(_config((0.0, 0.0, 0.0), drag, preconditioner))
 
     def loss(params, state):
         final, _ = cd.rollout(step, state, params, n_steps=N_STEPS, save_every=2)
@@ -41,11 +43,14 @@ def _functions(drag="explicit"):
     return jax.jit(loss), jax.jit(jax.grad(loss))
 
 
-@pytest.mark.parametrize("drag", ["explicit", "semi_implicit"])
+PATHS = [("explicit", "auto"), ("semi_implicit", "auto"), ("explicit", "multigrid")]
+
+
+@pytest.mark.parametrize("drag, preconditioner", PATHS)
 @pytest.mark.parametrize("velocity", [(0.0, 0.0, 0.0), (0.01, 0.0, -0.05)], ids=["zero-slip", "moving"])
-def test_grad_wrt_a_matches_central_difference(velocity, drag):
-    state, params = cd.init(_config(velocity, drag))
-    value, grad_fn = _functions(drag)
+def test_grad_wrt_a_matches_central_difference(velocity, drag, preconditioner):
+    state, params = cd.init(_config(velocity, drag, preconditioner))
+    value, grad_fn = _functions(drag, preconditioner)
     grad = grad_fn(params, state)
     h = 1e-4
     shifted = [dataclasses.replace(params, drag=dataclasses.replace(params.drag, a=params.drag.a + s))
@@ -55,10 +60,10 @@ def test_grad_wrt_a_matches_central_difference(velocity, drag):
     assert float(grad.drag.a) == pytest.approx(fd, rel=1e-4)
 
 
-@pytest.mark.parametrize("drag", ["explicit", "semi_implicit"])
-def test_all_drag_constant_gradients_finite_at_zero_slip(drag):
-    state, params = cd.init(_config((0.0, 0.0, 0.0), drag))
-    grad = _functions(drag)[1](params, state)
+@pytest.mark.parametrize("drag, preconditioner", PATHS)
+def test_all_drag_constant_gradients_finite_at_zero_slip(drag, preconditioner):
+    state, params = cd.init(_config((0.0, 0.0, 0.0), drag, preconditioner))
+    grad = _functions(drag, preconditioner)[1](params, state)
     leaves = jax.tree_util.tree_leaves(grad.drag)
     assert len(leaves) == 5
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(grad))
@@ -83,5 +88,8 @@ def test_checkpointing_every_fluid_step_gives_the_same_gradient():
     recomputed = flat(jax.jit(jax.grad(lambda p: loss(p, True)))(params))
     assert (stored != 0.0).any()
     # The recomputed forward pass is compiled apart from the stored one, so the pressure solves
-    # round differently; the gradients agree to that round-off, 1e-10 of the largest component.
-    np.testing.assert_allclose(recomputed, stored, rtol=1e-10, atol=1e-10 * np.max(np.abs(stored)))
+    # round differently. The gradient with respect to the sideways gravity (2e-4 of the largest
+    # component) is a small difference of hydrostatic terms, so that round-off (the CG's 1e-13)
+    # shows in it as 2e-6 of itself, 4e-10 of the largest; a recomputation that went wrong would
+    # be off by its own size.
+    np.testing.assert_allclose(recomputed, stored, rtol=1e-10, atol=1e-9 * np.max(np.abs(stored)))

@@ -128,3 +128,21 @@ def test_unknown_preconditioner_is_refused():
     lay, eps_f, _, _ = _problem("odd")
     with pytest.raises(ValueError, match="preconditioner = 'ilu'"):
         fluid.pressure_preconditioner(lay, eps_f, "ilu")
+
+
+def test_auto_is_multigrid_from_4096_cells():
+    def lay(shape):
+        return fluid.Layout(shape=shape, spacing=(0.01,) * 3, periodic=(False,) * 3, kinds=(("wall", "wall"),) * 3)
+
+    assert fluid.preconditioner_for(lay((2, 30, 90)), "auto") == "multigrid"  # Goldschmidt, 5,400 cells
+    assert fluid.preconditioner_for(lay((16, 16, 16)), "auto") == "multigrid"
+    assert fluid.preconditioner_for(lay((16, 16, 15)), "auto") == "jacobi"
+    assert fluid.preconditioner_for(lay((8, 8, 16)), "auto") == "jacobi"  # the small cloud
+    for name in ("multigrid", "jacobi"):
+        assert fluid.preconditioner_for(lay((2, 2, 2)), name) == name == fluid.preconditioner_for(lay((64,) * 3), name)
+    # "auto" on a small grid applies exactly the diagonal.
+    small = lay((3, 4, 5))
+    eps_f = fluid.face_voidage(small, jnp.asarray(np.random.default_rng(2).uniform(0.4, 1.0, small.shape)))
+    r = jnp.asarray(np.random.default_rng(3).normal(size=small.shape))
+    np.testing.assert_array_equal(fluid.pressure_preconditioner(small, eps_f, "auto")(r),
+                                  fluid.pressure_preconditioner(small, eps_f, "jacobi")(r))
