@@ -19,3 +19,14 @@ import jax  # noqa: E402
 # Verification runs in float64; float32 configs still build float32 arrays (see test_precision).
 jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, os.path.dirname(__file__))
+
+
+# Files that take minutes, started first and longest first: each file runs on one worker, and a
+# long one started last keeps the suite waiting while the other worker idles. The rest follow in
+# collection order (pytest-xdist's reordering by test count is turned off in pyproject.toml).
+SLOW_FILES = ("test_validation.py", "test_notebooks.py", "test_params.py", "test_calibration.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: k for k, name in enumerate(SLOW_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FILES)))  # stable within a file
