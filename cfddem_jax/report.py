@@ -304,10 +304,17 @@ def write(sections: List[Section], out_dir: str, command: str, wall_s: float, qu
     _atomic_text(path, "\n".join(lines).rstrip() + "\n")
     results = {"command": command, "wall_s": wall_s, "quick": quick, "machine": machine(),
                "sections": [{"key": s.key, "title": s.title, "passed": s.passed, "wall_s": s.wall_s,
-                             "rows": [{k: _finite(v) for k, v in r.__dict__.items()} for r in s.rows]}
+                             "rows": [{k: _finite(v) for k, v in r.__dict__.items()} for r in s.rows],
+                             "runs": [_scalars(run) for run in s.data.get("runs", []) if isinstance(run, dict)]}
                             for s in sections]}
     _atomic_text(os.path.join(out_dir, "results.json"), json.dumps(results, indent=1, default=_json_default))
     return path
+
+
+def _scalars(summary: dict) -> dict:
+    """A run's summary as results.json keeps it: its scalar entries (the figures' arrays are left out)."""
+    return {k: _finite(v.item() if isinstance(v, np.generic) else v) for k, v in summary.items()
+            if isinstance(v, (bool, int, float, str, np.generic))}
 
 
 def _finite(x):

@@ -73,54 +73,8 @@ def test_case_configuration():
         cd.cases.get("fluidized-bed", {"sides": "slip"})
 
 
-@pytest.fixture(scope="module")
-def curve():
-    """The default bed at 0.5 and 2 U_mf (Wen-Yu): about a minute on one core. The validation
-    report's quick sweep (tests/test_validation.py) judges five more, 0.3 to 3 U_mf."""
-    return fb.sweep([0.5, 2.0])
-
-
-def test_fluidized_bed_carries_its_weight(curve):
-    # Above U_mf the pressure drop is the bed's buoyant weight over the cross-section: a momentum
-    # balance of the whole column, no closure in it (measured 0.995 of it at 2 U_mf). The second
-    # half holds 20 frames, a few periods of the bed's voidage waves.
-    for s in curve[1:]:
-        assert s["pressure_drop"] == pytest.approx(s["bed_weight_pressure"], rel=0.02)
-        assert s["inlet_wall_load_fraction"] < 0.01  # floating: nothing rests on the distributor
-        assert s["freeboard_clear"]
-    weight = 1000 * math.pi / 6 * (2e-3) ** 3 * 1500 * G / (0.012 * 0.012)
-    assert curve[0]["bed_weight_pressure"] == pytest.approx(weight, rel=1e-6)
-
-
-def test_fixed_bed_follows_ergun(curve):
-    # Below U_mf the bed rests on the inlet wall and the fluid flows through it: Gidaspow is Ergun
-    # below eps = 0.8. Inside the bed, away from the inlet and the surface, the gradient is Ergun's
-    # at the cells' voidage (measured 0.7% below it); the whole bed's drop, its smeared surface
-    # included, Ergun at the mean voidage over the bed height (2.8% below it).
-    s = curve[0]
-    assert s["inlet_wall_load_fraction"] > 0.5
-    assert 0.38 < s["voidage"] < 0.43  # a poured random packing
-    d, rho, mu, u = 2e-3, 1000.0, 1e-3, s["superficial_velocity"]
-    assert s["ergun_pressure_drop"] == pytest.approx(ergun_gradient(u, s["voidage"], d, rho, mu) * s["bed_height"],
-                                                     rel=1e-9)
-    interior = ergun_gradient(u, s["interior_voidage"], d, rho, mu)
-    assert s["interior_pressure_gradient"] == pytest.approx(interior, rel=0.02)
-    assert s["pressure_drop"] == pytest.approx(s["ergun_pressure_drop"], rel=0.05)
-    assert s["max_overlap"] < 0.015  # soft contacts, yet overlaps of about 1% of d at most
-
-
-def test_minimum_fluidization_velocity_and_expansion(curve):
-    # U_mf where Ergun at the fixed bed's voidage meets the plateau, against Wen & Yu's correlation
-    # (measured 5.5% above it, at a fixed-bed voidage of 0.404).
-    u_mf = fb.measured_minimum_fluidization_velocity(curve)
-    assert u_mf == pytest.approx(fb.wen_yu_minimum_fluidization_velocity(2e-3, 2500, 1000, 1e-3), rel=0.2)
-    # The bed expands with U; its voidage is the drag law's uniform-bed balance (the model's own
-    # prediction, measured within 0.002 at 2 U_mf) and lies near Richardson & Zaki (the closure differs from
-    # their correlation: 0.03 above it here).
-    (fixed, mid) = curve
-    assert fixed["voidage"] < mid["voidage"]
-    assert mid["voidage"] == pytest.approx(mid["force_balance_voidage"], abs=0.02)
-    assert abs(mid["voidage"] - mid["richardson_zaki_voidage"]) < 0.1
+# The default bed fixed and fluidized (weight, Ergun, U_mf, expansion) is judged on the quick
+# validation sweep's runs, 0.3 to 3 U_mf (tests/test_validation.py): one set of runs for both.
 
 
 def test_other_materials_carry_their_weight():
@@ -131,7 +85,7 @@ def test_other_materials_carry_their_weight():
     assert s["pressure_drop"] == pytest.approx(s["bed_weight_pressure"], rel=0.02)
 
 
-def test_run_from_the_command_line(curve, tmp_path, capsys):
+def test_run_from_the_command_line(tmp_path, capsys):
     code = cli.main(["run", "fluidized-bed", "--out", str(tmp_path / "bed.h5"), "--quiet", "--json",
                      "--t-end", "0.2", "--set", "fluidized_bed.velocity_ratio=0.5"])
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

@@ -31,9 +31,12 @@ def assert_same_run(a, b, tol=1e-11):
         assert np.abs(x - y).max() <= tol * max(np.abs(x).max(), 1e-30), name
     p, q = np.asarray(a.fluid.p), np.asarray(b.fluid.p)
     assert np.abs(p - q).max() <= tol * np.abs(p).max()
+    # The fluid's velocity against the run's velocity scale, the particles' speed included: around
+    # a single sphere in cells of 40 radii the fluid stays at rest to round-off (1e-15 m/s).
+    scale = np.abs(np.asarray(a.velocity)).max()
     for d in range(3):
         u, w = np.asarray(a.fluid.u[d]), np.asarray(b.fluid.u[d])
-        assert np.abs(u - w).max() <= tol * max(np.abs(u).max(), 1e-12) + 1e-15
+        assert np.abs(u - w).max() <= tol * max(np.abs(u).max(), scale)
 
 
 # ---------------------------------------------------------------------------

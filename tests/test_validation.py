@@ -12,6 +12,8 @@ import math
 import pytest
 
 from cfddem_jax import cli, validation
+from cfddem_jax.cases import fluidized_bed as fb
+from test_fluidized_bed import G, ergun_gradient
 from test_single_sphere import analytic_terminal_velocity
 
 
@@ -100,6 +102,61 @@ def test_cloud_rows_are_the_papers_criteria(quick):
     spread, small = rows[0], rows[1]
     assert spread["simulated"] <= spread["reference"]  # coupled spread <= half the uncoupled
     assert small["simulated"] > small["reference"]  # class A faster coupled
+
+
+def _fluidized_runs(quick):
+    runs = quick[2]["fluidized-bed"]["runs"]
+    assert [r["velocity_ratio"] for r in runs] == list(validation.FLUIDIZED_RATIOS_QUICK)
+    return {r["velocity_ratio"]: r for r in runs}
+
+
+def test_fluidized_bed_carries_its_weight(quick):
+    # Above U_mf the pressure drop is the bed's buoyant weight over the cross-section: a momentum
+    # balance of the whole column, no closure in it (measured 0.995-0.997 of it at 1.5-3 U_mf). The
+    # second half of a run holds 20 frames, a few periods of the bed's voidage waves.
+    runs = _fluidized_runs(quick)
+    for ratio in (1.5, 2.0, 3.0):
+        s = runs[ratio]
+        assert s["pressure_drop"] == pytest.approx(s["bed_weight_pressure"], rel=0.02)
+        assert s["inlet_wall_load_fraction"] < 0.01  # floating: nothing rests on the distributor
+        assert s["freeboard_clear"]
+    weight = 1000 * math.pi / 6 * (2e-3) ** 3 * 1500 * G / (0.012 * 0.012)
+    assert runs[0.3]["bed_weight_pressure"] == pytest.approx(weight, rel=1e-6)
+
+
+def test_fixed_bed_follows_ergun(quick):
+    # Below U_mf the bed rests on the inlet wall and the fluid flows through it: Gidaspow is Ergun
+    # below eps = 0.8. Inside the bed, away from the inlet and the surface, the gradient is Ergun's
+    # at the cells' voidage (measured 0.6% below it at 0.3 and 0.6 U_mf); the whole bed's drop, its
+    # smeared surface included, Ergun at the mean voidage over the bed height (3% below it).
+    d, rho, mu = 2e-3, 1000.0, 1e-3
+    for ratio in (0.3, 0.6):
+        s = _fluidized_runs(quick)[ratio]
+        u = s["superficial_velocity"]
+        assert s["inlet_wall_load_fraction"] > 0.5
+        assert 0.38 < s["voidage"] < 0.43  # a poured random packing
+        assert s["ergun_pressure_drop"] == pytest.approx(
+            ergun_gradient(u, s["voidage"], d, rho, mu) * s["bed_height"], rel=1e-9)
+        interior = ergun_gradient(u, s["interior_voidage"], d, rho, mu)
+        assert s["interior_pressure_gradient"] == pytest.approx(interior, rel=0.02)
+        assert s["pressure_drop"] == pytest.approx(s["ergun_pressure_drop"], rel=0.05)
+        assert s["max_overlap"] < 0.015  # soft contacts, yet overlaps of about 1% of d at most
+
+
+def test_minimum_fluidization_velocity_and_expansion(quick):
+    # U_mf where Ergun at the fixed bed's voidage meets the plateau, against Wen & Yu's correlation.
+    runs = _fluidized_runs(quick)
+    u_mf = fb.measured_minimum_fluidization_velocity(list(runs.values()))
+    assert u_mf == pytest.approx(fb.wen_yu_minimum_fluidization_velocity(2e-3, 2500, 1000, 1e-3), rel=0.2)
+    # The bed expands with U; its voidage is the drag law's uniform-bed balance (the model's own
+    # prediction, measured within 0.014 from 1.5 to 3 U_mf) and lies near Richardson & Zaki (the
+    # closure differs from their correlation: up to 0.06 above it here).
+    voidage = [runs[r]["voidage"] for r in (0.6, 1.5, 2.0, 3.0)]
+    assert voidage == sorted(voidage) and voidage[-1] > voidage[0] + 0.2
+    for ratio in (1.5, 2.0, 3.0):
+        s = runs[ratio]
+        assert s["voidage"] == pytest.approx(s["force_balance_voidage"], abs=0.02)
+        assert abs(s["voidage"] - s["richardson_zaki_voidage"]) < 0.1
 
 
 def test_garside_al_dibouni_at_the_papers_reynolds_number():
