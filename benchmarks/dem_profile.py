@@ -1,0 +1,83 @@
+"""Where the DEM substep of the packed settling column spends its time.
+
+    python benchmarks/dem_profile.py [--particles 20000] [--steps 20000]
+
+Settles ``cfddem bench dem``'s column for ``--steps`` DEM steps (the full settle packs it), then
+times on the packed state: the whole substep (a fluid step of 100 substeps, divided), the contact
+kernel alone with one and with two threads, the neighbour update without and with a rebuild (the
+history remapped), and counts the rebuilds over the next 2,000 substeps. About 2 minutes at the
+defaults on a 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cfddem_jax import bench, dem
+from cfddem_jax.setup import init, make_step
+from cfddem_jax.step import advance_chunk, with_mass
+
+
+def ms_per_call(fn, *args, repeats=50):
+    jax.block_until_ready(fn(*args))
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        out = fn(*args)
+    jax.block_until_ready(out)
+    return 1e3 * (time.perf_counter() - t0) / repeats
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--particles", type=int, default=20000)
+    ap.add_argument("--steps", type=int, default=20000, help="DEM steps of settling before the timings")
+    args = ap.parse_args(argv)
+    print(f"# {bench.machine()}")
+    cfg = bench.dem_config(args.particles, 100)
+    state, params = init(cfg)
+    step = make_step(cfg)
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(advance_chunk(step, state, params, max(1, args.steps // 100)))
+    print(f"settled {args.steps} steps in {time.perf_counter() - t0:.1f} s")
+    s = step.static
+    ps, nbrs = with_mass(state.particles, params), state.neighbors
+
+    whole = jax.jit(lambda st: step.raw(st, params))
+    print(f"substep: {ms_per_call(whole, state, repeats=5) / 100:.3f} ms")
+    for threads in ("1", "2"):
+        os.environ["CFDDEM_NATIVE_THREADS"] = threads  # read when the kernel's call is traced
+        kernel = jax.jit(lambda p, nb: dem.contact_forces(s.box, params.contact, p, nb, p.velocity, p.omega,
+                                                           s.dt_dem))
+        print(f"contact kernel, {threads} thread(s): {ms_per_call(kernel, ps, nbrs):.3f} ms")
+    os.environ.pop("CFDDEM_NATIVE_THREADS")
+    update = jax.jit(lambda nb, x, h: dem.update_neighbours(s.box, nb, x, h))
+    print(f"neighbour update, no rebuild: {ms_per_call(update, nbrs, ps.position, ps.history):.3f} ms")
+    stale = dataclasses.replace(nbrs, reference_position=nbrs.reference_position + 1.0)  # forces a rebuild
+    print(f"neighbour update, rebuild and history remap: {ms_per_call(update, stale, ps.position, ps.history):.3f} ms")
+
+    gravity = ps.mass[:, None] * params.gravity
+    still = jnp.zeros_like(ps.velocity)
+
+    def body(carry, _):
+        p, nb = carry
+        p, new, _ = dem.substep(s.box, params.contact, p, nb, s.dt_dem, gravity, lambda v: jnp.zeros_like(p.radius),
+                                still)
+        return (p, new), jnp.any(new.reference_position != nb.reference_position)
+
+    _, rebuilt = jax.jit(lambda p, nb: jax.lax.scan(body, (p, nb), None, length=2000))(ps, nbrs)
+    idx = np.asarray(nbrs.idx)
+    n = idx.shape[0]
+    print(f"rebuilds in the next 2,000 substeps: {int(rebuilt.sum())}")
+    print(f"list: {n} x {idx.shape[1]} slots, {int((idx < n).sum())} entries, "
+          f"{int(((idx < n) & (idx > np.arange(n)[:, None])).sum())} pairs")
+
+
+if __name__ == "__main__":
+    main()
