@@ -354,9 +354,10 @@ def face_conductances(lay: Layout, eps_f):
     return tuple(out)
 
 
-# From this many cells "auto" picks the V-cycle. A solve on 16^3 cells takes 2.1 ms against
-# Jacobi's 4.3 and the gap widens with the grid; below it the coupled steps of the built-in cases
-# cost the same with either, and the V-cycle only adds 1-3.6 s of compilation to every step function.
+# From this many cells "auto" picks the V-cycle: from there the time its solves save pays for its
+# longer compilation within about a thousand steps, and the saving grows with the grid. Below it
+# the particles set the cost of a coupled step, and the V-cycle only adds compilation
+# (docs/performance.md, "The pressure preconditioner").
 MULTIGRID_FROM_CELLS = 4096
 
 
