@@ -33,7 +33,7 @@ import numpy as np
 
 from cfddem_jax import bench, fluid, multigrid
 from cfddem_jax.config import (Config, CouplingConfig, DomainConfig, OutputConfig, ParticlesConfig, TimeConfig,
-                               validate)
+                               validate, with_updates)
 from cfddem_jax.setup import init, layout, make_step
 from cfddem_jax.step import advance_chunk
 
@@ -101,7 +101,7 @@ def goldschmidt(step_steps):
     steps = []
     if step_steps > 100:
         for name in PRECONDITIONERS:
-            c = validate(dataclasses.replace(cfg, fluid=dataclasses.replace(cfg.fluid, preconditioner=name)))
+            c = with_updates(cfg, {"fluid.preconditioner": name})
             st, pa = init(c)
             step = make_step(c)
             t0 = time.perf_counter()
@@ -134,7 +134,7 @@ def cases(names=("small-cloud", "hindered-settling", "packed-bed-inlet", "fluidi
     for case in names:
         base = cfddem_jax.cases.get(case)
         for name in PRECONDITIONERS:
-            cfg = validate(dataclasses.replace(base, fluid=dataclasses.replace(base.fluid, preconditioner=name)))
+            cfg = with_updates(base, {"fluid.preconditioner": name})
             compile_s, median, _, _ = bench._time_chunks(cfg, 50, 3)
             out.append((f"{case} {'x'.join(map(str, cfg.domain.cells))}", name, compile_s, 1e3 * median / 50))
     return out
