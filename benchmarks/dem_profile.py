@@ -51,12 +51,16 @@ def main(argv=None):
 
     whole = jax.jit(lambda st: step.raw(st, params))
     print(f"substep: {ms_per_call(whole, state, repeats=5) / 100:.3f} ms")
+    user_threads = os.environ.get("CFDDEM_NATIVE_THREADS")
     for threads in ("1", "2"):
         os.environ["CFDDEM_NATIVE_THREADS"] = threads  # read when the kernel's call is traced
         kernel = jax.jit(lambda p, nb: dem.contact_forces(s.box, params.contact, p, nb, p.velocity, p.omega,
                                                            s.dt_dem))
         print(f"contact kernel, {threads} thread(s): {ms_per_call(kernel, ps, nbrs):.3f} ms")
-    os.environ.pop("CFDDEM_NATIVE_THREADS")
+    if user_threads is None:
+        os.environ.pop("CFDDEM_NATIVE_THREADS")
+    else:
+        os.environ["CFDDEM_NATIVE_THREADS"] = user_threads
     update = jax.jit(lambda nb, x, h: dem.update_neighbours(s.box, nb, x, h))
     print(f"neighbour update, no rebuild: {ms_per_call(update, nbrs, ps.position, ps.history):.3f} ms")
     stale = dataclasses.replace(nbrs, reference_position=nbrs.reference_position + 1.0)  # forces a rebuild
