@@ -34,16 +34,18 @@ def _pile(model="linear", velocities=True, inlet=0.005, gap=0.0049):
 
 
 def _height_loss(cfg):
+    # The state is an argument, not a constant of the compiled loss: the piles of one contact
+    # model and formulation then compile to the same program, which the compilation cache holds.
     state, params = cd.init(cfg)
     step = cd.make_step(cfg)
 
     @jax.jit
-    def loss(params, v0):
+    def loss_from(params, v0, state):
         s = dataclasses.replace(state, particles=dataclasses.replace(state.particles, velocity=v0))
         final, _ = cd.rollout(step, s, params, n_steps=N_STEPS, save_every=5)
         return jnp.mean(final.position[:, 2])
 
-    return loss, state, params
+    return (lambda params, v0: loss_from(params, v0, state)), state, params
 
 
 def _central_difference(loss, params, v0, key, rel=1e-6):
@@ -204,7 +206,7 @@ def test_params_of_another_dtype_are_cast_to_the_state():
     b, _ = cd.rollout(step, state, params, n_steps=5)
     assert a.velocity.dtype == jnp.float32
     np.testing.assert_array_equal(np.asarray(a.velocity), np.asarray(b.velocity))
-    g = jax.grad(lambda p: cd.rollout(step, state, p, n_steps=5)[0].position[0, 2])(wide)
+    g = jax.jit(jax.grad(lambda p: cd.rollout(step, state, p, n_steps=5)[0].position[0, 2]))(wide)
     assert np.isfinite(float(g.drag.a))
 
 

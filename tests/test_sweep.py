@@ -1,5 +1,7 @@
 """``cfddem sweep``: one batched ensemble equals separate runs, on 1 and on 4 (virtual) devices."""
 
+import contextlib
+import io
 import json
 import os
 import subprocess
@@ -7,6 +9,8 @@ import sys
 
 import h5py
 import pytest
+
+from cfddem_jax import cli
 
 VALUES = ("0.005", "0.01", "0.0185", "0.03")
 SHORT = ["--t-end", "0.05"]
@@ -23,14 +27,17 @@ def _cli(args, devices=None, cwd=None):
 
 @pytest.fixture(scope="module")
 def separate(tmp_path_factory):
-    """Each value as its own ``cfddem run`` (the reference)."""
+    """Each value as its own ``cfddem run`` (the reference), in this process: the viscosity is a
+    traced constant, so the four runs share one compilation."""
     folder = tmp_path_factory.mktemp("runs")
     out = {}
     for value in VALUES:
-        code, stdout, err = _cli(["run", "single-sphere", "--set", f"fluid.mu={value}", *SHORT, "--json", "--quiet",
-                                  "--out", str(folder / f"{value}.h5")])
-        assert code == 0, err
-        out[float(value)] = json.loads(stdout.strip().splitlines()[-1])
+        stdout = io.StringIO()
+        with contextlib.redirect_stdout(stdout):
+            code = cli.main(["run", "single-sphere", "--set", f"fluid.mu={value}", *SHORT, "--json", "--quiet",
+                             "--out", str(folder / f"{value}.h5")])
+        assert code == 0
+        out[float(value)] = json.loads(stdout.getvalue().strip().splitlines()[-1])
     return out
 
 
@@ -55,20 +62,24 @@ def test_sweep_members_equal_separate_runs(tmp_path, separate, devices):
     assert json.loads((folder / "summary.json").read_text())["members"] == result["members"]
 
 
-def test_sweep_replicas_and_refusals(tmp_path):
+def test_sweep_replicas_and_refusals(tmp_path, capsys):
+    # In this process: the devices do not matter here.
     folder = tmp_path / "replicas"
-    code, stdout, err = _cli(["sweep", "small-cloud", "--set", "particles.count=20", "--replicas", "2",
-                              "--set", "drag.a=3.5,3.7", "--t-end", "0.02", "--set", "output.interval=0.01", "--json",
-                              "--quiet", "--out", str(folder)])
-    assert code == 0, err
-    members = json.loads(stdout.strip().splitlines()[-1])["members"]
+    code = cli.main(["sweep", "small-cloud", "--set", "particles.count=20", "--replicas", "2",
+                     "--set", "drag.a=3.5,3.7", "--t-end", "0.02", "--set", "output.interval=0.01", "--json",
+                     "--quiet", "--out", str(folder)])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    members = json.loads(out.out.strip().splitlines()[-1])["members"]
     assert [m["set"] for m in members] == [{"drag.a": a, "particles.seed": s} for a in (3.5, 3.7) for s in (0, 1)]
     # Replicas differ (other packings), members of one seed differ only by drag.a.
     assert members[0]["summary"]["cloud_drop"] != members[1]["summary"]["cloud_drop"]
     # Earlier results are not replaced without --force; a key that changes shapes is refused.
     before = (folder / "member-000.h5").stat().st_mtime_ns
-    code, _, err = _cli(["sweep", "small-cloud", "--set", "drag.a=3.5,3.7", "--out", str(folder)])
+    code = cli.main(["sweep", "small-cloud", "--set", "drag.a=3.5,3.7", "--out", str(folder)])
+    err = capsys.readouterr().err
     assert code == 2 and "already holds results" in err and err.count("\n") == 1
     assert (folder / "member-000.h5").stat().st_mtime_ns == before
-    code, _, err = _cli(["sweep", "small-cloud", "--set", "particles.count=20,30", "--out", str(tmp_path / "b")])
+    code = cli.main(["sweep", "small-cloud", "--set", "particles.count=20,30", "--out", str(tmp_path / "b")])
+    err = capsys.readouterr().err
     assert code == 2 and err.startswith("cfddem: error: particles.count") and err.count("\n") == 1
