@@ -141,22 +141,22 @@ def test_loss_gradient_matches_finite_differences_for_all_five_constants():
     assert np.isfinite(float(loss)) and np.all(np.isfinite(grad))
     assert 0.0 < float(speeds[0]) < 0.2
     h = 1e-5
+    speed_differences = []
     for k, name in enumerate(cal.CONSTANTS):
         e = np.zeros(len(theta))
         e[k] = h
-        fd = (float(f(theta + e)[0]) - float(f(theta - e)[0])) / (2 * h)
+        (up, (up_speeds, _)), (down, (down_speeds, _)) = f(theta + e), f(theta - e)
+        fd = (float(up) - float(down)) / (2 * h)
         assert grad[k] == pytest.approx(fd, rel=1e-4, abs=1e-9 * abs(float(loss))), name
+        speed_differences.append((float(up_speeds[0]) - float(down_speeds[0])) / (2 * h))
     # The fit's Jacobian (one reverse pass over per-member constants) is the same derivative:
-    # d speed / d log(K) against central differences of the simulated speed.
-    jac_fn = cal.jacobian_function(prob)
-    series, jac, _ = jac_fn(theta[None])
+    # d speed / d log(K) against central differences of the simulated speed (the loss's speed is
+    # the mean of the Jacobian's series, checked here).
+    series, jac, _ = cal.jacobian_function(prob)(theta[None])
     assert np.all(np.isfinite(np.asarray(jac)))
     assert float(np.asarray(series).mean()) == pytest.approx(float(speeds[0]), rel=1e-12)
     for k, name in enumerate(cal.CONSTANTS):
-        e = np.zeros(len(theta))
-        e[k] = h
-        up, down = (float(np.asarray(jac_fn((theta + s * e)[None])[0]).mean()) for s in (1, -1))
-        assert float(jac[0, 0, k]) == pytest.approx((up - down) / (2 * h), rel=1e-4, abs=1e-9 * float(speeds[0])), name
+        assert float(jac[0, 0, k]) == pytest.approx(speed_differences[k], rel=1e-4, abs=1e-9 * float(speeds[0])), name
     # The adam path (--optimizer adam) on the same problem: it lowers the loss and keeps the best.
     result = cal.fit(prob, iterations=4, method="adam", lr=0.02)
     assert result.method == "adam" and len(result.history) == 4

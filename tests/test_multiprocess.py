@@ -9,18 +9,22 @@ import sys
 
 import numpy as np
 
-SCRIPT = r"""
-import json, sys
-import jax
-if len(sys.argv) > 1:
-    jax.distributed.initialize(coordinator_address=sys.argv[1], num_processes=2, process_id=int(sys.argv[2]))
-import numpy as np
+# The ensemble, run by each of the two processes and, for the reference, in this one.
+ENSEMBLE = r"""
 import cfddem_jax as cd
-from cfddem_jax.step import _host, member_mesh
 cfg = cd.with_updates(cd.cases.get("small-cloud"), {"particles.count": 20, "time.t_end": 0.02,
                                                    "output.interval": 0.01, "precision": "float64"})
 state, params = cd.ensemble(cfg, [{"fluid.mu": m} for m in (1e-3, 2e-3, 4e-3, 8e-3)])
 final, frames = cd.rollout(cd.make_step(cfg), state, params, n_steps=cfg.n_steps, save_every=cfg.save_every)
+"""
+
+SCRIPT = r"""
+import json, sys
+import jax
+jax.distributed.initialize(coordinator_address=sys.argv[1], num_processes=2, process_id=int(sys.argv[2]))
+import numpy as np
+""" + ENSEMBLE + r"""
+from cfddem_jax.step import _host, member_mesh
 mine = [int(s.index[0].start or 0) for s in final.position.addressable_shards]
 print(json.dumps({"process": jax.process_index(), "devices": int(member_mesh(4).devices.size),
                   "members_here": sorted(mine), "position": np.asarray(_host(final.position)).tolist()}))
@@ -39,6 +43,13 @@ def _env(devices):
     return env
 
 
+def _one_process():
+    """The same ensemble in this process."""
+    namespace = {}
+    exec(ENSEMBLE, namespace)
+    return np.asarray(namespace["final"].position)
+
+
 def test_ensemble_over_two_processes_equals_one_process(tmp_path):
     script = tmp_path / "members.py"
     script.write_text(SCRIPT)
@@ -50,9 +61,7 @@ def test_ensemble_over_two_processes_equals_one_process(tmp_path):
         out, err = p.communicate(timeout=600)
         assert p.returncode == 0, err[-2000:]
         outs.append(json.loads(out.strip().splitlines()[-1]))
-    single = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=_env(1), timeout=600)
-    assert single.returncode == 0, single.stderr[-2000:]
-    ref = np.asarray(json.loads(single.stdout.strip().splitlines()[-1])["position"])
+    ref = _one_process()
     assert [o["devices"] for o in outs] == [4, 4]
     # Each process advanced its own two members (one per local device) ...
     assert sorted(m for o in outs for m in o["members_here"]) == [0, 1, 2, 3]
