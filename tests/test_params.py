@@ -34,8 +34,8 @@ def _pile(model="linear", velocities=True, inlet=0.005, gap=0.0049):
 
 
 def _height_loss(cfg):
-    # The state is an argument, not a constant of the compiled loss: the piles of one contact
-    # model and formulation then compile to the same program, which the compilation cache holds.
+    # The state is an argument, not a constant of the compiled loss, so that piles that differ only
+    # in their state and constants lower to the same program and can share the compilation cache.
     state, params = cd.init(cfg)
     step = cd.make_step(cfg)
 
