@@ -308,10 +308,13 @@ def main(argv=None) -> int:
         parser.print_help()
         return 0
     try:
+        from cfddem_jax import compilation_cache
         from cfddem_jax.calibration import DataError
         from cfddem_jax.config import ConfigError
         from cfddem_jax.paths import OutputError
         from cfddem_jax.step import SimulationError
+
+        compilation_cache.enable()  # a fit's boxes compile once across runs (see compilation_cache)
     except KeyboardInterrupt:
         print("cfddem-calibrate: interrupted", file=sys.stderr)
         return 130

@@ -16,6 +16,8 @@ import os
 import sys
 import time
 
+from . import compilation_cache
+
 
 def _parser():
     p = argparse.ArgumentParser(prog="cfddem", description="Differentiable CFD-DEM in JAX.")
@@ -676,6 +678,11 @@ def cmd_dem_serve(args) -> int:
         return _fail(f"dem-serve at {args.bind}: {err}", 1)
 
 
+# The commands that simulate keep their compiled programs between runs (compilation_cache);
+# bench does not, so that its compile times are a first run's.
+CACHED_COMMANDS = ("run", "sweep", "validate", "dem-serve")
+
+
 def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
@@ -685,6 +692,8 @@ def main(argv=None) -> int:
     handler = {"cases": cmd_cases, "show": cmd_show, "run": cmd_run, "sweep": cmd_sweep, "info": cmd_info, "plot": cmd_plot,
                "reference": cmd_reference, "validate": cmd_validate, "bench": cmd_bench,
                "dem-serve": cmd_dem_serve}[args.command]
+    if args.command in CACHED_COMMANDS:
+        compilation_cache.enable()
     try:
         return handler(args)
     except KeyboardInterrupt:  # while starting up (imports, compiling) or anywhere not handled nearer
