@@ -16,6 +16,8 @@ import os
 from pathlib import Path
 from typing import Optional
 
+from .paths import cache_root
+
 # Every program, the small eager ones included: a run compiles hundreds of them (jax-md's import
 # alone over a hundred), each too quick for JAX's default one-second threshold, together seconds.
 MIN_COMPILE_S = 0.0
@@ -23,7 +25,7 @@ MIN_COMPILE_S = 0.0
 
 def default_folder() -> Path:
     """``$CFDDEM_CACHE/xla``, else ``~/.cache/cfddem-jax/xla``."""
-    return Path(os.environ.get("CFDDEM_CACHE") or Path.home() / ".cache" / "cfddem-jax") / "xla"
+    return cache_root() / "xla"
 
 
 def enable(folder=None) -> Optional[str]:

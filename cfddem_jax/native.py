@@ -44,6 +44,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .paths import cache_root
+
 FOLDER = Path(__file__).with_name("_native")
 SOURCES = ("contact.cc", "neighbours.cc")  # and the header law.h
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-pthread")
@@ -56,7 +58,7 @@ TARGETS = {(kernel, np.dtype(dtype)): (f"cfddem_{kernel}_{bits}", f"Cfddem{symbo
 def _cache_dirs():
     """Where the library may live: $CFDDEM_CACHE, else ~/.cache/cfddem-jax; then a folder under the
     temporary directory, for a home that cannot be written."""
-    yield Path(os.environ.get("CFDDEM_CACHE") or Path.home() / ".cache" / "cfddem-jax")
+    yield cache_root()
     yield Path(tempfile.gettempdir()) / f"cfddem-jax-{os.getuid() if hasattr(os, 'getuid') else 'user'}"
 
 

@@ -1,9 +1,17 @@
 """Output paths, checked before any computing starts, so that finished work is never lost to a
-path that cannot be written and no existing file is replaced without ``--force``."""
+path that cannot be written and no existing file is replaced without ``--force``; and the
+package's cache folder."""
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
+
+
+def cache_root() -> Path:
+    """The folder the package keeps built things in (contact kernels, compiled programs):
+    ``$CFDDEM_CACHE``, else ``~/.cache/cfddem-jax``."""
+    return Path(os.environ.get("CFDDEM_CACHE") or Path.home() / ".cache" / "cfddem-jax")
 
 
 class OutputError(RuntimeError):

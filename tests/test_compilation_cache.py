@@ -10,6 +10,7 @@ import pytest
 
 from cfddem_jax import compilation_cache
 
+
 @pytest.fixture
 def unset(monkeypatch, tmp_path):
     """No folder chosen (as in a fresh process without JAX_COMPILATION_CACHE_DIR), the default
