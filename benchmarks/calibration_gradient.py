@@ -27,7 +27,7 @@ def main():
     rows = [cal.DataRow(eps, 1.0, 1e-3, 2500.0, 1000.0, 0.02) for eps in (0.6, 0.7, 0.8, 0.9)]
     prob = cal.problem(rows, fit=("a", "b"))
     loss = cal.loss_function(prob)
-    theta = cal.theta_of(prob)
+    theta = cal.initial_constants(prob)
     compile_s, medians = value_and_grad_times(lambda t: loss(t)[0], theta, args.repeats)
     v, vg = medians["value"], medians["value_and_grad"]
     result = dict(value_s=v, value_and_grad_s=vg, ratio=vg / v, repeats=args.repeats,

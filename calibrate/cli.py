@@ -15,8 +15,8 @@ import sys
 
 def _parser():
     p = argparse.ArgumentParser(prog="cfddem-calibrate", description="Fit drag constants to settling data by "
-                                "gradient-based least squares (Levenberg-Marquardt by default) through the "
-                                "coupled CFD-DEM simulation.")
+                                "gradient-based least squares (Levenberg-Marquardt within the constants' ranges, "
+                                "by default) through the coupled CFD-DEM simulation.")
     sub = p.add_subparsers(dest="command")
     props = argparse.ArgumentParser(add_help=False)
     props.add_argument("--radius", type=float, help="particle radius (m), for rows without a radius column")
@@ -45,8 +45,9 @@ def _parser():
                      help="lm (default): Levenberg-Marquardt from --starts points as one batch; lbfgs: "
                      "quasi-Newton steps with a line search; adam: optax.adam with a decaying learning rate "
                      "(both from the first start; adam is slow along the a-b valley)")
-    fit.add_argument("--starts", type=int, default=3, help="starting points for lm, spread in log space (default 3)")
-    fit.add_argument("--lr", type=float, default=0.05, help="adam's initial learning rate on the log-constants")
+    fit.add_argument("--starts", type=int, default=3, help="starting points for lm, spread by factors exp(+-0.4) "
+                     "(default 3)")
+    fit.add_argument("--lr", type=float, default=0.05, help="adam's initial learning rate, relative to each constant")
     fit.add_argument("--out", default="fit.json", help="result JSON (default: fit.json)")
     fit.add_argument("--plot", default=None, help="PNG of the loss history and data versus fitted model")
     fit.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -293,10 +294,15 @@ def cmd_fit(args) -> int:
               f"largest; see params_std): hold {'it' if one else 'them'} with "
               f"--init and leave {'it' if one else 'them'} out of --fit, or add rows at other Reynolds numbers",
               file=sys.stderr)
+    for name, side in out.get("at_bound", {}).items():
+        lo, hi = out["bounds"][name]
+        print(f"cfddem-calibrate: note: {name} = {out['params'][name]:.6g} is on its {side} bound "
+              f"(drag.{name} in [{lo:g}, {hi:g}]): the data ask for a value beyond it, and the fit is the "
+              f"optimum within the range (projected gradient zero for the others)", file=sys.stderr)
     if not out.get("consistent", True):
         print("cfddem-calibrate: note: some rows remain outside 2 combined standard uncertainties "
               "(\"consistent\": false; see row_residuals and row_uncertainty)", file=sys.stderr)
-    keys = ("params", "params_std", "loss", "consistent", "iterations", "converged", "reason")
+    keys = ("params", "params_std", "at_bound", "loss", "consistent", "iterations", "converged", "reason")
     print(json.dumps({k: out[k] for k in keys if k in out}))
     return 0
 

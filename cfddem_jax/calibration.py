@@ -7,11 +7,11 @@ the coupled solver and compares the simulated mean settling velocity with the me
     L = sum_i w_i ((u_sim,i - u_i) / u_i)^2 / sum_i w_i,
 
 and ``jax.value_and_grad`` of it, jitted as one function, goes through every rollout
-(``jax.checkpoint`` per output chunk bounds the memory). The constants are optimised as their
-logarithms, so all five stay positive (a, b, d, e > 0 as the laws need; c > 0 puts the centre
-of chi's dip above Re = 1): the bounds are (0, inf) for each. The law is Di Felice's by default;
-``law=`` names any other law of :data:`cfddem_jax.drag.LAWS` with constants (:func:`law_constants`),
-fitted the same way.
+(``jax.checkpoint`` per output chunk bounds the memory). The fit (:func:`fit`) hands the rows'
+boxes to :func:`cfddem_jax.fitting.fit` as a model (:func:`settling_model`): the constants in
+their own units, within the configuration's ranges (``config.PHYSICAL``: a, d, e > 0, b in
+[0, 100], c in [-10, 10] for Di Felice). The law is Di Felice's by default; ``law=`` names any other
+law of :data:`cfddem_jax.drag.LAWS` with constants (:func:`law_constants`), fitted the same way.
 
 The box: periodic on all faces, so a uniform suspension settles forever without a bed or a top
 front. Gravity along a periodic axis is balanced by a mean pressure gradient carrying the
@@ -41,6 +41,9 @@ DEFAULT_LAW = "di_felice"
 PROPERTIES = ("radius", "rho_p", "rho_f", "mu")  # m, kg/m^3, kg/m^3, Pa s
 GRAVITY = 9.81
 FLUID_STEP_MARGIN = 0.5
+# The box's numerical error, relative: the largest of the convergence study (0.09 %, docs/calibration.md),
+# rounded up. Part of every row's uncertainty, so exact data fit by a near-exact box keep a finite chi^2.
+BOX_ERROR = 1e-3
 
 
 class DataError(ValueError):
@@ -451,21 +454,23 @@ def law_constants(law: str = DEFAULT_LAW, allow_none: bool = False) -> Tuple[str
 
 
 def check_constants(law: str, fit: Sequence[str] = (), init: Optional[Dict[str, float]] = None) -> Tuple[str, ...]:
-    """The constants of ``law`` after checking that ``fit`` and ``init`` name only them (a ConfigError
-    naming ``--fit`` or ``--init NAME`` and the allowed constants) and that every ``init`` value is
-    positive (the constants are fitted as logarithms)."""
-    from .config import ConfigError
+    """The constants of ``law`` after checking that ``fit`` and ``init`` name only them, each once
+    (a ConfigError naming ``--fit`` or ``--init NAME`` and the allowed constants), and that every
+    ``init`` value is within its ``drag.*`` range."""
+    from .config import ConfigError, check_physical
 
     names = law_constants(law)
     allowed = f"must be among {', '.join(names)} (the constants of drag law {law})"
     for name in fit:
         if name not in names:
             raise ConfigError("--fit", name, allowed)
+    twice = sorted({n for n in fit if list(fit).count(n) > 1})
+    if twice:
+        raise ConfigError("--fit", ",".join(fit), f"names {', '.join(twice)} twice; name each constant once")
     for k, v in (init or {}).items():
         if k not in names:
             raise ConfigError(f"--init {k}", v, allowed)
-        if not v > 0:
-            raise ConfigError(f"drag.{k}", v, "must be positive (the constants are fitted as logarithms)")
+        check_physical(f"drag.{k}", v)
     return names
 
 
@@ -563,6 +568,12 @@ def problem(rows: Sequence[DataRow], fit: Sequence[str] = ("a", "b"), init: Opti
                    params, law)
 
 
+def _slice(tree, lo, hi):
+    import jax
+
+    return jax.tree_util.tree_map(lambda x: x[lo:hi], tree)
+
+
 def _tiled(tree, times: int):
     import jax
     import jax.numpy as jnp
@@ -599,21 +610,21 @@ def simulate(prob: Problem, law, callback=None):
     return s.mean(axis=1).reshape(len(prob.rows), prob.replicas).mean(axis=1), final
 
 
-def _member_law(prob: Problem, theta):
-    """The law with one set of constants per member: ``theta`` (members, fitted) their logarithms."""
+def _member_law(prob: Problem, x):
+    """The law with one set of constants per member: ``x`` (members, fitted) the fitted constants."""
     import jax.numpy as jnp
 
-    n = theta.shape[0]
+    n = x.shape[0]
     values = {k: jnp.full((n,), v, prob.dtype) for k, v in prob.fixed.items()}
     for j, name in enumerate(prob.fit):
-        values[name] = jnp.exp(theta[:, j])
+        values[name] = x[:, j]
     return make_law(prob.law, values)
 
 
 def jacobian_function(prob: Problem, starts: int = 1) -> Callable:
-    """Jitted ``f(theta) -> (series, jacobian, diagnostics)`` for ``theta`` (starts, fitted): the log
-    of the fitted constants of each start. ``series``: (starts, rows, replicas, frames) in m/s;
-    ``jacobian``: (starts, rows, fitted), d(row's mean speed) / d(theta).
+    """Jitted ``f(x) -> (series, jacobian, diagnostics)`` for ``x`` (starts, fitted): the fitted
+    constants of each start (in their own units). ``series``: (starts, rows, replicas, frames) in
+    m/s; ``jacobian``: (starts, rows, fitted), d(row's mean speed) / d(constant).
 
     One reverse pass gives the whole Jacobian: member m's speed depends on its own copy of the
     constants only, so the pullback of a cotangent of ones, taken with respect to per-member
@@ -628,13 +639,13 @@ def jacobian_function(prob: Problem, starts: int = 1) -> Callable:
         return built[starts]
     n_rows, replicas = len(prob.rows), prob.replicas
 
-    def member_means(theta_members):
-        s, final = series(prob, _member_law(prob, theta_members), starts)
+    def member_means(x_members):
+        s, final = series(prob, _member_law(prob, x_members), starts)
         return s.mean(axis=1), (s, final.diagnostics)
 
-    def f(theta):
-        theta_members = jnp.repeat(theta, n_rows * replicas, axis=0)
-        means, pullback, (s, diagnostics) = jax.vjp(member_means, theta_members, has_aux=True)
+    def f(x):
+        x_members = jnp.repeat(x, n_rows * replicas, axis=0)
+        means, pullback, (s, diagnostics) = jax.vjp(member_means, x_members, has_aux=True)
         (jac,) = pullback(jnp.ones_like(means))
         jac = jac.reshape(starts, n_rows, replicas, -1).mean(axis=2)
         return s.reshape(starts, n_rows, replicas, -1), jac, diagnostics
@@ -644,7 +655,7 @@ def jacobian_function(prob: Problem, starts: int = 1) -> Callable:
 
 
 def loss_function(prob: Problem, sigma=None) -> Callable:
-    """``loss(theta) -> (loss, (speeds, diagnostics))`` with theta = log of the fitted constants:
+    """``loss(x) -> (loss, (speeds, diagnostics))`` with x the fitted constants (their own units):
     sum_i w_i ((u_sim,i - u_i) / sigma_i)^2 / sum_i w_i, ``sigma`` (m/s) per row (default: the
     measured speeds, a relative error)."""
     import jax.numpy as jnp
@@ -653,10 +664,10 @@ def loss_function(prob: Problem, sigma=None) -> Callable:
     sigma = measured if sigma is None else jnp.asarray(sigma, prob.dtype)
     weight = jnp.asarray([r.weight for r in prob.rows], prob.dtype)
 
-    def loss(theta):
+    def loss(x):
         values = dict(prob.fixed)
         for k, name in enumerate(prob.fit):
-            values[name] = jnp.exp(theta[k])
+            values[name] = x[k]
         speeds, final = simulate(prob, _to_law(values, prob.dtype, prob.law))
         err = (speeds - measured) / sigma
         return jnp.sum(weight * err**2) / jnp.sum(weight), (speeds, final.diagnostics)
@@ -664,10 +675,11 @@ def loss_function(prob: Problem, sigma=None) -> Callable:
     return loss
 
 
-def theta_of(prob: Problem):
+def initial_constants(prob: Problem):
+    """The fitted constants' starting values (their own units), as an array of the problem's dtype."""
     import jax.numpy as jnp
 
-    return jnp.log(jnp.asarray([prob.fixed[k] for k in prob.fit], prob.dtype))
+    return jnp.asarray([prob.fixed[k] for k in prob.fit], prob.dtype)
 
 
 def check_runs(prob: Problem, diagnostics, final=None) -> None:
@@ -712,11 +724,128 @@ def row_error(prob: Problem, err: Exception) -> Exception:
 # fitting
 
 
-def fit(prob: Problem, **options):
-    """Fit the constants ``prob.fit`` to the rows: :func:`cfddem_jax.fitting.fit` (options there)."""
-    from .fitting import fit as run
+def bounds(keys: Sequence[str]):
+    """``(lower, upper, lower_open, upper_open)`` arrays of the configuration's ranges of the dotted
+    ``keys`` (``config.PHYSICAL``, the table ``validate`` checks)."""
+    from .config import physical_range
 
-    return run(prob, **options)
+    ranges = [physical_range(k) for k in keys]
+    return (np.array([r.lo for r in ranges], float), np.array([r.hi for r in ranges], float),
+            np.array([r.lo_open for r in ranges]), np.array([r.hi_open for r in ranges]))
+
+
+def settling_model(prob: Problem, starts: int) -> Callable:
+    """The rows' boxes as a :func:`cfddem_jax.fitting.fit` model: ``model(x)`` for ``x`` (starts,
+    fitted) gives each row's mean speed (m/s), its standard error (:func:`row_statistics`), the
+    Jacobian and, per start, the SimulationError of a run that failed its checks."""
+    from .fitting import Evaluation
+    from .step import SimulationError
+
+    f = jacobian_function(prob, starts)
+
+    def model(x):
+        s, jac, diag = f(np.asarray(x, prob.dtype))
+        s, jac = np.asarray(s, float), np.asarray(jac, float)
+        failures = []
+        for k in range(x.shape[0]):
+            one = _slice(diag, k * prob.members, (k + 1) * prob.members)
+            try:
+                check_runs(prob, one)
+                failures.append(None)
+            except SimulationError as err:
+                failures.append(err)
+        stats = [row_statistics(s[k]) for k in range(x.shape[0])]
+        return Evaluation(np.array([m for m, _ in stats]), np.array([e for _, e in stats]), jac, failures)
+
+    return model
+
+
+def observations(rows: Sequence[DataRow]):
+    """The rows' measured speeds (m/s), their uncertainties and weights, for :func:`cfddem_jax.fitting.fit`."""
+    from .fitting import Observations
+
+    return Observations.of([r.settling_velocity for r in rows], [r.settling_velocity_err or 0.0 for r in rows],
+                           [r.weight for r in rows])
+
+
+def fit(prob: Problem, starts: int = 3, method: str = "lm", **options):
+    """Fit the constants ``prob.fit`` to the rows through their boxes, within the configuration's
+    ranges (``drag.*`` of ``config.PHYSICAL``), the box's relative error ``BOX_ERROR`` in every
+    row's uncertainty: :func:`cfddem_jax.fitting.fit` (options there)."""
+    from . import fitting
+
+    if not prob.fit:
+        raise ValueError("nothing to fit: the problem's fit names no constant")
+    starts = starts if method == "lm" else 1
+    lower, upper, lower_open, upper_open = bounds([f"drag.{k}" for k in prob.fit])
+    return fitting.fit(settling_model(prob, starts), observations(prob.rows), prob.fit,
+                       np.asarray(initial_constants(prob), float), lower, upper, lower_open, upper_open,
+                       model_error=BOX_ERROR, fixed=prob.fixed, starts=starts, method=method, **options)
+
+
+def balance_model(rows: Sequence[DataRow], fit: Sequence[str], fixed: Optional[Dict[str, float]] = None,
+                  law: str = DEFAULT_LAW) -> Callable:
+    """The rows' uniform-suspension force balance as a :func:`cfddem_jax.fitting.fit` model of the
+    constants ``fit`` of drag law ``law`` (others at ``fixed``, else their defaults): no box, exact
+    (zero standard error). Each row's speed u solves F(u / eps; x) = eps V g (rho_p - rho_f), as
+    :func:`cfddem_jax.exchange.settling_velocity` does, here by bisection in log u for all rows and
+    starts at once (float64, jitted); the Jacobian by implicit differentiation,
+    du/dx = -eps (dF/dx) / (dF/dslip). A fast stand-in for the boxes, which reproduce it within
+    0.1 % (docs/calibration.md): for checking the optimizer, and for a first look at the constants
+    data ask for."""
+    import jax
+    import jax.numpy as jnp
+
+    from .drag import sphere_volume
+    from .fitting import Evaluation
+    from .setup import dtype_of
+
+    dtype = dtype_of(Config(precision="float64"))
+    names = law_constants(law)
+    base = {k: float(getattr(DragConfig(), k)) for k in names}
+    base.update({k: float(v) for k, v in (fixed or {}).items()})
+    fit = tuple(fit)
+    eps, radius, rho_f, mu = (jnp.asarray([getattr(r, k) for r in rows], dtype)
+                              for k in ("voidage", "radius", "rho_f", "mu"))
+    weight = eps * sphere_volume(radius) * GRAVITY * jnp.asarray([r.rho_p - r.rho_f for r in rows], dtype)
+
+    def force(x, slip):
+        """Drag along the slip (N) of every row at per-row slips (m/s), constants ``x`` (fitted,)."""
+        values = {**{k: jnp.asarray(v, dtype) for k, v in base.items()}, **dict(zip(fit, x))}
+        lw = make_law(law, values)
+        v = jnp.zeros((len(rows), 3), dtype).at[:, 2].set(slip)
+        return lw(v, eps, radius, rho_f, mu)[:, 2]
+
+    def speeds(x):
+        # F grows with the slip: bisect log u between 1e-12 and 1e3 m/s, 200 halvings (to round-off).
+        def halve(_, bracket):
+            lo, hi = bracket
+            mid = 0.5 * (lo + hi)
+            low = force(x, jnp.exp(mid) / eps) < weight
+            return jnp.where(low, mid, lo), jnp.where(low, hi, mid)
+
+        lo, hi = jax.lax.fori_loop(0, 200, halve, (jnp.full(len(rows), math.log(1e-12), dtype),
+                                                   jnp.full(len(rows), math.log(1e3), dtype)))
+        return jnp.exp(0.5 * (lo + hi))
+
+    def one(x):
+        u = speeds(x)
+        slip = u / eps
+        d_slip = jax.jvp(lambda s: force(x, s), (slip,), (jnp.ones_like(slip),))[1]
+        d_x = jax.jacfwd(lambda y: force(y, slip))(x)
+        return u, -eps[:, None] * d_x / d_slip[:, None]
+
+    batched = jax.jit(jax.vmap(one))
+
+    def model(x):
+        u, jac = (np.asarray(v, float) for v in batched(jnp.asarray(x, dtype)))
+        failures = [None if np.all(np.isfinite(u[k])) and np.all(u[k] < 1e3) else
+                    FloatingPointError("no settling speed below 1000 m/s balances the weight at "
+                                       + ", ".join(f"{n}={v:.6g}" for n, v in zip(fit, x[k])))
+                    for k in range(u.shape[0])]
+        return Evaluation(u, np.zeros_like(u), jac, failures)
+
+    return model
 
 
 def balance_rows(rows: Sequence[DataRow], values: Dict[str, float], law: str = DEFAULT_LAW

@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
@@ -430,47 +430,82 @@ def _gravity(key, value):
         _in_range(key, g, -1e3, 1e3)
 
 
-# The range of every physical constant (the traced params), checked by ``validate`` and by
-# ``cfddem_jax.with_params``; one rule per key.
-PHYSICAL = {
-    "domain.inlet_velocity": lambda k, v: _in_range(k, v, -1e3, 1e3),
-    "domain.outlet_pressure": lambda k, v: _in_range(k, v, -1e12, 1e12),
-    "domain.pressure_difference": lambda k, v: _in_range(k, v, -1e12, 1e12),
-    "fluid.rho": lambda k, v: _positive(k, v, "kg/m^3"),
-    "fluid.mu": lambda k, v: _positive(k, v, "Pa s"),
-    "particles.rho": lambda k, v: _positive(k, v, "kg/m^3"),
-    "contact.stiffness": lambda k, v: _positive(k, v, "N/m"),
-    "contact.tangential_ratio": lambda k, v: _in_range(k, v, 0.0, 1.0),
-    "contact.youngs_modulus": lambda k, v: _positive(k, v, "Pa"),
-    "contact.poisson": lambda k, v: _in_range(k, v, -1.0, 0.5, lo_open=True, hi_open=True),
-    "contact.restitution": lambda k, v: _in_range(k, v, 0.0, 1.0, lo_open=True),
-    "contact.friction": lambda k, v: _in_range(k, v, 0.0, 10.0),
-    "contact.wall_friction": lambda k, v: _in_range(k, v, 0.0, 10.0),
-    "drag.a": lambda k, v: _positive(k, v),
-    "drag.b": lambda k, v: _in_range(k, v, 0.0, 100.0),
-    "drag.c": lambda k, v: _in_range(k, v, -10.0, 10.0),
-    "drag.d": lambda k, v: _positive(k, v),
-    "drag.e": lambda k, v: _positive(k, v),
-    "drag.beetstra_a": lambda k, v: _positive(k, v),
-    "drag.beetstra_b": lambda k, v: _in_range(k, v, 0.0, 100.0),
-    "drag.beetstra_c": lambda k, v: _in_range(k, v, 0.0, 100.0),
-    "drag.koch_hill_a": lambda k, v: _positive(k, v),
-    "drag.koch_hill_b": lambda k, v: _in_range(k, v, 0.0, 100.0),
-    "drag.koch_hill_c": lambda k, v: _in_range(k, v, 0.0, 100.0),
-    "drag.koch_hill_d": lambda k, v: _in_range(k, v, 0.0, 100.0),
-    "drag.rong_a": lambda k, v: _positive(k, v),
-    "drag.rong_b": lambda k, v: _in_range(k, v, 0.0, 100.0),
-    "drag.rong_c": lambda k, v: _in_range(k, v, 0.0, 100.0),
-    "drag.rong_d": lambda k, v: _in_range(k, v, -10.0, 10.0),
-    "drag.rong_e": lambda k, v: _positive(k, v),
-    "drag.rong_f": lambda k, v: _positive(k, v),
-    "gravity": _gravity,
+@dataclass(frozen=True)
+class Range:
+    """The allowed values of one physical constant: ``lo`` to ``hi``, each end included unless
+    ``lo_open`` / ``hi_open``; ``unit`` for the message. One table (``PHYSICAL``) serves ``validate``,
+    ``with_params`` and the calibration's bounds."""
+
+    lo: float
+    hi: float
+    lo_open: bool = False
+    hi_open: bool = False
+    unit: str = ""
+
+    def check(self, key, value):
+        if self.lo == 0.0 and self.lo_open and self.hi == math.inf:
+            _positive(key, value, self.unit)
+        else:
+            _in_range(key, value, self.lo, self.hi, self.lo_open, self.hi_open)
+
+
+def _above_zero(unit=""):
+    return Range(0.0, math.inf, lo_open=True, unit=unit)
+
+
+# The range of every physical constant (the traced params), one entry per key; gravity, three
+# components each in [-1000, 1000] m/s^2, has its own rule (``_gravity``).
+PHYSICAL: Dict[str, Range] = {
+    "domain.inlet_velocity": Range(-1e3, 1e3, unit="m/s"),
+    "domain.outlet_pressure": Range(-1e12, 1e12, unit="Pa"),
+    "domain.pressure_difference": Range(-1e12, 1e12, unit="Pa"),
+    "fluid.rho": _above_zero("kg/m^3"),
+    "fluid.mu": _above_zero("Pa s"),
+    "particles.rho": _above_zero("kg/m^3"),
+    "contact.stiffness": _above_zero("N/m"),
+    "contact.tangential_ratio": Range(0.0, 1.0),
+    "contact.youngs_modulus": _above_zero("Pa"),
+    "contact.poisson": Range(-1.0, 0.5, lo_open=True, hi_open=True),
+    "contact.restitution": Range(0.0, 1.0, lo_open=True),
+    "contact.friction": Range(0.0, 10.0),
+    "contact.wall_friction": Range(0.0, 10.0),
+    "drag.a": _above_zero(),
+    # b >= 0: the dip of Di Felice's exponent (docs/calibration.md says why it is not let go negative).
+    "drag.b": Range(0.0, 100.0),
+    "drag.c": Range(-10.0, 10.0),
+    "drag.d": _above_zero(),
+    "drag.e": _above_zero(),
+    "drag.beetstra_a": _above_zero(),
+    "drag.beetstra_b": Range(0.0, 100.0),
+    "drag.beetstra_c": Range(0.0, 100.0),
+    "drag.koch_hill_a": _above_zero(),
+    "drag.koch_hill_b": Range(0.0, 100.0),
+    "drag.koch_hill_c": Range(0.0, 100.0),
+    "drag.koch_hill_d": Range(0.0, 100.0),
+    "drag.rong_a": _above_zero(),
+    "drag.rong_b": Range(0.0, 100.0),
+    "drag.rong_c": Range(0.0, 100.0),
+    "drag.rong_d": Range(-10.0, 10.0),
+    "drag.rong_e": _above_zero(),
+    "drag.rong_f": _above_zero(),
+    "gravity": None,
 }
 
 
 def check_physical(key: str, value) -> None:
     """Raise :class:`ConfigError` if the physical constant ``key`` is outside its range."""
-    PHYSICAL[key](key, value)
+    if key == "gravity":
+        _gravity(key, value)
+    else:
+        PHYSICAL[key].check(key, value)
+
+
+def physical_range(key: str) -> Range:
+    """The range of the scalar physical constant ``key`` (a ConfigError naming the scalar keys otherwise)."""
+    if PHYSICAL.get(key) is None:
+        raise ConfigError(key, None, "not a scalar physical constant; those are " +
+                          ", ".join(k for k, v in PHYSICAL.items() if v is not None))
+    return PHYSICAL[key]
 
 
 def particle_radii_bounds(cfg: Config) -> Tuple[float, float]:

@@ -1,28 +1,38 @@
-"""Fitting drag constants to settling data: weighted least squares through the rows' simulations.
+"""Weighted least squares with bounds, for any model that gives its means and their Jacobian.
 
-Each row i has a simulated mean speed u_i(theta) (theta: the logarithms of the fitted constants,
-so that every constant stays positive) with a standard error s_i (the simulation's, from its
-replicas and time series) and a measured speed m_i with uncertainty e_i (the data file's
-``settling_velocity_err``, 0 where none is given). The fit minimises
+A model maps constants ``x`` (one row per start, shape (S, p), in the constants' own units) to an
+:class:`Evaluation`: each observable's mean (S, n), the model's own standard error of it (S, n;
+0 for an exact model), the Jacobian d mean / d x (S, n, p) and, per start, the failure that made
+its evaluation unusable (or None). Against observations m_i with uncertainties e_i and weights
+w_i the fit minimises
 
-    chi^2 = sum_i w_i r_i^2,   r_i = (u_i - m_i) / sigma_i,   sigma_i^2 = e_i^2 + s_i^2 + (b m_i)^2,
+    chi^2 = sum_i w_i r_i^2,   r_i = (y_i(x) - m_i) / sigma_i,   sigma_i^2 = e_i^2 + s_i^2 + (q m_i)^2,
 
-the weights w_i from the data file, b = ``BOX_ERROR`` the box's own relative numerical error; the
-loss it reports is chi^2 / sum_i w_i. The simulation's
-s_i are those of the first evaluation, held through the fit (they belong to the box, not to the
-constants) and measured again at the optimum for the report.
+over lower <= x <= upper, with s_i the model's standard error at the first evaluation (held
+through the fit: it belongs to the model's measurement, not to the constants; measured again at
+the optimum for the report) and q = ``model_error``, the model's relative numerical error. The
+``loss`` it reports is chi^2 / sum_i w_i. Nothing here knows what the model simulates.
 
-Default optimizer: Levenberg-Marquardt from several starts run as one batch (every start's
-trial point in the same batched rollout; one reverse pass gives each row's gradient,
-:func:`cfddem_jax.calibration.jacobian_function`). Gauss-Newton steps follow a long, curved
-valley (the a-b trade-off) where gradient steps crawl, and the starts spread in log space find
-a better valley where one start would stop. ``lbfgs`` and ``adam`` remain, on one start.
+The default optimizer is a projected Levenberg-Marquardt method run from several starts at once
+(every start's trial point in one batched evaluation). At each iterate a constant on a bound whose
+gradient points out of the box is held there (the active set); the damped Gauss-Newton step of the
+others is taken and projected back into the bounds. A start stops at a first-order optimum: the
+Gauss-Newton step on the free constants (projected into the bounds) would lower chi^2 by less than
+``gtol`` times chi^2 AND moves no constant by more than ``xtol`` of its scale. A relative change of
+chi^2 alone never stops it: in the long a-b valley of the drag laws chi^2 barely changes per step
+while the constants are still far from their optimum. A start also stops when no damped step
+lowers chi^2 any more (converged only if the optimality test then holds to 100 x its tolerances:
+a minimum to round-off) or at the iteration limit (not converged).
 
-At the best start: the covariance of theta from the Gauss-Newton approximation
-(J^T W J)^-1, scaled by chi^2 / (rows - fitted) where that exceeds 1, gives ``params_std``; a
-constant along a singular vector of W^1/2 J whose singular value is below 1e-3 of the largest is
-reported as not determined by the data, and so is one whose standard deviation is as large as its
-value or larger.
+``"lbfgs"`` and ``"adam"`` remain, on one start, both projected onto the bounds and stopped by the
+same optimality test.
+
+The report at the best start: ``at_bound`` (constants held on a bound), ``projected_gradient``
+(d chi^2 / dx with the components that push against an active bound removed), the covariance of x
+from the Gauss-Newton approximation (J^T W J)^-1 scaled by chi^2 / (n - p) where that exceeds 1,
+its correlation, ``params_std``, and the constants the data cannot determine (a share in a
+direction of the column-scaled weighted Jacobian whose singular value is below 1e-3 of the
+largest, or a standard deviation as large as the constant's own scale).
 """
 
 from __future__ import annotations
@@ -30,16 +40,44 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
 METHODS = ("lm", "lbfgs", "adam")
 CONSISTENT_WITHIN = 2.0  # rows within this many combined standard uncertainties are consistent
 SINGULAR = 1e-3  # smallest / largest singular value below which a direction is not determined
-# The box's numerical error, relative: the largest of the convergence study (0.09 %, docs/calibration.md),
-# rounded up. Part of every row's uncertainty, so exact data fit by a near-exact box keep a finite chi^2.
-BOX_ERROR = 1e-3
+GTOL = 1e-10  # the Gauss-Newton step's predicted decrease of chi^2, relative, at an optimum
+XTOL = 1e-6  # and the largest move of that step, relative to each constant's scale
+OPEN_MARGIN = 1e-6  # an open bound (x > 0) is kept this share of the constant's scale inside
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """A model's answer at S points: ``means`` and ``errors`` (S, n), ``jacobian`` (S, n, p), and
+    ``failures``: per point None, or the exception that makes this point unusable."""
+
+    means: np.ndarray
+    errors: np.ndarray
+    jacobian: np.ndarray
+    failures: Sequence[Optional[Exception]]
+
+
+@dataclass(frozen=True)
+class Observations:
+    """What the model is fitted to: ``values`` (n,), their standard uncertainties ``errors`` (n,;
+    0 where none is known) and ``weights`` (n,, >= 0 with a positive sum)."""
+
+    values: np.ndarray
+    errors: np.ndarray
+    weights: np.ndarray
+
+    @staticmethod
+    def of(values, errors=None, weights=None) -> "Observations":
+        values = np.asarray(values, float)
+        errors = np.zeros_like(values) if errors is None else np.asarray(errors, float)
+        weights = np.ones_like(values) if weights is None else np.asarray(weights, float)
+        return Observations(values, errors, weights)
 
 
 @dataclass
@@ -49,16 +87,16 @@ class FitResult:
     history: List[float]
     iterations: int
     converged: bool
-    speeds: List[float]
+    speeds: List[float]  # the model's means at the optimum (for settling data, speeds in m/s)
     initial_speeds: List[float] = dataclasses.field(default_factory=list)  # at the starting constants
     method: str = "lm"
     evaluations: int = 0  # batched evaluations (each runs every start's rows, all replicas)
     # iterations: batched evaluations after the first, until every start stopped (lm) or the one
-    # start did; history: the best start's chi^2 / sum w at each, until that start stopped.
+    # start did; history: the best start's chi^2 / sum w at its start and after each accepted step.
     reason: str = ""
     params_std: Dict[str, float] = dataclasses.field(default_factory=dict)
-    speeds_err: List[float] = dataclasses.field(default_factory=list)  # the simulation's standard error, m/s
-    row_residuals: List[float] = dataclasses.field(default_factory=list)  # (simulated - measured) / measured
+    speeds_err: List[float] = dataclasses.field(default_factory=list)  # the model's standard error
+    row_residuals: List[float] = dataclasses.field(default_factory=list)  # (model - measured) / measured
     row_uncertainty: List[float] = dataclasses.field(default_factory=list)  # sigma_i / measured
     consistent: bool = False  # every row within CONSISTENT_WITHIN sigma_i
     chi2: float = 0.0
@@ -66,311 +104,405 @@ class FitResult:
     singular_values: List[float] = dataclasses.field(default_factory=list)
     undetermined: List[str] = dataclasses.field(default_factory=list)
     starts: List[dict] = dataclasses.field(default_factory=list)
+    at_bound: Dict[str, str] = dataclasses.field(default_factory=dict)  # name -> "lower" | "upper"
+    projected_gradient: Dict[str, float] = dataclasses.field(default_factory=dict)  # d chi^2 / d constant
+    bounds: Dict[str, List[float]] = dataclasses.field(default_factory=dict)  # name -> [lower, upper]
+    covariance: List[List[float]] = dataclasses.field(default_factory=list)  # fitted x fitted, units^2
+    correlation: List[List[float]] = dataclasses.field(default_factory=list)
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
 
 
-def start_points(theta0, starts: int, spread: float = 0.4):
-    """``starts`` points in log space: ``theta0`` first, then ``theta0 + spread * s_k`` with s_k
-    vectors of alternating signs (k = 1: +-+-..., k = 2: -+-+..., k = 3: all +, k = 4: all -, then
-    the pattern again at twice the spread), so the first two cross the a-b valley on either side."""
-    theta0 = np.asarray(theta0, float)
-    p = theta0.size
+def scales(x0, lower, upper) -> np.ndarray:
+    """Each constant's scale: |x0|, else the width of a finite box, else 1."""
+    x0, lower, upper = (np.asarray(v, float) for v in (x0, lower, upper))
+    width = np.where(np.isfinite(upper - lower), upper - lower, 1.0)
+    return np.where(np.abs(x0) > 0, np.abs(x0), np.where(width > 0, width, 1.0))
+
+
+def effective_bounds(lower, upper, lower_open, upper_open, scale):
+    """Closed bounds the optimizer can stand on: an open bound moved ``OPEN_MARGIN`` of the scale inside."""
+    lower = np.where(lower_open, lower + OPEN_MARGIN * scale, lower)
+    upper = np.where(upper_open, upper - OPEN_MARGIN * scale, upper)
+    return lower, upper
+
+
+def start_points(x0, starts: int, lower, upper, spread: float = 0.4):
+    """``starts`` points inside the bounds: ``x0`` first, then ``x0`` moved by ``spread`` (relative:
+    x0 exp(+-spread) for a positive constant, x0 +- spread for another) in patterns of alternating
+    signs (k = 1: +-+-..., k = 2: -+-+..., k = 3: all +, k = 4: all -, then again at twice the spread),
+    so the first two cross the a-b valley on either side; each clipped into the bounds."""
+    x0 = np.asarray(x0, float)
+    p = x0.size
     alternating = np.array([(-1.0) ** j for j in range(p)])
     patterns = [alternating, -alternating, np.ones(p), -np.ones(p)]
-    points = [theta0]
+    points = [x0]
     for k in range(1, starts):
-        points.append(theta0 + spread * (1 + (k - 1) // 4) * patterns[(k - 1) % 4])
-    return np.stack(points)
+        move = spread * (1 + (k - 1) // 4) * patterns[(k - 1) % 4]
+        points.append(np.where(x0 > 0, x0 * np.exp(move), x0 + move))
+    return np.clip(np.stack(points), lower, upper)
 
 
-def uncertainty(jac, residuals, fitted, values, dof):
-    """``(params_std, singular_values, undetermined)`` from the weighted Jacobian ``jac`` (rows,
-    fitted) of theta = log constants and the weighted residuals at the optimum."""
+def active_set(x, g, lower, upper, scale):
+    """Constants held on a bound: at the lower one with d chi^2 / dx > 0, or at the upper with < 0."""
+    tiny = 1e-12 * scale
+    return ((x <= lower + tiny) & (g > 0)) | ((x >= upper - tiny) & (g < 0))
+
+
+def gauss_newton(x, r, jr, lower, upper, scale, lam=0.0):
+    """The (damped) Gauss-Newton step on the free constants, projected into the bounds, and the
+    decrease of chi^2 the linear model predicts for it; ``(step, predicted, held, g)`` with g the
+    half-gradient J^T r and ``held`` the active set."""
+    g = jr.T @ r
+    held = active_set(x, g, lower, upper, scale)
+    free = ~held
+    step = np.zeros_like(x)
+    if free.any():
+        jf = jr[:, free] * scale[free]  # scaled columns: the damping and the solve see comparable units
+        a = jf.T @ jf
+        gf = jf.T @ r
+        k = int(free.sum())
+        damping = lam * np.diag(np.diag(a)) + 1e-14 * (np.trace(a) / k + 1e-300) * np.eye(k)
+        step[free] = -np.linalg.lstsq(a + damping, gf, rcond=None)[0] * scale[free]
+    step = np.clip(x + step, lower, upper) - x
+    change = jr @ step
+    predicted = -(2.0 * float(r @ change) + float(change @ change))
+    return step, predicted, held, g
+
+
+def optimality(x, r, jr, lower, upper, scale):
+    """``(predicted, largest, held, g)``: what the undamped projected Gauss-Newton step would gain
+    (chi^2) and its largest move relative to each constant's scale."""
+    step, predicted, held, g = gauss_newton(x, r, jr, lower, upper, scale)
+    return predicted, float(np.max(np.abs(step) / scale)), held, g
+
+
+def is_optimal(predicted, largest, chi2, gtol, xtol, slack=1.0) -> bool:
+    return predicted <= slack * gtol * max(chi2, 1e-300) and largest <= slack * xtol
+
+
+def uncertainty(jac, residuals, fitted, values, dof, scale=None, held=()):
+    """``(params_std, singular_values, undetermined, covariance)`` from the weighted Jacobian ``jac``
+    (rows, fitted; d r / dx in the constants' units) and the weighted residuals at the optimum.
+    ``scale``: each constant's scale (default |value|, else 1), used to compare the columns;
+    ``held``: names on a bound (their standard deviation is the curvature's there, one-sided in
+    truth, and is not compared with their value)."""
     if not len(fitted):
-        return {}, [], []
-    _, s, vt = np.linalg.svd(jac, full_matrices=True)
+        return {}, [], [], np.zeros((0, 0))
+    values_arr = np.array([values[n] for n in fitted], float)
+    scale = np.where(np.abs(values_arr) > 0, np.abs(values_arr), 1.0) if scale is None else np.asarray(scale, float)
+    scaled = jac * scale
+    _, s, vt = np.linalg.svd(scaled, full_matrices=True)
     s = np.concatenate([s, np.zeros(vt.shape[0] - s.size)])  # fewer rows than constants: a null space
     chi2 = float(residuals @ residuals)
-    scale = max(1.0, chi2 / dof) if dof > 0 else 1.0
+    factor = max(1.0, chi2 / dof) if dof > 0 else 1.0
     weak = s < SINGULAR * s[0] if s[0] > 0 else np.ones_like(s, bool)
     # A constant with a share (|V_jk| > 0.1) in an undetermined direction k is not determined.
     loose = [bool(np.any(weak & (np.abs(vt[:, j]) > 0.1))) for j in range(len(fitted))]
     undetermined = [name for name, bad in zip(fitted, loose) if bad]
-    # var(theta_j) = sum_k V_jk^2 / s_k^2 (scaled); infinite along a direction the data do not fix.
-    var = np.array([math.inf if loose[j] else float(np.sum(vt[~weak, j] ** 2 / s[~weak] ** 2))
-                    for j in range(len(fitted))]) * scale
-    std = {name: float(values[name] * math.sqrt(v)) if math.isfinite(v) else math.inf for name, v in zip(fitted, var)}
+    v = vt[~weak].T / s[~weak]  # scaled covariance V S^-2 V^T over the determined directions
+    cov = (v @ v.T) * factor * np.outer(scale, scale)
+    for j in np.flatnonzero(loose):
+        cov[j, :] = cov[:, j] = math.nan
+        cov[j, j] = math.inf
+    std = {name: float(math.sqrt(cov[j, j])) if math.isfinite(cov[j, j]) else math.inf
+           for j, name in enumerate(fitted)}
     # So is one the data leave uncertain by its own size or more (a long valley short of singular).
-    undetermined += [name for name in fitted if name not in undetermined and not std[name] < values[name]]
-    return std, [float(x) for x in s], undetermined
+    undetermined += [name for j, name in enumerate(fitted) if name not in undetermined and name not in held
+                     and not std[name] < scale[j]]
+    return std, [float(x) for x in s], undetermined, cov
 
 
-def fit(prob, iterations: int = 200, method: str = "lm", starts: int = 3, lr: float = 0.05, rtol: float = 1e-4,
-        atol: float = 1e-10, patience: int = 3, max_step: float = 0.25, callback: Optional[Callable] = None
-        ) -> FitResult:
-    """Fit ``prob.fit`` (a :class:`cfddem_jax.calibration.Problem`); at most ``iterations`` batched
-    evaluations after the first.
+def fit(model: Callable[[np.ndarray], Evaluation], observations: Observations, names: Sequence[str], x0,
+        lower=None, upper=None, lower_open=None, upper_open=None, model_error: float = 0.0,
+        fixed: Optional[Dict[str, float]] = None, iterations: int = 200, method: str = "lm", starts: int = 3,
+        lr: float = 0.05, gtol: float = GTOL, xtol: float = XTOL, atol: float = 1e-14, max_step: float = 0.5,
+        spread: float = 0.4, callback: Optional[Callable] = None) -> FitResult:
+    """Fit constants ``names`` (starting at ``x0``) of ``model`` to ``observations`` within
+    [``lower``, ``upper``] (default unbounded; ``lower_open`` / ``upper_open`` per constant mark
+    bounds the constant may not reach, kept ``OPEN_MARGIN`` of its scale inside); at most
+    ``iterations`` batched evaluations after the first.
 
-    ``method="lm"`` (default): Levenberg-Marquardt from ``starts`` points (:func:`start_points`;
-    the first is the problem's starting constants), every step capped at ``max_step`` in each
-    log-constant; a start converges when the undamped Gauss-Newton step would lower its chi^2 by
-    less than ``rtol`` (relative), when an accepted step changed chi^2 by less than ``rtol`` while
-    moving under 1e-3 (or did so ``patience`` times), when its step shrank below 1e-6, when it comes
-    within 1e-2 (log) of a start that has converged, or when chi^2 / sum w fell below ``atol``.
-    ``"lbfgs"``: ``optax.scale_by_lbfgs`` directions with a backtracking (Armijo) line search;
-    ``"adam"``: ``optax.adam`` with a learning rate decaying from ``lr``; both from the first
-    start only, and converged under the same ``rtol`` / ``patience`` rule.
-    ``callback(iteration, loss, values)`` reports the best start's progress.
+    ``method="lm"`` (default): projected Levenberg-Marquardt from ``starts`` points
+    (:func:`start_points`); every step capped at ``max_step`` of each constant's scale (its
+    starting magnitude, or the box's width); a start stops as the module docstring says, or when
+    its chi^2 / sum w falls below ``atol``, or when it comes within 1e-2 of its scale of a start
+    that has converged to a lower chi^2. ``"lbfgs"``: ``optax.scale_by_lbfgs`` directions with a
+    projected backtracking line search; ``"adam"``: ``optax.adam`` with a learning rate decaying from
+    ``lr`` (relative to each constant's scale), projected; both from the first start.
+    ``callback(iteration, loss, values)`` reports the best start's progress; ``fixed`` constants
+    are copied into ``params`` beside the fitted ones.
     """
-    from . import calibration as cal
-    from .step import SimulationError
-
     if iterations < 1:
         raise ValueError(f"iterations = {iterations}: must be >= 1")
     if method not in METHODS:
         raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
     if not (isinstance(starts, int) and starts >= 1):
         raise ValueError(f"starts = {starts!r}: must be an integer >= 1")
-    if not prob.fit:
-        raise ValueError("nothing to fit: the problem's fit names no constant")
+    names = list(names)
+    if not names:
+        raise ValueError("nothing to fit: no constant is named")
+    if len(set(names)) != len(names):
+        twice = sorted({n for n in names if names.count(n) > 1})
+        raise ValueError(f"fit = {','.join(names)}: {', '.join(twice)} named twice")
+    p = len(names)
+    x0 = np.asarray(x0, float).reshape(p)
+    full = lambda v, default: np.full(p, default, float) if v is None else np.asarray(v, float).reshape(p)  # noqa: E731
+    lower, upper = full(lower, -np.inf), full(upper, np.inf)
+    lower_open = np.zeros(p, bool) if lower_open is None else np.asarray(lower_open, bool).reshape(p)
+    upper_open = np.zeros(p, bool) if upper_open is None else np.asarray(upper_open, bool).reshape(p)
+    scale = scales(x0, lower, upper)
+    lo, hi = effective_bounds(lower, upper, lower_open, upper_open, scale)
+    for j, name in enumerate(names):
+        if not lo[j] <= x0[j] <= hi[j]:
+            raise ValueError(f"{name} = {x0[j]:g}: the starting value must be within its bounds "
+                             f"[{lower[j]:g}, {upper[j]:g}]")
     starts = starts if method == "lm" else 1
-    fitted = list(prob.fit)
-    measured = np.array([r.settling_velocity for r in prob.rows])
-    data_err = np.array([r.settling_velocity_err or 0.0 for r in prob.rows])
-    weight = np.array([r.weight for r in prob.rows])
+    measured, data_err, weight = observations.values, observations.errors, observations.weights
     total = float(weight.sum())
-    f = cal.jacobian_function(prob, starts)
+    fixed = dict(fixed or {})
     counter = [0]
 
-    def run(theta):
-        """Means (S, rows), se (S, rows), jacobian (S, rows, p), errors per start (None where it ran)."""
+    def run(x):
         counter[0] += 1
-        s, jac, diag = f(np.asarray(theta, prob.dtype))
-        s, jac = np.asarray(s, float), np.asarray(jac, float)
-        errors = []
-        members = prob.members
-        for k in range(theta.shape[0]):
-            one = _slice(diag, k * members, (k + 1) * members)
-            try:
-                cal.check_runs(prob, one)
-                if not (np.all(np.isfinite(s[k])) and np.all(np.isfinite(jac[k]))):
-                    raise SimulationError("NaN in the simulated speeds or their gradient at constants "
-                                          + ", ".join(f"{n}={v:.6g}" for n, v in _values(prob, theta[k]).items()))
-                errors.append(None)
-            except SimulationError as err:
-                errors.append(err)
-        stats = [cal.row_statistics(s[k]) for k in range(theta.shape[0])]
-        return np.array([m for m, _ in stats]), np.array([e for _, e in stats]), jac, errors
+        ev = model(np.asarray(x, float))
+        means, errors, jac = (np.asarray(v, float) for v in (ev.means, ev.errors, ev.jacobian))
+        failures = list(ev.failures)
+        for k in range(x.shape[0]):
+            if failures[k] is None and not (np.all(np.isfinite(means[k])) and np.all(np.isfinite(jac[k]))):
+                failures[k] = FloatingPointError("NaN in the model's means or their Jacobian at "
+                                                 + ", ".join(f"{n}={v:.6g}" for n, v in zip(names, x[k])))
+        return means, errors, jac, failures
 
-    theta0 = np.asarray(cal.theta_of(prob), float)
-    points = start_points(theta0, starts)
-    means, se, jac, errors = run(points)
-    if errors[0] is not None:
-        raise errors[0]
-    initial_speeds = [float(x) for x in means[0]]
-    sigma = np.sqrt(data_err**2 + se[0] ** 2 + (BOX_ERROR * measured) ** 2)
+    def values_of(x):
+        return {**fixed, **{n: float(v) for n, v in zip(names, x)}}
+
+    points = start_points(x0, starts, lo, hi, spread)
+    means, se, jac, failures = run(points)
+    if failures[0] is not None:
+        raise failures[0]
+    initial = [float(v) for v in means[0]]
+    sigma = np.sqrt(data_err**2 + se[0] ** 2 + (model_error * measured) ** 2)
     root_w = np.sqrt(weight)
 
     def weighted(mean_row, jac_row):
         return root_w * (mean_row - measured) / sigma, (root_w / sigma)[:, None] * jac_row
 
+    problem = _Problem(run, weighted, total, lo, hi, scale, gtol, xtol, atol, max_step, callback, values_of)
     if method == "lm":
-        theta, at_best, history, it, converged, reason, start_log = _levenberg_marquardt(
-            run, points, means, se, jac, errors, weighted, total, iterations, rtol, atol, patience, max_step,
-            callback, prob)
+        x, at_best, history, it, converged, reason, log = _levenberg_marquardt(problem, points, means, se, jac,
+                                                                               failures, iterations)
     else:
-        theta, at_best, history, it, converged, reason, start_log = _gradient_method(
-            run, points[:1], means, se, jac, weighted, total, iterations, method, lr, rtol, atol, patience,
-            max_step, callback, prob)
-    # The report at the optimum, from the evaluation that reached it: speeds, standard errors, Jacobian.
+        x, at_best, history, it, converged, reason, log = _gradient_method(problem, points[0], means[0], se[0],
+                                                                           jac[0], iterations, method, lr)
     best_means, best_se, best_jac = at_best
     r, jr = weighted(best_means, best_jac)
     chi2 = float(r @ r)
-    sigma_now = np.sqrt(data_err**2 + best_se**2 + (BOX_ERROR * measured) ** 2)
-    dof = len(measured) - len(fitted)
-    values = _values(prob, theta)
-    std, singular, undetermined = uncertainty(jr, r, fitted, values, dof)
+    _, _, held, g = optimality(x, r, jr, lo, hi, np.maximum(np.abs(x), scale))
+    sigma_now = np.sqrt(data_err**2 + best_se**2 + (model_error * measured) ** 2)
+    dof = len(measured) - p
+    values = values_of(x)
+    at_bound = {n: ("lower" if x[j] <= lo[j] + 1e-12 * scale[j] else "upper")
+                for j, n in enumerate(names) if held[j]}
+    std, singular, undetermined, cov = uncertainty(jr, r, names, values, dof, np.maximum(np.abs(x), scale),
+                                                   held=set(at_bound))
+    d = np.sqrt(np.diag(cov))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(d, d)
+    projected = np.where(held, 0.0, 2.0 * g)
+    scale_of = np.where(measured != 0, np.abs(measured), 1.0)
     return FitResult(
         params=values, loss=chi2 / total, history=history, iterations=it, converged=converged,
-        speeds=[float(x) for x in best_means], initial_speeds=initial_speeds, method=method,
-        evaluations=counter[0], reason=reason, params_std=std, speeds_err=[float(x) for x in best_se],
-        row_residuals=[float(x) for x in (best_means - measured) / measured],
-        row_uncertainty=[float(x) for x in sigma_now / measured],
+        speeds=[float(v) for v in best_means], initial_speeds=initial, method=method, evaluations=counter[0],
+        reason=reason, params_std=std, speeds_err=[float(v) for v in best_se],
+        row_residuals=[float(v) for v in (best_means - measured) / scale_of],
+        row_uncertainty=[float(v) for v in sigma_now / scale_of],
         consistent=bool(np.all(np.abs(best_means - measured) <= CONSISTENT_WITHIN * sigma_now)),
-        chi2=chi2, dof=dof, singular_values=singular, undetermined=undetermined, starts=start_log)
+        chi2=chi2, dof=dof, singular_values=singular, undetermined=undetermined, starts=log, at_bound=at_bound,
+        projected_gradient={n: float(v) for n, v in zip(names, projected)},
+        bounds={n: [float(a), float(b)] for n, a, b in zip(names, lower, upper)},
+        covariance=[[float(v) for v in row] for row in cov], correlation=[[float(v) for v in row] for row in corr])
 
 
-def _levenberg_marquardt(run, points, means, se, jac, errors, weighted, total, iterations, rtol, atol, patience,
-                         max_step, callback, prob):
+@dataclass(frozen=True)
+class _Problem:
+    run: Callable
+    weighted: Callable
+    total: float
+    lower: np.ndarray
+    upper: np.ndarray
+    scale: np.ndarray
+    gtol: float
+    xtol: float
+    atol: float
+    max_step: float
+    callback: Optional[Callable]
+    values: Callable
+
+    def optimal_reason(self, predicted, largest):
+        return (f"first-order optimum: the projected Gauss-Newton step would lower chi^2 by "
+                f"{max(predicted, 0.0):.2g} (relative: <= {self.gtol:g}) and move no constant by more than "
+                f"{largest:.2g} of its scale (<= {self.xtol:g})")
+
+    def at(self, x):
+        """Each constant's scale at ``x``: its magnitude there or its starting scale, the larger."""
+        return np.maximum(np.abs(x), self.scale)
+
+    def project(self, x):
+        """``x`` clipped into the bounds, a round-off away from one put on it."""
+        x = np.clip(x, self.lower, self.upper)
+        tiny = 1e-12 * self.at(x)
+        return np.where(x - self.lower <= tiny, self.lower, np.where(self.upper - x <= tiny, self.upper, x))
+
+    def cap(self, x, step):
+        size = float(np.max(np.abs(step) / self.at(x)))
+        return step * (self.max_step / size) if size > self.max_step else step
+
+
+def _levenberg_marquardt(pr: _Problem, points, means, se, jac, failures, iterations):
     n_starts, p = points.shape
-    theta = points.copy()
+    x = points.copy()
     at = [(means[k], se[k], jac[k]) for k in range(n_starts)]  # each start's evaluation at its point
-    alive = np.array([e is None for e in errors])
-    r = [None] * n_starts
-    jr = [None] * n_starts
+    alive = np.array([f is None for f in failures])
+    r, jr = [None] * n_starts, [None] * n_starts
     cost = np.full(n_starts, math.inf)
     for k in np.flatnonzero(alive):
-        r[k], jr[k] = weighted(means[k], jac[k])
+        r[k], jr[k] = pr.weighted(means[k], jac[k])
         cost[k] = float(r[k] @ r[k])
     lam = np.full(n_starts, 1e-3)
-    quiet = np.zeros(n_starts, int)
     done = ~alive
     converged = np.zeros(n_starts, bool)
-    reason = ["the run failed its checks at this start" if not a else "iteration limit" for a in alive]
-    histories = [[c / total] if a else [] for c, a in zip(cost, alive)]
+    reason = ["the model failed at this start" if not a else "iteration limit (not at an optimum)" for a in alive]
+    histories = [[c / pr.total] if a else [] for c, a in zip(cost, alive)]
     it = 0
     for it in range(1, iterations + 1):
         best = int(np.argmin(cost))
-        if callback is not None:
-            callback(it, cost[best] / total, _values(prob, theta[best]))
+        if pr.callback is not None:
+            pr.callback(it, cost[best] / pr.total, pr.values(x[best]))
+        trial = x.copy()
         for k in np.flatnonzero(~done):
-            if cost[k] / total < atol:
-                done[k], converged[k], reason[k] = True, True, f"loss below {atol:g}"
-        trial = theta.copy()
-        best = int(np.argmin(np.where(converged, cost, np.inf))) if converged.any() else None
-        for k in np.flatnonzero(~done):
-            if best is not None and float(np.max(np.abs(theta[k] - theta[best]))) < 1e-2:
-                # In the basin of a start that has converged: its minimum, found again.
-                done[k], converged[k], reason[k] = True, True, f"joined start {best + 1}'s minimum"
+            if cost[k] / pr.total < pr.atol:
+                done[k], converged[k], reason[k] = True, True, f"loss below {pr.atol:g}"
                 continue
-            a = jr[k].T @ jr[k]
-            g = jr[k].T @ r[k]
-            # The undamped Gauss-Newton step's predicted decrease g^T A^+ g: below rtol, this is the minimum.
-            if float(g @ np.linalg.lstsq(a, g, rcond=None)[0]) <= rtol * cost[k]:
-                done[k], converged[k] = True, True
-                reason[k] = f"the Gauss-Newton step would lower chi^2 by less than {rtol:g} (relative)"
+            winners = [j for j in np.flatnonzero(converged) if cost[j] <= cost[k]]
+            near = [j for j in winners if float(np.max(np.abs(x[k] - x[j]) / pr.at(x[j]))) < 1e-2]
+            if near:
+                # In the basin of a start that has converged to a lower chi^2: its minimum, found again.
+                done[k], converged[k], reason[k] = True, True, f"joined start {near[0] + 1}'s optimum"
                 continue
-            step = -np.linalg.solve(a + lam[k] * np.diag(np.diag(a)) + 1e-12 * np.trace(a) / p * np.eye(p), g)
-            size = float(np.max(np.abs(step)))
-            if size > max_step:
-                step *= max_step / size
-            trial[k] = theta[k] + step
+            predicted, largest, _, _ = optimality(x[k], r[k], jr[k], pr.lower, pr.upper, pr.at(x[k]))
+            if is_optimal(predicted, largest, cost[k], pr.gtol, pr.xtol):
+                done[k], converged[k], reason[k] = True, True, pr.optimal_reason(predicted, largest)
+                continue
+            step, _, _, _ = gauss_newton(x[k], r[k], jr[k], pr.lower, pr.upper, pr.at(x[k]), lam[k])
+            trial[k] = pr.project(x[k] + pr.cap(x[k], step))
         if done.all():
             break
-        means, se, jac, errors = run(trial)
+        means, se, jac, failures = pr.run(trial)
         for k in np.flatnonzero(~done):
-            if errors[k] is None:
-                rk, jk = weighted(means[k], jac[k])
+            if failures[k] is None:
+                rk, jk = pr.weighted(means[k], jac[k])
                 new = float(rk @ rk)
             else:
                 new = math.inf
             if new < cost[k]:
-                change = (cost[k] - new) / cost[k]
-                moved = float(np.max(np.abs(trial[k] - theta[k])))
-                theta[k], r[k], jr[k], cost[k], at[k] = trial[k], rk, jk, new, (means[k], se[k], jac[k])
+                x[k], r[k], jr[k], cost[k], at[k] = trial[k], rk, jk, new, (means[k], se[k], jac[k])
                 lam[k] = max(lam[k] / 3.0, 1e-9)
-                quiet[k] = quiet[k] + 1 if change <= rtol else 0
-                if quiet[k] and moved < 1e-3:
-                    done[k], converged[k], reason[k] = True, True, (f"relative chi^2 change below {rtol:g} "
-                                                                    "in a step below 1e-3 in every log-constant")
-                elif quiet[k] >= patience:
-                    done[k], converged[k], reason[k] = True, True, (f"relative chi^2 change below {rtol:g} for "
-                                                                    f"{patience} steps")
-                elif moved < 1e-6:
-                    done[k], converged[k], reason[k] = True, True, "step below 1e-6 in every log-constant"
+                histories[k].append(cost[k] / pr.total)
             else:
                 lam[k] *= 4.0
-                if lam[k] > 1e8:
-                    # No damped step lowers chi^2: a minimum to round-off where it had stopped changing.
-                    done[k], converged[k] = True, quiet[k] > 0
-                    reason[k] = "no step lowers chi^2" + (" (chi^2 already steady)" if quiet[k] > 0 else "")
-            histories[k].append(cost[k] / total)
+                if lam[k] > 1e10:
+                    # No damped step lowers chi^2: an optimum to round-off if the test nearly holds.
+                    predicted, largest, _, _ = optimality(x[k], r[k], jr[k], pr.lower, pr.upper, pr.at(x[k]))
+                    done[k] = True
+                    converged[k] = is_optimal(predicted, largest, cost[k], pr.gtol, pr.xtol, slack=100.0)
+                    reason[k] = ("no step lowers chi^2 and " + (pr.optimal_reason(predicted, largest) + " to 100x"
+                                 if converged[k] else f"the optimality test fails (predicted gain {predicted:.3g}, "
+                                 f"step {largest:.3g} of the scale): not at an optimum"))
     best = int(np.argmin(cost))
-    log = [dict(start=_values(prob, points[k]), params=_values(prob, theta[k]), loss=cost[k] / total,
+    log = [dict(start=pr.values(points[k]), params=pr.values(x[k]), loss=float(cost[k] / pr.total),
                 converged=bool(converged[k]), reason=reason[k]) for k in range(n_starts)]
-    return theta[best], at[best], histories[best], it, bool(converged[best]), reason[best], log
+    return x[best], at[best], histories[best], it, bool(converged[best]), reason[best], log
 
 
-def _gradient_method(run, points, means, se, jac, weighted, total, iterations, method, lr, rtol, atol, patience,
-                     max_step, callback, prob):
-    """One start with optax's L-BFGS (and a backtracking line search) or adam on chi^2 / sum w."""
+def _gradient_method(pr: _Problem, x, means, se, jac, iterations, method, lr):
+    """One start with optax's L-BFGS (projected backtracking line search) or adam, on chi^2 / sum w
+    in the constants divided by their scales."""
     import optax
 
-    def evaluate(theta):
-        m, e, j, errors = run(theta[None])
-        if errors[0] is not None:
+    def evaluate(x):
+        m, e, j, failures = pr.run(x[None])
+        if failures[0] is not None:
             return None
-        r, jr = weighted(m[0], j[0])
-        return float(r @ r) / total, 2.0 * (jr.T @ r) / total, (m[0], e[0], j[0])
+        r, jr = pr.weighted(m[0], j[0])
+        return float(r @ r), r, jr, (m[0], e[0], j[0])
 
-    theta = points[0].copy()
-    r, jr = weighted(means[0], jac[0])
-    current = (float(r @ r) / total, 2.0 * (jr.T @ r) / total, (means[0], se[0], jac[0]))
+    def gradient(r, jr):
+        return 2.0 * (jr.T @ r) * pr.scale / pr.total  # of the loss in scaled constants
+
+    r, jr = pr.weighted(means, jac)
+    current = (float(r @ r), r, jr, (means, se, jac))
     if method == "adam":
         opt = optax.adam(optax.exponential_decay(lr, transition_steps=max(1, iterations // 4), decay_rate=0.5))
     else:
         opt = optax.scale_by_lbfgs()
-    state = opt.init(theta)
-    history, quiet, converged, reason = [], 0, False, "iteration limit"
-    best = (current[0], theta, current[2])
+    first = x.copy()
+    z = x / pr.scale
+    state = opt.init(z)
+    history, converged, reason = [current[0] / pr.total], False, "iteration limit (not at an optimum)"
+    best = (current[0], x.copy(), current[3], current[1], current[2])
     it = 0
     for it in range(1, iterations + 1):
-        loss = current[0]
-        history.append(loss)
-        if loss < best[0]:
-            best = (loss, theta, current[2])
-        if callback is not None:
-            callback(it, loss, _values(prob, theta))
-        if loss < atol:
-            converged, reason = True, f"loss below {atol:g}"
+        cost, r, jr, _ = current
+        if pr.callback is not None:
+            pr.callback(it, best[0] / pr.total, pr.values(best[1]))
+        if cost / pr.total < pr.atol:
+            converged, reason = True, f"loss below {pr.atol:g}"
             break
-        if len(history) > 1 and abs(history[-2] - loss) <= rtol * max(history[-2], 1e-300):
-            quiet += 1
-            if quiet >= patience:
-                converged, reason = True, f"relative loss change below {rtol:g} for {patience} iterations"
-                break
-        else:
-            quiet = 0
+        predicted, largest, _, _ = optimality(x, r, jr, pr.lower, pr.upper, pr.at(x))
+        if is_optimal(predicted, largest, cost, pr.gtol, pr.xtol):
+            converged, reason = True, pr.optimal_reason(predicted, largest)
+            break
         if it == iterations:
             break
-        grad = current[1]
+        grad = gradient(r, jr)
         if method == "adam":
-            updates, state = opt.update(grad, state, theta)
-            theta = np.asarray(optax.apply_updates(theta, updates))
-            current = evaluate(theta)
+            updates, state = opt.update(grad, state, z)
+            z = np.asarray(optax.apply_updates(z, updates))
+            x = pr.project(z * pr.scale)
+            z = x / pr.scale
+            current = evaluate(x)
             if current is None:  # adam cannot step back: a failed run ends the fit
                 reason = "a run failed its checks"
                 break
-            continue
-        direction, new_state = opt.update(grad, state, theta)
-        down = -np.asarray(direction)
-        if not float(grad @ down) < 0.0:
-            # The curvature pairs stopped describing a convex model: restart from steepest descent.
-            new_state = opt.update(grad, opt.init(theta), theta)[1]
-            down = -grad
-        state = new_state
-        size = float(np.max(np.abs(down)))
-        if size > max_step:
-            down, size = down * (max_step / size), max_step
-        slope, t, moved = float(grad @ down), 1.0, None
-        for _ in range(10):
-            if t * size < 1e-8:
+        else:
+            direction, new_state = opt.update(grad, state, z)
+            down = -np.asarray(direction)
+            if not float(grad @ down) < 0.0:
+                # The curvature pairs stopped describing a convex model: restart from steepest descent.
+                new_state = opt.update(grad, opt.init(z), z)[1]
+                down = -grad
+            state = new_state
+            down = pr.cap(x, down * pr.scale) / pr.scale
+            t, moved = 1.0, None
+            for _ in range(20):
+                trial = pr.project((z + t * down) * pr.scale)
+                result = evaluate(trial)
+                if result is not None and result[0] <= cost + 1e-4 * float(grad @ (trial / pr.scale - z)) * pr.total:
+                    moved = (trial, result)
+                    break
+                t *= 0.5
+            if moved is None:
+                converged = is_optimal(predicted, largest, cost, pr.gtol, pr.xtol, slack=100.0)
+                reason = "line search found no decrease" + (" at an optimum to round-off" if converged else
+                                                            ": not at an optimum")
                 break
-            result = evaluate(theta + t * down)
-            if result is not None and result[0] <= loss + 1e-4 * t * slope:
-                moved = (theta + t * down, result)
-                break
-            t *= 0.5
-        if moved is None:
-            converged = quiet > 0
-            reason = "line search found no decrease" + (" (loss already steady)" if converged else "")
-            break
-        theta, current = moved
-    log = [dict(start=_values(prob, points[0]), params=_values(prob, best[1]), loss=best[0], converged=converged,
-                reason=reason)]
+            x, current = moved
+            z = x / pr.scale
+        history.append(current[0] / pr.total)
+        if current[0] < best[0]:
+            best = (current[0], x.copy(), current[3], current[1], current[2])
+    log = [dict(start=pr.values(first), params=pr.values(best[1]), loss=float(best[0] / pr.total),
+                converged=converged, reason=reason)]
     return best[1], best[2], history, it, converged, reason, log
-
-
-def _slice(tree, lo, hi):
-    import jax
-
-    return jax.tree_util.tree_map(lambda x: x[lo:hi], tree)
-
-
-def _values(prob, theta) -> Dict[str, float]:
-    out = {k: float(v) for k, v in prob.fixed.items()}
-    for k, name in enumerate(prob.fit):
-        out[name] = float(np.exp(np.asarray(theta)[k]))
-    return out

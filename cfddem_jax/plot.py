@@ -307,8 +307,8 @@ def calibration_fit(result: dict, path=None):
 
     fig = Figure(figsize=(10, 4))
     ax1, ax2 = fig.subplots(1, 2)
-    ax1.semilogy(np.arange(1, len(result["history"]) + 1), result["history"], "o-", ms=3)
-    ax1.set(xlabel="iteration", ylabel="loss (mean squared relative error)", title="Loss history")
+    ax1.semilogy(np.arange(len(result["history"])), result["history"], "o-", ms=3)
+    ax1.set(xlabel="accepted step", ylabel="loss (chi^2 / sum of weights)", title="Loss history")
     eps = np.asarray(result["voidage"])
     order = np.argsort(eps)
     ax2.plot(eps[order], np.asarray(result["measured"])[order], "o", label="data")

@@ -96,15 +96,20 @@ def test_uncertainty_names_a_constant_the_data_cannot_determine():
 
     # Two rows that only see a + b: the weak direction (1, -1) / sqrt 2 names both.
     jac = np.array([[1.0, 1.0], [2.0, 2.0]])
-    std, singular, undetermined = uncertainty(jac, np.array([0.1, -0.1]), ["a", "b"], {"a": 3.7, "b": 0.65}, 0)
+    std, singular, undetermined, _ = uncertainty(jac, np.array([0.1, -0.1]), ["a", "b"], {"a": 3.7, "b": 0.65}, 0,
+                                                 scale=[1.0, 1.0])
     assert undetermined == ["a", "b"] and std["a"] == np.inf and singular[1] < 1e-12 * singular[0]
-    # A well-posed pair: std = value * sqrt(diag((J^T J)^-1)), scaled by chi^2 / dof where that exceeds 1.
+    # A well-posed pair: std = sqrt(diag((J^T J)^-1)), scaled by chi^2 / dof where that exceeds 1.
     jac = np.array([[1.0, 0.0], [0.0, 2.0], [1.0, 1.0]])
     r = np.array([0.1, -0.1, 0.05])
-    std, _, undetermined = uncertainty(jac, r, ["a", "b"], {"a": 3.0, "b": 0.5}, 1)
-    cov = np.linalg.inv(jac.T @ jac) * max(1.0, float(r @ r) / 1)
-    assert undetermined == [] and std["a"] == pytest.approx(3.0 * np.sqrt(cov[0, 0]), rel=1e-12)
-    assert std["b"] == pytest.approx(0.5 * np.sqrt(cov[1, 1]), rel=1e-12)
+    std, _, undetermined, cov = uncertainty(jac, r, ["a", "b"], {"a": 3.0, "b": 0.5}, 1)
+    expected = np.linalg.inv(jac.T @ jac) * max(1.0, float(r @ r) / 1)
+    assert undetermined == [] and np.allclose(cov, expected, rtol=1e-12)
+    assert std["a"] == pytest.approx(np.sqrt(expected[0, 0]), rel=1e-12)
+    assert std["b"] == pytest.approx(np.sqrt(expected[1, 1]), rel=1e-12)
+    # The same b, held on its bound at 0, is not called undetermined for a std beyond its value.
+    std, _, undetermined, _ = uncertainty(jac, r, ["a", "b"], {"a": 3.0, "b": 0.0}, 1, held={"b"})
+    assert undetermined == [] and std["b"] == pytest.approx(np.sqrt(expected[1, 1]), rel=1e-12)
 
 
 def test_a_row_in_its_own_units_settles_as_in_si():
@@ -128,33 +133,34 @@ def test_a_row_in_its_own_units_settles_as_in_si():
 
 def test_loss_gradient_matches_finite_differences_for_all_five_constants():
     # One row starting from rest (zero slip everywhere at t = 0): loss and gradient are finite,
-    # and d loss / d log(K) matches central differences within 1e-4 relative for K = a..e.
+    # and d loss / d K matches central differences within 1e-4 relative for K = a..e.
     row = cal.DataRow(voidage=0.8, settling_velocity=0.03, **ROW)
     prob = cal.problem([row], fit=cal.CONSTANTS, box=FD_BOX)
     assert prob.configs[0].n_steps * prob.configs[0].coupling.substeps >= 200
     f, g = value_and_gradient(cal.loss_function(prob), has_aux=True)  # f: (loss, (speeds, diagnostics))
-    theta = cal.theta_of(prob)
-    loss, (speeds, _) = f(theta)
-    grad = np.asarray(g(theta))
+    x = cal.initial_constants(prob)
+    loss, (speeds, _) = f(x)
+    grad = np.asarray(g(x))
     assert np.isfinite(float(loss)) and np.all(np.isfinite(grad))
     assert 0.0 < float(speeds[0]) < 0.2
-    h = 1e-5
     speed_differences = []
     for k, name in enumerate(cal.CONSTANTS):
-        e = np.zeros(len(theta))
+        h = 1e-5 * float(x[k])
+        e = np.zeros(len(x))
         e[k] = h
-        (up, (up_speeds, _)), (down, (down_speeds, _)) = f(theta + e), f(theta - e)
+        (up, (up_speeds, _)), (down, (down_speeds, _)) = f(x + e), f(x - e)
         fd = (float(up) - float(down)) / (2 * h)
-        assert grad[k] == pytest.approx(fd, rel=1e-4, abs=1e-9 * abs(float(loss))), name
+        assert grad[k] == pytest.approx(fd, rel=1e-4, abs=1e-9 * abs(float(loss)) / float(x[k])), name
         speed_differences.append((float(up_speeds[0]) - float(down_speeds[0])) / (2 * h))
     # The fit's Jacobian (one reverse pass over per-member constants) is the same derivative:
-    # d speed / d log(K) against central differences of the simulated speed (the loss's speed is
+    # d speed / d K against central differences of the simulated speed (the loss's speed is
     # the mean of the Jacobian's series, checked here).
-    series, jac, _ = cal.jacobian_function(prob)(theta[None])
+    series, jac, _ = cal.jacobian_function(prob)(x[None])
     assert np.all(np.isfinite(np.asarray(jac)))
     assert float(np.asarray(series).mean()) == pytest.approx(float(speeds[0]), rel=1e-12)
     for k, name in enumerate(cal.CONSTANTS):
-        assert float(jac[0, 0, k]) == pytest.approx(speed_differences[k], rel=1e-4, abs=1e-9 * float(speeds[0])), name
+        assert float(jac[0, 0, k]) == pytest.approx(speed_differences[k], rel=1e-4,
+                                                    abs=1e-9 * float(speeds[0]) / float(x[k])), name
     # The adam path (--optimizer adam) on the same problem: it lowers the loss and keeps the best.
     result = cal.fit(prob, iterations=4, method="adam", lr=0.02)
     assert result.method == "adam" and len(result.history) == 4
