@@ -36,7 +36,10 @@ def _parser():
                        help="drag law whose constants are fitted or set (default di_felice; also beetstra, "
                        "koch_hill, rong: their constants are the drag.* keys named after them)")
     fit = sub.add_parser("fit", parents=[props], help="fit constants to a data file")
-    fit.add_argument("--data", required=True, help="CSV file (see the README for the format)")
+    fit.add_argument("--data", required=True, help="CSV file: settling data (see the README for the format), or "
+                     "with --case measured runs of the case (set.KEY columns, summary keys, KEY_err)")
+    fit.add_argument("--case", default=None, help="fit constants of this built-in case or TOML case file to the "
+                     "measured runs in --data (--fit then names dotted traced keys, e.g. fluid.mu,contact.friction)")
     fit.add_argument("--fit", default=None, help="constants to fit, among the law's (di_felice: a,b,c,d,e; "
                      "default a,b; other laws: required, e.g. --law beetstra --fit beetstra_a,beetstra_c)")
     fit.add_argument("--init", default="", help="starting values, e.g. a=3.7,b=0.65 (others: defaults)")
@@ -209,7 +212,110 @@ def _write_result(out: dict, path: str) -> str:
         return fallback
 
 
+def cmd_fit_case(args) -> int:
+    """``fit --case``: traced constants of a case fitted to measured runs of it."""
+    from cfddem_jax import case_calibration as cc
+    from cfddem_jax.paths import check_output
+    from cfddem_jax.step import SimulationError
+
+    for option, given in (("--law", args.law != "di_felice"), ("--spheres", args.spheres is not None),
+                          ("--replicas", args.replicas is not None), ("--radius", args.radius is not None),
+                          ("--rho-p", args.rho_p is not None), ("--rho-f", args.rho_f is not None),
+                          ("--mu", args.mu is not None)):
+        if given:
+            return _fail(f"{option}: applies to settling data; with --case the runs' settings come from the case "
+                         "and the data file's set.KEY columns")
+    if not args.fit:
+        return _fail("--fit: with --case, name the traced constants to fit, e.g. --fit fluid.mu or "
+                     "--fit contact.friction,contact.restitution")
+    names = tuple(x.strip() for x in args.fit.split(",") if x.strip())
+    init = _pairs(args.init, "--init")
+    out_path = check_output(args.out, force=args.force)
+    plot_path = check_output(args.plot, force=args.force, option="--plot") if args.plot else None
+    runs = cc.read_runs(args.data, cc.case_config(args.case, precision=args.precision).name)
+    prob = cc.problem(args.case, names, runs, init, args.precision)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=args.iterations, desc=f"fit {len(runs)} runs of {prob.name} (compiling)", unit="it",
+                   file=sys.stderr)
+    best = {"loss": math.inf, "values": dict(prob.start), "iterations": 0}
+
+    def progress(it, loss, values):
+        best["iterations"] = it
+        if loss < best["loss"]:
+            best.update(loss=loss, values=dict(values))
+        if bar is not None:
+            bar.set_description(f"fit {len(runs)} runs of {prob.name}")
+            bar.update(1)
+            bar.set_postfix_str(f"loss {loss:.3e} " + " ".join(f"{k}={values[k]:.4g}" for k in names))
+
+    def record(extra: dict) -> dict:
+        return {**extra, "case": args.case, "fitted": list(names), "data": os.path.abspath(args.data)}
+
+    try:
+        result = cc.fit_problem(prob, iterations=args.iterations, method=args.optimizer, starts=args.starts,
+                                lr=args.lr, callback=progress)
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        if best["iterations"] == 0:
+            print("cfddem-calibrate: interrupted before the first iteration; nothing written", file=sys.stderr)
+            return 130
+        written = _write_result(record(dict(params=best["values"], loss=best["loss"], iterations=best["iterations"],
+                                            converged=False, reason="interrupted", interrupted=True)), out_path)
+        print(f"cfddem-calibrate: interrupted after {best['iterations']} iterations; the best constants so far "
+              f"(loss {best['loss']:.3e}) are in {written}", file=sys.stderr)
+        return 130
+    except SimulationError as err:
+        if bar is not None:
+            bar.close()
+        print(f"cfddem-calibrate: stopped: {err}", file=sys.stderr)
+        return 1
+    if bar is not None:
+        bar.close()
+    out = record({**result.to_json(), "observations": cc.observation_table(prob, result)})
+    del out["speeds"], out["initial_speeds"], out["speeds_err"]
+    out["initial"] = [float(v) for v in result.initial_speeds]
+    written = _write_result(out, out_path)
+    if written != out_path:
+        print(f"cfddem-calibrate: error: cannot write {out_path}; the result is in {written}", file=sys.stderr)
+        return 1
+    if plot_path:
+        from cfddem_jax.plot import calibration_runs
+
+        calibration_runs(out, plot_path)
+    _notes(out)
+    print(f"cfddem-calibrate: wrote {written}", file=sys.stderr)
+    keys = ("params", "params_std", "at_bound", "loss", "consistent", "iterations", "converged", "reason")
+    print(json.dumps({k: out[k] for k in keys if k in out}))
+    return 0
+
+
+def _notes(out: dict) -> None:
+    """The notes on stderr after a fit: undetermined constants, constants on a bound, inconsistent rows."""
+    if out.get("undetermined"):
+        names, one = out["undetermined"], len(out["undetermined"]) == 1
+        print(f"cfddem-calibrate: note: these data do not determine {', '.join(names)} (a standard deviation "
+              f"as large as the value, or a direction of the Jacobian with a singular value below 1e-3 of the "
+              f"largest; see params_std): hold {'it' if one else 'them'} with "
+              f"--init and leave {'it' if one else 'them'} out of --fit, or add rows at other conditions",
+              file=sys.stderr)
+    for name, side in out.get("at_bound", {}).items():
+        lo, hi = out["bounds"][name]
+        key = name if "." in name else f"drag.{name}"
+        print(f"cfddem-calibrate: note: {name} = {out['params'][name]:.6g} is on its {side} bound "
+              f"({key} in [{lo:g}, {hi:g}]): the data ask for a value beyond it, and the fit is the "
+              f"optimum within the range", file=sys.stderr)
+    if not out.get("consistent", True):
+        print("cfddem-calibrate: note: some rows remain outside 2 combined standard uncertainties "
+              "(\"consistent\": false; see row_residuals and row_uncertainty)", file=sys.stderr)
+
+
 def cmd_fit(args) -> int:
+    if args.case is not None:
+        return cmd_fit_case(args)
     from cfddem_jax import calibration as cal
     from cfddem_jax.paths import check_output
     from cfddem_jax.step import SimulationError
@@ -287,21 +393,8 @@ def cmd_fit(args) -> int:
         from cfddem_jax.plot import calibration_fit
 
         calibration_fit(out, plot_path)
-    if out.get("undetermined"):
-        names, one = out["undetermined"], len(out["undetermined"]) == 1
-        print(f"cfddem-calibrate: note: these data do not determine {', '.join(names)} (a standard deviation "
-              f"as large as the value, or a direction of the Jacobian with a singular value below 1e-3 of the "
-              f"largest; see params_std): hold {'it' if one else 'them'} with "
-              f"--init and leave {'it' if one else 'them'} out of --fit, or add rows at other Reynolds numbers",
-              file=sys.stderr)
-    for name, side in out.get("at_bound", {}).items():
-        lo, hi = out["bounds"][name]
-        print(f"cfddem-calibrate: note: {name} = {out['params'][name]:.6g} is on its {side} bound "
-              f"(drag.{name} in [{lo:g}, {hi:g}]): the data ask for a value beyond it, and the fit is the "
-              f"optimum within the range (projected gradient zero for the others)", file=sys.stderr)
-    if not out.get("consistent", True):
-        print("cfddem-calibrate: note: some rows remain outside 2 combined standard uncertainties "
-              "(\"consistent\": false; see row_residuals and row_uncertainty)", file=sys.stderr)
+    _notes(out)
+    print(f"cfddem-calibrate: wrote {written}", file=sys.stderr)
     keys = ("params", "params_std", "at_bound", "loss", "consistent", "iterations", "converged", "reason")
     print(json.dumps({k: out[k] for k in keys if k in out}))
     return 0
@@ -316,6 +409,7 @@ def main(argv=None) -> int:
     try:
         from cfddem_jax import compilation_cache
         from cfddem_jax.calibration import DataError
+        from cfddem_jax.case_calibration import RunsError
         from cfddem_jax.config import ConfigError
         from cfddem_jax.paths import OutputError
         from cfddem_jax.step import SimulationError
@@ -326,7 +420,7 @@ def main(argv=None) -> int:
         return 130
     try:
         return {"fit": cmd_fit, "synth": cmd_synth}[args.command](args)
-    except (DataError, ConfigError, OutputError, ValueError) as exc:
+    except (DataError, RunsError, ConfigError, OutputError, ValueError) as exc:
         return _fail(str(exc))
     except SimulationError as exc:
         print(f"cfddem-calibrate: stopped: {exc}", file=sys.stderr)

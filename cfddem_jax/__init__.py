@@ -14,6 +14,7 @@ from . import _xla
 _xla.configure()  # before anything creates JAX's CPU backend
 
 from . import cases  # noqa: E402
+from .case_calibration import calibrate  # noqa: E402
 from .config import Config, ConfigError, validate, with_updates  # noqa: E402
 from .dem import HertzContact, LinearContact  # noqa: E402
 from .drag import Beetstra, DiFelice, Gidaspow, KochHill, Rong, SchillerNaumann, Stokes  # noqa: E402
@@ -23,7 +24,7 @@ from .step import Frame, SimulationError, State, Static, Step, check, rollout  #
 
 __version__ = "0.1.0"
 
-__all__ = ["cases", "Config", "ConfigError", "validate", "with_updates", "Params", "LinearContact", "HertzContact",
+__all__ = ["cases", "calibrate", "Config", "ConfigError", "validate", "with_updates", "Params", "LinearContact", "HertzContact",
            "DiFelice", "Stokes", "SchillerNaumann", "Gidaspow", "Beetstra", "KochHill", "Rong", "ensemble", "init",
            "make_step", "params_of", "static_of", "with_params", "Frame", "SimulationError", "State", "Static", "Step",
            "check", "rollout", "__version__"]

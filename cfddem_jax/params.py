@@ -44,3 +44,13 @@ def leaves_with_keys(params: Params):
     for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
         out.append((".".join(p.name for p in path), leaf))
     return out
+
+
+def with_leaves(params: Params, values) -> Params:
+    """``params`` with the leaves of the configuration keys in ``values`` (``{"fluid.mu": x}``)
+    replaced by the given arrays (traced or not; their shapes must fit the leaves')."""
+    def pick(path, leaf):
+        key = ".".join(p.name for p in path)
+        return values[key] if key in values else leaf
+
+    return jax.tree_util.tree_map_with_path(pick, params)

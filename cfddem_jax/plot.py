@@ -320,3 +320,30 @@ def calibration_fit(result: dict, path=None):
     if path is None:
         return fig
     return save_png(fig, path)
+
+
+def calibration_runs(result: dict, path=None):
+    """A case fit's loss per accepted step, and every measured value against the fitted simulation's.
+
+    ``result``: the JSON ``cfddem-calibrate fit --case`` writes (``history``, ``observations``,
+    ``params``, ``fitted``). Returns the figure, or writes it to ``path`` (PNG).
+    """
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4))
+    ax1, ax2 = fig.subplots(1, 2)
+    ax1.semilogy(np.arange(len(result["history"])), result["history"], "o-", ms=3)
+    ax1.set(xlabel="accepted step", ylabel="loss (chi^2 / sum of weights)", title="Loss history")
+    for key in dict.fromkeys(o["key"] for o in result["observations"]):
+        rows = [o for o in result["observations"] if o["key"] == key]
+        measured = np.array([o["measured"] for o in rows])
+        ax2.errorbar(measured, [o["simulated"] / o["measured"] - 1 for o in rows],
+                     yerr=[o["uncertainty"] / abs(o["measured"]) for o in rows], fmt="o", label=key)
+    ax2.axhline(0.0, color="0.5", lw=0.8)
+    fitted = ", ".join(f"{k} = {result['params'][k]:.4g}" for k in result.get("fitted", []))
+    ax2.set(xlabel="measured value", ylabel="simulated / measured - 1", title=fitted)
+    ax2.legend()
+    fig.tight_layout()
+    if path is None:
+        return fig
+    return save_png(fig, path)

@@ -415,7 +415,14 @@ def ensemble(cfg: Config, updates: Sequence[Dict], capacity: Optional[int] = Non
     """
     if not updates:
         raise ConfigError("ensemble", updates, "needs at least one member")
-    configs = [with_updates(cfg, u) for u in updates]
+    return ensemble_of([with_updates(cfg, u) for u in updates], capacity)
+
+
+def ensemble_of(configs: Sequence[Config], capacity: Optional[int] = None):
+    """Batched ``(state, params)`` of validated ``configs`` that differ only where members may
+    (:func:`member_keys`; a ``ConfigError`` names the first key that differs otherwise)."""
+    if not configs:
+        raise ConfigError("ensemble", configs, "needs at least one member")
     allowed = member_keys(configs[0])
     for c in configs:
         for key in config_keys(c):

@@ -1,0 +1,336 @@
+"""Fit any traced constant of any case to measured runs of it.
+
+A runs file (CSV) holds one measured run of the case per line. Its ``set.KEY`` columns are the
+run's ``--set`` overrides (``set.fluid.mu``, ``set.particles.rho``, a case parameter such as
+``set.fluidized_bed.velocity``); its other columns are measured summary keys of the case (the
+observables of :mod:`cfddem_jax.observables`: ``terminal_velocity``, ``bed_height``, ...), each
+with an optional ``KEY_err`` column (its standard uncertainty, same unit) and an optional
+``weight``. An empty cell is a key that run did not measure. Lines starting with ``#`` are
+comments.
+
+The runs differ only in traced constants, so all of them, and every start of the fit, run as one
+batched ensemble compiled once (a ``set.`` column that changes a shape or the compiled program is
+refused, naming the column). The fitted constants are dotted traced keys (``particles.rho``,
+``fluid.mu``, ``contact.friction``, ``drag.a``, ...), fitted in their own units within the
+configuration's ranges by :func:`cfddem_jax.fitting.fit`, with the Jacobian of every observable of
+every run from reverse passes through the rollout (one per observable key, all runs at once).
+An observation without ``KEY_err`` is given ``MODEL_ERROR`` of its value as uncertainty, the
+simulation's numerical error: its chi^2 then says little, and the reported standard deviations
+come from the residuals' scatter (the covariance is scaled by chi^2 / dof where that exceeds 1).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from . import observables as obs_mod
+from .config import Config, ConfigError, get as config_get, physical_range, with_updates
+from .fitting import Evaluation, FitResult, Observations, fit as run_fit
+from .params import leaves_with_keys, with_leaves
+
+MODEL_ERROR = 1e-3  # relative uncertainty of an observation without a KEY_err column
+
+
+class RunsError(ValueError):
+    """A malformed runs file: names the file, the line and the column."""
+
+    def __init__(self, path, line, column, message):
+        where = f"{path}, line {line}" if line else str(path)
+        super().__init__(f"{where}, column {column!r}: {message}" if column else f"{where}: {message}")
+
+
+@dataclass(frozen=True)
+class Run:
+    """One measured run: its ``--set`` overrides (text, as on the command line), the measured
+    summary keys and their standard uncertainties (absent: none given), and its weight."""
+
+    sets: Tuple[Tuple[str, str], ...]
+    measured: Tuple[Tuple[str, float], ...]
+    errors: Tuple[Tuple[str, float], ...] = ()
+    weight: float = 1.0
+
+
+def read_runs(path, case: str) -> Tuple[Run, ...]:
+    """The runs of ``path`` for case ``case`` (its name: which observables it has)."""
+    known = obs_mod.for_case(case)
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            lines = [(k + 1, line) for k, line in enumerate(f) if line.strip() and not line.lstrip().startswith("#")]
+    except OSError as exc:
+        raise RunsError(path, None, None, f"cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise RunsError(path, None, None, "not a text file (a CSV file in UTF-8 was expected)") from None
+    if not lines:
+        raise RunsError(path, None, None, "no header row (and no runs)")
+    header_line, header = lines[0]
+    columns = [c.strip() for c in next(csv.reader([header]))]
+    if len(set(columns)) != len(columns):
+        twice = sorted({c for c in columns if columns.count(c) > 1})
+        raise RunsError(path, header_line, twice[0], "named twice in the header")
+    measured = [c for c in columns if not c.startswith("set.") and not c.endswith("_err") and c != "weight"]
+    for c in measured:
+        if c not in known:
+            raise RunsError(path, header_line, c, f"not a calibration observable of case {case!r}; it has "
+                            + ", ".join(sorted(known)) + " (and set.KEY columns for the runs' settings)")
+    for c in columns:
+        if c.endswith("_err") and c[:-4] not in measured:
+            raise RunsError(path, header_line, c, f"an uncertainty needs its column {c[:-4]!r}")
+    if not measured:
+        raise RunsError(path, header_line, None, "no measured column; case " + repr(case) + " has "
+                        + ", ".join(sorted(known)))
+    runs = []
+    for number, line in lines[1:]:
+        cells = [c.strip() for c in next(csv.reader([line]))]
+        if len(cells) != len(columns):
+            raise RunsError(path, number, None, f"{len(cells)} fields, the header has {len(columns)}")
+        row = dict(zip(columns, cells))
+        values, errors = {}, {}
+        for c in measured + [c for c in columns if c.endswith("_err")] + (["weight"] if "weight" in row else []):
+            if row[c] == "":
+                continue
+            try:
+                v = float(row[c])
+            except ValueError:
+                raise RunsError(path, number, c, f"{row[c]!r} is not a number") from None
+            if not math.isfinite(v):
+                raise RunsError(path, number, c, f"{row[c]} must be a finite number")
+            if c.endswith("_err"):
+                if not v > 0:
+                    raise RunsError(path, number, c, f"{v:g} must be a positive uncertainty (leave the cell empty "
+                                    "where none is known)")
+                errors[c[:-4]] = v
+            elif c != "weight":
+                values[c] = v
+        weight = float(row["weight"]) if row.get("weight", "") != "" else 1.0
+        if not (weight >= 0 and math.isfinite(weight)):
+            raise RunsError(path, number, "weight", f"{weight:g} must be >= 0")
+        for k in values:
+            if k not in errors and values[k] == 0.0:
+                raise RunsError(path, number, k, "0 needs an uncertainty (a KEY_err column): without one the "
+                                "uncertainty is relative to the value")
+        if not values:
+            raise RunsError(path, number, None, "no measured value in this run")
+        runs.append(Run(tuple((c[4:], row[c]) for c in columns if c.startswith("set.") and row[c] != ""),
+                        tuple(values.items()), tuple((k, errors[k]) for k in values if k in errors), weight))
+    if not runs:
+        raise RunsError(path, None, None, "no runs after the header")
+    if not sum(r.weight for r in runs) > 0:
+        raise RunsError(path, None, "weight", "the weights must have a positive sum")
+    return tuple(runs)
+
+
+def case_config(case: str, sets: Sequence[Tuple[str, str]] = (), precision: str = "float64") -> Config:
+    """The configuration of a built-in case or a TOML case file ``case`` with the ``--set``
+    overrides ``sets`` (and ``precision``, float64 by default: the gradients are checked there)."""
+    from . import cases
+
+    sets = list(sets)
+    if case.endswith(".toml"):
+        from .casefile import read_toml
+
+        return with_updates(read_toml(case), [*sets, ("precision", precision)])
+    params, rest = cases.split_parameters(case, sets)
+    return with_updates(cases.get(case, params), [*rest, ("precision", precision)])
+
+
+@dataclass
+class CaseProblem:
+    """The runs of one case as one batched ensemble: ``configs`` (one per run), the fitted keys and
+    the fixed starting values, the observable keys, the batched ``state`` and ``params``."""
+
+    case: str
+    runs: Tuple[Run, ...]
+    fit: Tuple[str, ...]
+    start: Dict[str, float]
+    keys: Tuple[str, ...]
+    configs: List[Config]
+    step: object
+    state: object
+    params: object
+
+    @property
+    def name(self) -> str:
+        return self.configs[0].name
+
+    def pairs(self) -> List[Tuple[int, str]]:
+        """(run, key) of every measured value, in the order of :meth:`observations`."""
+        return [(i, k) for i, r in enumerate(self.runs) for k, _ in r.measured]
+
+    def observations(self) -> Observations:
+        values, errors, weights = [], [], []
+        for r in self.runs:
+            err = dict(r.errors)
+            for k, v in r.measured:
+                values.append(v)
+                errors.append(err.get(k, MODEL_ERROR * abs(v)))
+                weights.append(r.weight)
+        return Observations.of(values, errors, weights)
+
+
+def traced_keys(cfg: Config) -> List[str]:
+    """The scalar traced constants of ``cfg`` (what ``--fit`` may name)."""
+    from .setup import params_of
+
+    return [k for k, _ in leaves_with_keys(params_of(cfg)) if k != "gravity"]
+
+
+def problem(case: str, fit: Sequence[str], runs: Sequence[Run], init: Optional[Dict[str, float]] = None,
+            precision: str = "float64") -> CaseProblem:
+    """Set up the runs of ``case`` (a built-in case's name or a TOML file) for fitting ``fit``
+    (dotted traced keys), starting from ``init`` or the case's values."""
+    from .setup import ensemble_of, make_step
+
+    fit = tuple(fit)
+    if not fit:
+        raise ConfigError("--fit", "", "name at least one traced constant")
+    twice = sorted({k for k in fit if fit.count(k) > 1})
+    if twice:
+        raise ConfigError("--fit", ",".join(fit), f"names {', '.join(twice)} twice; name each constant once")
+    base = case_config(case, precision=precision)
+    allowed = traced_keys(base)
+    for key in fit:
+        if key not in allowed:
+            raise ConfigError("--fit", key, "must be a traced constant of the case: " + ", ".join(allowed))
+    for key in init or {}:
+        if key not in fit:
+            raise ConfigError(f"--init {key}", init[key], "must be one of the fitted keys: " + ", ".join(fit))
+    for r in runs:
+        for key, _ in r.sets:
+            if key in fit:
+                raise ConfigError(f"set.{key}", dict(r.sets)[key], "is fitted (--fit) and cannot also be set per run")
+    configs = []
+    for number, r in enumerate(runs, 1):
+        try:
+            configs.append(case_config(case, r.sets, precision))
+        except ConfigError as err:
+            raise ConfigError(f"run {number}: {err.key}", err.value, err.allowed) from None
+    start = {k: float(config_get(base, k)) for k in fit}
+    for k, v in (init or {}).items():
+        physical_range(k).check(k, v)
+        start[k] = float(v)
+    try:
+        state, params = ensemble_of(configs)
+    except ConfigError as err:
+        why = err.allowed.replace("ensemble members", "runs").replace("members may", "runs may")
+        raise ConfigError(f"set.{err.key}", err.value, why + "; run such runs as separate fits") from None
+    keys = tuple(dict.fromkeys(k for r in runs for k, _ in r.measured))
+    return CaseProblem(case, tuple(runs), fit, start, keys, configs, make_step(configs[0]), state, params)
+
+
+def _tiled(tree, times: int):
+    import jax
+    import jax.numpy as jnp
+
+    return tree if times == 1 else jax.tree_util.tree_map(lambda x: jnp.concatenate([x] * times), tree)
+
+
+def observables_function(prob: CaseProblem, starts: int) -> Callable:
+    """Jitted ``f(x) -> (values, jacobian, final)`` for ``x`` (starts, fitted): every run's
+    observables (starts, runs, keys), their derivatives (starts, runs, keys, fitted) and the batched
+    final state (for its runtime checks). Built once per problem and ``starts``."""
+    import jax
+    import jax.numpy as jnp
+
+    from .step import rollout
+
+    built = prob.__dict__.setdefault("_functions", {})
+    if starts in built:
+        return built[starts]
+    cfg = prob.configs[0]
+    n_runs = len(prob.runs)
+    fns = [obs_mod.get(k, prob.name).fn for k in prob.keys]
+    state = _tiled(prob.state, starts)
+    base = _tiled(prob.params, starts)
+    dtype = jax.tree_util.tree_leaves(prob.params)[0].dtype
+
+    def member_values(x_members):
+        params = with_leaves(base, {k: x_members[:, j].astype(dtype) for j, k in enumerate(prob.fit)})
+        final, frames = rollout(prob.step, state, params, n_steps=cfg.n_steps, save_every=cfg.save_every)
+
+        def one(p, fr, fi):
+            return jnp.stack([fn(cfg, p, fr, fi) for fn in fns])
+
+        return jax.vmap(one)(params, frames, final), final
+
+    def f(x):
+        x_members = jnp.repeat(x, n_runs, axis=0)
+        values, pullback, final = jax.vjp(member_values, x_members, has_aux=True)
+        # One pullback per observable key: member m's values depend on its own constants only.
+        cotangents = jnp.eye(len(fns), dtype=values.dtype)[:, None, :] * jnp.ones_like(values)[None]
+        (jac,) = jax.vmap(pullback)(cotangents)  # (keys, members, fitted)
+        jac = jnp.moveaxis(jac, 0, 1).reshape(starts, n_runs, len(fns), -1)
+        return values.reshape(starts, n_runs, len(fns)), jac, final
+
+    built[starts] = jax.jit(f)
+    return built[starts]
+
+
+def case_model(prob: CaseProblem, starts: int) -> Callable:
+    """The runs as a :func:`cfddem_jax.fitting.fit` model: the measured (run, key) pairs' simulated
+    values and their Jacobian; a start whose runs fail a runtime check reports its SimulationError."""
+    from .step import SimulationError, check
+
+    f = observables_function(prob, starts)
+    pairs = prob.pairs()
+    index = [(i, prob.keys.index(k)) for i, k in pairs]
+    rows, cols = np.array([i for i, _ in index]), np.array([j for _, j in index])
+    n_runs = len(prob.runs)
+
+    def model(x):
+        import jax
+
+        values, jac, final = f(np.asarray(x, float))
+        values, jac = np.asarray(values, float), np.asarray(jac, float)
+        failures = []
+        for k in range(x.shape[0]):
+            one = jax.tree_util.tree_map(lambda a: a[k * n_runs:(k + 1) * n_runs], final)
+            try:
+                check(one)
+                failures.append(None)
+            except SimulationError as err:
+                failures.append(SimulationError(_run_words(str(err))))
+        means = values[:, rows, cols]
+        return Evaluation(means, np.zeros_like(means), jac[:, rows, cols, :], failures)
+
+    return model
+
+
+def _run_words(text: str) -> str:
+    import re
+
+    return re.sub(r"member (\d+)", lambda m: f"run {int(m.group(1)) + 1}", text)
+
+
+def calibrate(case: str, fit: Sequence[str], runs, init: Optional[Dict[str, float]] = None,
+              precision: str = "float64", starts: int = 3, method: str = "lm", **options) -> FitResult:
+    """Fit the traced constants ``fit`` of ``case`` (a built-in case's name or a TOML file) to
+    ``runs`` (a runs CSV's path, or :class:`Run` s) within the configuration's ranges; options as
+    :func:`cfddem_jax.fitting.fit`. ``params`` of the result are keyed by the dotted keys; its
+    ``speeds`` are the simulated values of the measured (run, key) pairs (:meth:`CaseProblem.pairs`)."""
+    if isinstance(runs, (str, bytes)) or hasattr(runs, "__fspath__"):
+        runs = read_runs(runs, case_config(case, precision=precision).name)
+    prob = problem(case, fit, runs, init, precision)
+    return fit_problem(prob, starts=starts, method=method, **options)
+
+
+def fit_problem(prob: CaseProblem, starts: int = 3, method: str = "lm", **options) -> FitResult:
+    """:func:`calibrate` on a problem already set up (:func:`problem`)."""
+    ranges = [physical_range(k) for k in prob.fit]
+    starts = starts if method == "lm" else 1
+    return run_fit(case_model(prob, starts), prob.observations(), prob.fit, [prob.start[k] for k in prob.fit],
+                   [r.lo for r in ranges], [r.hi for r in ranges], [r.lo_open for r in ranges],
+                   [r.hi_open for r in ranges], starts=starts, method=method, **options)
+
+
+def observation_table(prob: CaseProblem, result: FitResult) -> List[dict]:
+    """Each measured value beside the fitted simulation's: run, key, measured, simulated, uncertainty."""
+    obs = prob.observations()
+    return [dict(run=i + 1, key=k, set=dict(prob.runs[i].sets), measured=float(m), simulated=float(s),
+                 uncertainty=float(e)) for (i, k), m, s, e in zip(prob.pairs(), obs.values, result.speeds, obs.errors)]
+
+

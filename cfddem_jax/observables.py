@@ -1,0 +1,136 @@
+"""Summary keys as differentiable functions of a rollout: what a case can be calibrated against.
+
+Each :class:`Observable` computes, traced, the same number as the key of the case's summary
+(``cfddem run CASE --json``) from one member's saved ``frames`` (time axis first), its ``final``
+state and its ``params`` (traced constants, so a hydrostatic correction follows a fitted fluid
+density); the configuration ``cfg`` supplies only what is static (the grid, the frames' times).
+``tests/test_observables.py`` checks each against the summary and its gradient against finite
+differences.
+
+Windows: ``final_fall_velocity`` and ``terminal_velocity`` are the last frame's (as in the summary);
+the cloud's keys use the first and last saved frames; the fluidized bed's are averages over the
+frames of the run's second half (t > t_end / 2), like ``fluidized_bed_summary``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Dict, Optional, Tuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._safe import safe_norm
+from .fluid import face_voidage
+
+
+@dataclass(frozen=True)
+class Observable:
+    """``fn(cfg, params, frames, final) -> scalar`` (traced) in ``unit``; ``cases``: the built-in
+    cases whose summary has this key (None: every case)."""
+
+    name: str
+    unit: str
+    doc: str
+    fn: Callable
+    cases: Optional[Tuple[str, ...]] = None
+
+
+def _layout(cfg):
+    from .setup import layout
+
+    return layout(cfg)
+
+
+def _late(cfg) -> np.ndarray:
+    """The saved frames of the run's second half (t > t_end / 2), as the fluidized bed's summary takes them."""
+    n = cfg.n_steps // cfg.save_every
+    t = (np.arange(1, n + 1) * cfg.save_every) * cfg.time.dt
+    late = t > 0.5 * t[-1] if n > 1 else np.ones(n, bool)
+    return np.flatnonzero(late)
+
+
+def final_fall_velocity(cfg, params, frames, final):
+    return -jnp.mean(final.particles.velocity[:, 2])
+
+
+def terminal_velocity(cfg, params, frames, final):
+    return safe_norm(final.particles.velocity[:1])[0]
+
+
+def cloud_centre_height(cfg, params, frames, final):
+    return jnp.mean(frames.position[-1, :, 2])
+
+
+def cloud_drop(cfg, params, frames, final):
+    centre = jnp.mean(frames.position[:, :, 2], axis=1)
+    return centre[0] - centre[-1]
+
+
+def cloud_mean_velocity(cfg, params, frames, final):
+    span = float(cfg.save_every * cfg.time.dt * (cfg.n_steps // cfg.save_every - 1))
+    return cloud_drop(cfg, params, frames, final) / span if span > 0 else jnp.zeros(())
+
+
+def superficial_velocity(cfg, params, frames, final):
+    eps_f = face_voidage(_layout(cfg), final.fluid.eps)
+    return jnp.mean(eps_f[2] * final.fluid.u[2])
+
+
+def _bed_height(cfg, frames):
+    return jnp.mean(2.0 * jnp.mean(frames.position[_late(cfg), :, 2], axis=1))
+
+
+def bed_height(cfg, params, frames, final):
+    return _bed_height(cfg, frames)
+
+
+def bed_voidage(cfg, params, frames, final):
+    area = cfg.domain.size[0] * cfg.domain.size[1]
+    solid = jnp.sum(4.0 / 3.0 * math.pi * final.particles.radius**3)
+    return 1.0 - solid / (area * _bed_height(cfg, frames))
+
+
+def bed_pressure_drop(cfg, params, frames, final):
+    p = jnp.mean(frames.p[_late(cfg)], axis=(1, 2))  # (frames, nz): horizontal means
+    nz, dz = cfg.domain.cells[2], cfg.domain.spacing[2]
+    inlet = 1.5 * p[:, 0] - 0.5 * p[:, 1]
+    g = jnp.abs(params.gravity[2])
+    return jnp.mean(inlet - p[:, -1] - params.fluid.rho * g * (nz - 0.5) * dz)
+
+
+_BED = ("fluidized-bed",)
+OBSERVABLES: Dict[str, Observable] = {o.name: o for o in (
+    Observable("final_fall_velocity", "m/s", "the particles' mean downward velocity at the last frame",
+               final_fall_velocity),
+    Observable("terminal_velocity", "m/s", "the first particle's speed at the last frame", terminal_velocity,
+               ("single-sphere",)),
+    Observable("cloud_centre_height", "m", "the mean height of the particles at the last saved frame",
+               cloud_centre_height, ("small-cloud",)),
+    Observable("cloud_drop", "m", "the mean height's drop from the first saved frame to the last", cloud_drop,
+               ("small-cloud",)),
+    Observable("cloud_mean_velocity", "m/s", "cloud_drop over the time between the first and the last saved frame",
+               cloud_mean_velocity, ("small-cloud",)),
+    Observable("superficial_velocity", "m/s", "the mean of eps u_z over the z faces at the last frame",
+               superficial_velocity, ("packed-bed", "packed-bed-inlet")),
+    Observable("bed_height", "m", "twice the mean height of the centres, averaged over the second half",
+               bed_height, _BED),
+    Observable("voidage", "-", "1 - N V / (A bed_height), averaged over the second half", bed_voidage, _BED),
+    Observable("pressure_drop", "Pa", "inlet-face pressure minus the top cell's, less rho_f g z_top, averaged "
+               "over the second half", bed_pressure_drop, _BED),
+)}
+
+
+def for_case(case: str):
+    """The observables a configuration named ``case`` has: ``{name: Observable}``."""
+    return {k: o for k, o in OBSERVABLES.items() if o.cases is None or case in o.cases}
+
+
+def get(name: str, case: str) -> Observable:
+    """The observable ``name`` of case ``case``; a ValueError naming those it has otherwise."""
+    known = for_case(case)
+    if name not in known:
+        raise ValueError(f"{name!r} is not a calibration observable of case {case!r}; it has "
+                         + ", ".join(sorted(known)))
+    return known[name]

@@ -1,0 +1,73 @@
+"""Fitting a traced constant of a built-in case to measured runs (cfddem-calibrate fit --case)."""
+
+import json
+import math
+
+import pytest
+from scipy.optimize import brentq
+
+from calibrate import cli as calibrate_cli
+from cfddem_jax import case_calibration as cc
+
+
+def dallavalle_terminal_velocity(radius, rho_p, rho_f, mu, g=9.81):
+    """A sphere's terminal velocity (m/s) with C_D = (0.63 + 4.8 / sqrt(Re))^2 (Dallavalle's form with
+    Di Felice's constants), solved here: no code path of the simulator is used."""
+    def imbalance(u):
+        re = 2 * rho_f * radius * u / mu
+        drag = (0.63 + 4.8 / math.sqrt(re)) ** 2 * 0.5 * rho_f * u * u * math.pi * radius**2
+        return drag - (rho_p - rho_f) * g * 4 / 3 * math.pi * radius**3
+
+    return brentq(imbalance, 1e-9, 10.0, xtol=1e-15, rtol=1e-14)
+
+
+def test_fit_recovers_the_viscosity_from_terminal_velocities(tmp_path, capsys):
+    # Three runs of the single-sphere case at particle densities 2000, 2500, 4000 kg/m^3; the
+    # "measurements" are the terminal velocities at mu = 0.02 Pa s (the case has 0.0185) with a
+    # 0.5 % uncertainty. The fit through the coupled runs recovers mu within 1 % and within its
+    # params_std.
+    data, out, png = tmp_path / "runs.csv", tmp_path / "fit.json", tmp_path / "fit.png"
+    lines = ["# terminal velocities of 1 mm spheres in a fluid of 1000 kg/m^3, mu = 0.02 Pa s (Dallavalle's C_D)",
+             "set.particles.rho,set.time.t_end,terminal_velocity,terminal_velocity_err"]
+    for rho_p in (2000.0, 2500.0, 4000.0):
+        u = dallavalle_terminal_velocity(1e-3, rho_p, 1000.0, 0.02)
+        lines.append(f"{rho_p},0.2,{u!r},{0.005 * u!r}")
+    data.write_text("\n".join(lines) + "\n")
+    assert calibrate_cli.main(["fit", "--case", "single-sphere", "--fit", "fluid.mu", "--data", str(data),
+                               "--out", str(out), "--plot", str(png), "--quiet"]) == 0
+    assert f"wrote {out}" in capsys.readouterr().err
+    result = json.loads(out.read_text())
+    mu, std = result["params"]["fluid.mu"], result["params_std"]["fluid.mu"]
+    assert mu == pytest.approx(0.02, rel=0.01) and abs(mu - 0.02) <= std < 0.002, (mu, std)
+    assert result["converged"] and result["reason"].startswith(("first-order optimum", "joined"))
+    assert result["consistent"] and result["at_bound"] == {} and result["dof"] == 2
+    assert result["bounds"]["fluid.mu"][0] == 0.0 and len(result["covariance"]) == 1
+    assert [o["set"]["particles.rho"] for o in result["observations"]] == ["2000.0", "2500.0", "4000.0"]
+    assert all(abs(o["simulated"] / o["measured"] - 1) < 0.005 for o in result["observations"])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("header,row,args,words", [
+    ("set.coupling.substeps,terminal_velocity", "50,0.1\n60,0.1", [], "set.coupling.substeps = 60: cannot differ "
+     "between runs (it changes a shape"),
+    ("set.fluid.mu,terminal_velocity", "0.01,0.1", [], "set.fluid.mu = '0.01': is fitted (--fit)"),
+    ("bed_height", "0.1", [], "column 'bed_height': not a calibration observable of case 'single-sphere'"),
+    ("terminal_velocity,bed_height_err", "0.1,0.01", [], "column 'bed_height_err': an uncertainty needs its column"),
+    ("terminal_velocity", "fast", [], "line 2, column 'terminal_velocity': 'fast' is not a number"),
+    ("terminal_velocity,terminal_velocity_err", "0.1,0", [], "must be a positive uncertainty"),
+    ("terminal_velocity", "0.1", ["--fit", "time.dt"], "--fit = 'time.dt': must be a traced constant of the case"),
+    ("terminal_velocity", "0.1", ["--fit", "fluid.mu,fluid.mu"], "names fluid.mu twice"),
+    ("terminal_velocity", "0.1", ["--init", "fluid.mu=-1"], "fluid.mu = -1.0: must be a finite number > 0"),
+    ("terminal_velocity", "0.1", ["--law", "beetstra"], "--law: applies to settling data"),
+])
+def test_case_fit_refuses_before_computing(tmp_path, capsys, monkeypatch, header, row, args, words):
+    data = tmp_path / "runs.csv"
+    data.write_text(f"{header}\n{row}\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(cc, "fit_problem", lambda *a, **k: pytest.fail("computing started"))
+    if "--fit" not in args:
+        args = ["--fit", "fluid.mu", *args]
+    code = calibrate_cli.main(["fit", "--case", "single-sphere", "--data", str(data), *args, "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and words in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "fit.json").exists()
