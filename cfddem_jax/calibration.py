@@ -654,6 +654,26 @@ def jacobian_function(prob: Problem, starts: int = 1) -> Callable:
     return built[starts]
 
 
+def value_function(prob: Problem, starts: int = 1) -> Callable:
+    """Jitted ``f(x) -> (series, diagnostics)`` for ``x`` (starts, fitted): the forward half of
+    :func:`jacobian_function`, no derivatives (for derivative-free optimizers driving the same
+    batched boxes). Built once per problem and ``starts``."""
+    import jax
+    import jax.numpy as jnp
+
+    built = prob.__dict__.setdefault("_values", {})
+    if starts in built:
+        return built[starts]
+    n_rows, replicas = len(prob.rows), prob.replicas
+
+    def f(x):
+        s, final = series(prob, _member_law(prob, jnp.repeat(x, n_rows * replicas, axis=0)), starts)
+        return s.reshape(starts, n_rows, replicas, -1), final.diagnostics
+
+    built[starts] = jax.jit(f)
+    return built[starts]
+
+
 def loss_function(prob: Problem, sigma=None) -> Callable:
     """``loss(x) -> (loss, (speeds, diagnostics))`` with x the fitted constants (their own units):
     sum_i w_i ((u_sim,i - u_i) / sigma_i)^2 / sum_i w_i, ``sigma`` (m/s) per row (default: the

@@ -7,7 +7,7 @@ density); the configuration ``cfg`` supplies only what is static (the grid, the 
 ``tests/test_observables.py`` checks each against the summary and its gradient against finite
 differences.
 
-Windows: ``final_fall_velocity`` and ``terminal_velocity`` are the last frame's (as in the summary);
+Windows: ``final_fall_velocity``, ``final_velocity_x`` and ``terminal_velocity`` are the last frame's (as in the summary);
 the cloud's keys use the first and last saved frames; the fluidized bed's are averages over the
 frames of the run's second half (t > t_end / 2), like ``fluidized_bed_summary``.
 """
@@ -53,6 +53,10 @@ def _late(cfg) -> np.ndarray:
 
 def final_fall_velocity(cfg, params, frames, final):
     return -jnp.mean(final.particles.velocity[:, 2])
+
+
+def final_velocity_x(cfg, params, frames, final):
+    return jnp.mean(final.particles.velocity[:, 0])
 
 
 def terminal_velocity(cfg, params, frames, final):
@@ -104,6 +108,7 @@ _BED = ("fluidized-bed",)
 OBSERVABLES: Dict[str, Observable] = {o.name: o for o in (
     Observable("final_fall_velocity", "m/s", "the particles' mean downward velocity at the last frame",
                final_fall_velocity),
+    Observable("final_velocity_x", "m/s", "the particles' mean x velocity at the last frame", final_velocity_x),
     Observable("terminal_velocity", "m/s", "the first particle's speed at the last frame", terminal_velocity,
                ("single-sphere",)),
     Observable("cloud_centre_height", "m", "the mean height of the particles at the last saved frame",

@@ -24,7 +24,7 @@ SHORT = {
 def test_every_observable_belongs_to_a_case_that_is_checked():
     named = {c for o in observables.OBSERVABLES.values() for c in (o.cases or ())}
     assert named - set(SHORT) == {"packed-bed-inlet"}  # the same function as packed-bed's, checked there
-    assert set(observables.for_case("single-sphere")) == {"final_fall_velocity", "terminal_velocity"}
+    assert set(observables.for_case("single-sphere")) == {"final_fall_velocity", "final_velocity_x", "terminal_velocity"}
     with pytest.raises(ValueError, match="'bed_height' is not a calibration observable of case 'single-sphere'"):
         observables.get("bed_height", "single-sphere")
 

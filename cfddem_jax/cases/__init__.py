@@ -106,6 +106,7 @@ def common_summary(cfg: Config, final, frames) -> dict:
         "fluid_steps": int(round(float(final.time) / cfg.time.dt)),
         "dem_substeps_per_fluid_step": cfg.coupling.substeps,
         "final_fall_velocity": float(-vel[:, 2].mean()) if len(vel) else 0.0,
+        "final_velocity_x": float(vel[:, 0].mean()) if len(vel) else 0.0,
         "max_fluid_speed": float(max(np.abs(np.asarray(u)).max() for u in final.fluid.u)),
         "eps_min": float(eps.min()),
         "eps_floor_hits": int(d.eps_clamped),

@@ -1,0 +1,193 @@
+"""Gradient-based calibration against derivative-free optimizers driving the same batched boxes.
+
+Problems (Richardson & Zaki's runs, calibrate/data): ``ab``, Di Felice's a and b on runs 16 and 4
+(8 rows); ``abcde``, all five constants on all five runs (20 rows). Every optimizer minimises the
+same chi^2 through the same settling boxes (``--spheres``, ``--replicas``; the boxes' standard errors
+of the first evaluation held, as the fit holds them), within the configuration's ranges:
+
+* ours: ``calibration.fit`` (projected Levenberg-Marquardt, 3 starts, one batched value + Jacobian
+  per iteration);
+* CMA-ES (the ``cma`` package; each generation's candidates one batched forward run);
+* Nelder-Mead (SciPy, one forward run per point, bounded).
+
+The target is chi^2 within 1 % of our optimum's. Printed per optimizer: the forward-simulation
+equivalents to reach it (a forward run of one member is 1; ours counts each batched value +
+Jacobian as (value + gradient time) / (value time) forwards per start, that ratio measured here at
+the fit's batch size), the batched calls and the wall time after compilation.
+
+    pip install cma
+    python benchmarks/calibration_derivative_free.py [--problems ab,abcde] [--out docs/calibration_derivative_free.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import numpy as np  # noqa: E402
+
+from cfddem_jax import calibration as cal  # noqa: E402
+from cfddem_jax import fitting  # noqa: E402
+from cfddem_jax.bench import machine  # noqa: E402
+
+DATA = os.path.join(os.path.dirname(__file__), "..", "calibrate", "data")
+PROBLEMS = {"ab": (("run16", "run4"), ("a", "b")),
+            "abcde": (("run16", "run4", "run5", "runC", "water_ballotini"), tuple("abcde"))}
+
+
+class Target(Exception):
+    pass
+
+
+def rows_of(names):
+    return tuple(r for n in names for r in cal.read_csv(os.path.join(DATA, f"richardson_zaki_1954_{n}.csv")))
+
+
+def timed(f, *args, repeats=3):
+    out = f(*args)
+    np.asarray(out[0])  # compiled and run once
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        np.asarray(f(*args)[0])
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def run(name, box, max_evaluations, log):
+    files, names = PROBLEMS[name]
+    rows = rows_of(files)
+    prob = cal.problem(rows, fit=names, box=box)
+    obs = cal.observations(rows)
+    x0 = np.array([prob.fixed[k] for k in names])
+    lower, upper, lo_open, hi_open = cal.bounds([f"drag.{k}" for k in names])
+    scale = fitting.scales(x0, lower, upper)
+    lo, hi = fitting.effective_bounds(lower, upper, lo_open, hi_open, scale)
+    out = {"problem": name, "rows": len(rows), "fitted": list(names)}
+
+    # Ours, with the loss after every iteration.
+    losses = []
+    t0 = time.perf_counter()
+    result = cal.fit(prob, starts=3, callback=lambda it, loss, values: losses.append(loss))
+    ours_s = time.perf_counter() - t0
+    total = float(obs.weights.sum())
+    target = 1.01 * result.chi2
+    losses.append(result.loss)
+    reached = next(k for k, loss in enumerate(losses) if loss * total <= target)
+    # The cost of one value + Jacobian against one forward, at the fit's batch (3 starts).
+    jac_s = timed(cal.jacobian_function(prob, 3), np.tile(x0, (3, 1)))
+    value3 = cal.value_function(prob, 3)
+    value_s = timed(value3, np.tile(x0, (3, 1)))
+    ratio = jac_s / value_s
+    out["ours"] = dict(chi2=result.chi2, params=result.params, evaluations=reached + 1,
+                       forward_equivalents=float((reached + 1) * 3 * ratio), gradient_ratio=ratio,
+                       wall_s=ours_s, converged=result.converged, reason=result.reason)
+    log(f"[{name}] ours: chi2 {result.chi2:.4f} after {reached + 1} batched evaluations x 3 starts, "
+        f"value+Jacobian / value = {ratio:.2f}: {out['ours']['forward_equivalents']:.0f} forward equivalents, "
+        f"{ours_s:.1f} s with compilation")
+
+    # The derivative-free side: the same boxes, forward only, chi^2 with the fit's sigma.
+    se0 = cal.row_statistics(np.asarray(value_function_one(prob)(x0[None])[0])[0])[1]
+    sigma = np.sqrt(obs.errors**2 + se0**2 + (cal.BOX_ERROR * obs.values) ** 2)
+    root_w = np.sqrt(obs.weights)
+
+    def chi2_batch(points, f):
+        s, diag = f(np.asarray(points, float))
+        s = np.asarray(s, float)
+        values = []
+        for k in range(len(points)):
+            means, _ = cal.row_statistics(s[k])
+            try:
+                cal.check_runs(prob, cal._slice(diag, k * prob.members, (k + 1) * prob.members))
+                r = root_w * (means - obs.values) / sigma
+                values.append(float(r @ r))
+            except Exception:
+                values.append(np.inf)
+        return values
+
+    import cma
+
+    popsize = 4 + int(3 * np.log(len(names)))
+    f_pop = cal.value_function(prob, popsize)
+    chi2_batch(np.tile(x0, (popsize, 1)), f_pop)  # compile outside the clock
+    es = cma.CMAEvolutionStrategy(list(x0 / scale), 0.2, {"bounds": [list(lo / scale), list(hi / scale)],
+                                                       "popsize": popsize, "verbose": -9, "seed": 1,
+                                                       "maxfevals": max_evaluations})
+    evaluations, calls, best, trace = 0, 0, np.inf, []
+    t0 = time.perf_counter()
+    while not es.stop() and best > target:
+        candidates = es.ask()
+        values = chi2_batch(np.array(candidates) * scale, f_pop)
+        es.tell(candidates, values)
+        calls += 1
+        for v in values:
+            evaluations += 1
+            best = min(best, v)
+            trace.append(best)
+            if best <= target:
+                break
+    out["cma_es"] = dict(chi2=best, reached=bool(best <= target), forward_equivalents=evaluations,
+                         batched_calls=calls, popsize=popsize, wall_s=time.perf_counter() - t0,
+                         params=dict(zip(names, (np.array(es.result.xbest) * scale).tolist())))
+    log(f"[{name}] CMA-ES: best chi2 {best:.4f} ({'reached' if best <= target else 'not reached'}) after "
+        f"{evaluations} forward runs in {calls} batched calls of {popsize}, {out['cma_es']['wall_s']:.1f} s")
+
+    from scipy.optimize import minimize
+
+    f_one = value_function_one(prob)
+    state = {"evaluations": 0, "best": np.inf}
+
+    def objective(z):
+        state["evaluations"] += 1
+        v = chi2_batch(np.asarray(z)[None] * scale, f_one)[0]
+        state["best"] = min(state["best"], v)
+        if state["best"] <= target:
+            raise Target
+        return v
+
+    t0 = time.perf_counter()
+    try:
+        minimize(objective, x0 / scale, method="Nelder-Mead", bounds=list(zip(lo / scale, hi / scale)),
+                 options={"maxfev": max_evaluations, "xatol": 1e-8, "fatol": 1e-8})
+    except Target:
+        pass
+    out["nelder_mead"] = dict(chi2=state["best"], reached=bool(state["best"] <= target),
+                              forward_equivalents=state["evaluations"], wall_s=time.perf_counter() - t0)
+    log(f"[{name}] Nelder-Mead: best chi2 {state['best']:.4f} ({'reached' if state['best'] <= target else 'not reached'})"
+        f" after {state['evaluations']} forward runs, {out['nelder_mead']['wall_s']:.1f} s")
+    for side in ("cma_es", "nelder_mead"):
+        out[side]["ratio_to_ours"] = out[side]["forward_equivalents"] / out["ours"]["forward_equivalents"]
+    return out
+
+
+def value_function_one(prob):
+    return cal.value_function(prob, 1)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--problems", default="ab,abcde")
+    p.add_argument("--spheres", type=int, default=8, help="spheres per box (default 8: the uniform box's speed "
+                   "does not depend on it, docs/calibration.md)")
+    p.add_argument("--replicas", type=int, default=1)
+    p.add_argument("--max-evaluations", type=int, default=3000, help="forward runs allowed each derivative-free "
+                   "optimizer")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    box = dataclasses.replace(cal.SettlingBox(), spheres=args.spheres, replicas=args.replicas)
+    results = [run(n, box, args.max_evaluations, print) for n in args.problems.split(",")]
+    out = dict(box=dict(spheres=box.spheres, replicas=box.replicas), results=results, **machine())
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(out, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
