@@ -216,7 +216,6 @@ def cmd_fit_case(args) -> int:
     """``fit --case``: traced constants of a case fitted to measured runs of it."""
     from cfddem_jax import case_calibration as cc
     from cfddem_jax.paths import check_output
-    from cfddem_jax.step import SimulationError
 
     for option, given in (("--law", args.law != "di_felice"), ("--spheres", args.spheres is not None),
                           ("--replicas", args.replicas is not None), ("--radius", args.radius is not None),
@@ -234,37 +233,59 @@ def cmd_fit_case(args) -> int:
     plot_path = check_output(args.plot, force=args.force, option="--plot") if args.plot else None
     runs = cc.read_runs(args.data, cc.case_config(args.case, precision=args.precision).name)
     prob = cc.problem(args.case, names, runs, init, args.precision)
+
+    def record(extra: dict) -> dict:
+        out = {**extra, "case": args.case, "fitted": list(names), "data": os.path.abspath(args.data)}
+        if "speeds" in out:  # the simulated values, each beside its measurement instead
+            out["observations"] = cc.observation_table(prob, out.pop("speeds"))
+            out["initial"] = out.pop("initial_speeds")
+            del out["speeds_err"]
+        return out
+
+    def plot(out, path):
+        from cfddem_jax.plot import calibration_runs
+
+        calibration_runs(out, path)
+
+    return _fit_and_write(args, lambda **kw: cc.fit_problem(prob, **kw), prob.start, names,
+                          f"fit {len(runs)} runs of {prob.name}", record, out_path, plot_path, plot)
+
+
+def _fit_and_write(args, run, start, names, label, record, out_path, plot_path, plot) -> int:
+    """Run ``run(iterations=, method=, starts=, lr=, callback=)`` with a progress bar, then write
+    ``record(result JSON)`` to ``out_path`` (and the figure ``plot(out, plot_path)``). Interrupted
+    (Ctrl-C), the best constants so far are written and the exit status is 130."""
+    from cfddem_jax.step import SimulationError
+
     bar = None
     if not args.quiet:
         from tqdm import tqdm
 
-        bar = tqdm(total=args.iterations, desc=f"fit {len(runs)} runs of {prob.name} (compiling)", unit="it",
+        bar = tqdm(total=args.iterations, desc=f"{label} (compiling the runs and their gradient)", unit="it",
                    file=sys.stderr)
-    best = {"loss": math.inf, "values": dict(prob.start), "iterations": 0}
+    best = {"loss": math.inf, "values": dict(start), "iterations": 0}
 
     def progress(it, loss, values):
         best["iterations"] = it
         if loss < best["loss"]:
             best.update(loss=loss, values=dict(values))
         if bar is not None:
-            bar.set_description(f"fit {len(runs)} runs of {prob.name}")
+            bar.set_description(label)
             bar.update(1)
             bar.set_postfix_str(f"loss {loss:.3e} " + " ".join(f"{k}={values[k]:.4g}" for k in names))
 
-    def record(extra: dict) -> dict:
-        return {**extra, "case": args.case, "fitted": list(names), "data": os.path.abspath(args.data)}
-
     try:
-        result = cc.fit_problem(prob, iterations=args.iterations, method=args.optimizer, starts=args.starts,
-                                lr=args.lr, callback=progress)
+        result = run(iterations=args.iterations, method=args.optimizer, starts=args.starts, lr=args.lr,
+                     callback=progress)
     except KeyboardInterrupt:
         if bar is not None:
             bar.close()
         if best["iterations"] == 0:
             print("cfddem-calibrate: interrupted before the first iteration; nothing written", file=sys.stderr)
             return 130
-        written = _write_result(record(dict(params=best["values"], loss=best["loss"], iterations=best["iterations"],
-                                            converged=False, reason="interrupted", interrupted=True)), out_path)
+        partial = record(dict(params=best["values"], loss=best["loss"], iterations=best["iterations"],
+                              converged=False, reason="interrupted", interrupted=True))
+        written = _write_result(partial, out_path)
         print(f"cfddem-calibrate: interrupted after {best['iterations']} iterations; the best constants so far "
               f"(loss {best['loss']:.3e}) are in {written}", file=sys.stderr)
         return 130
@@ -275,17 +296,13 @@ def cmd_fit_case(args) -> int:
         return 1
     if bar is not None:
         bar.close()
-    out = record({**result.to_json(), "observations": cc.observation_table(prob, result)})
-    del out["speeds"], out["initial_speeds"], out["speeds_err"]
-    out["initial"] = [float(v) for v in result.initial_speeds]
+    out = record(result.to_json())
     written = _write_result(out, out_path)
     if written != out_path:
         print(f"cfddem-calibrate: error: cannot write {out_path}; the result is in {written}", file=sys.stderr)
         return 1
     if plot_path:
-        from cfddem_jax.plot import calibration_runs
-
-        calibration_runs(out, plot_path)
+        plot(out, plot_path)
     _notes(out)
     print(f"cfddem-calibrate: wrote {written}", file=sys.stderr)
     keys = ("params", "params_std", "at_bound", "loss", "consistent", "iterations", "converged", "reason")
@@ -314,11 +331,8 @@ def _notes(out: dict) -> None:
 
 
 def cmd_fit(args) -> int:
-    if args.case is not None:
-        return cmd_fit_case(args)
     from cfddem_jax import calibration as cal
     from cfddem_jax.paths import check_output
-    from cfddem_jax.step import SimulationError
 
     if args.iterations < 1:
         return _fail(f"--iterations {args.iterations}: must be >= 1")
@@ -326,6 +340,8 @@ def cmd_fit(args) -> int:
         return _fail(f"--lr {args.lr:g}: must be positive")
     if args.starts < 1:
         return _fail(f"--starts {args.starts}: must be >= 1")
+    if args.case is not None:
+        return cmd_fit_case(args)
     init = _pairs(args.init, "--init")
     allowed = cal.law_constants(args.law)
     if args.fit is None and args.law != cal.DEFAULT_LAW:
@@ -341,63 +357,18 @@ def cmd_fit(args) -> int:
     box = _box(args)
     rows = cal.read_csv(args.data, _properties(args))
     prob = cal.problem(rows, fit=names, init=init, box=box, law=args.law)
-    bar = None
-    if not args.quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(total=args.iterations, desc="fit (compiling the loss and its gradient)", unit="it",
-                   file=sys.stderr)
-    best = {"loss": math.inf, "values": dict(prob.fixed), "iterations": 0}
-
-    def progress(it, loss, values):
-        best["iterations"] = it
-        if loss < best["loss"]:
-            best.update(loss=loss, values=dict(values))
-        if bar is not None:
-            bar.set_description("fit")
-            bar.update(1)
-            bar.set_postfix_str(f"loss {loss:.3e} " + " ".join(f"{k}={values[k]:.4g}" for k in names))
 
     def record(extra: dict) -> dict:
         return {**extra, "law": args.law, "fitted": list(names), "data": os.path.abspath(args.data),
                 "measured": [r.settling_velocity for r in rows], "voidage": [r.voidage for r in rows]}
 
-    try:
-        result = cal.fit(prob, iterations=args.iterations, method=args.optimizer, starts=args.starts, lr=args.lr,
-                         callback=progress)
-    except KeyboardInterrupt:
-        if bar is not None:
-            bar.close()
-        if best["iterations"] == 0:
-            print("cfddem-calibrate: interrupted before the first iteration; nothing written", file=sys.stderr)
-            return 130
-        partial = record(dict(params=best["values"], loss=best["loss"], iterations=best["iterations"],
-                              converged=False, reason="interrupted", interrupted=True))
-        written = _write_result(partial, out_path)
-        print(f"cfddem-calibrate: interrupted after {best['iterations']} iterations; the best constants so far "
-              f"(loss {best['loss']:.3e}) are in {written}", file=sys.stderr)
-        return 130
-    except SimulationError as err:
-        if bar is not None:
-            bar.close()
-        print(f"cfddem-calibrate: stopped: {err}", file=sys.stderr)
-        return 1
-    if bar is not None:
-        bar.close()
-    out = record(result.to_json())
-    written = _write_result(out, out_path)
-    if written != out_path:
-        print(f"cfddem-calibrate: error: cannot write {out_path}; the result is in {written}", file=sys.stderr)
-        return 1
-    if plot_path:
+    def plot(out, path):
         from cfddem_jax.plot import calibration_fit
 
-        calibration_fit(out, plot_path)
-    _notes(out)
-    print(f"cfddem-calibrate: wrote {written}", file=sys.stderr)
-    keys = ("params", "params_std", "at_bound", "loss", "consistent", "iterations", "converged", "reason")
-    print(json.dumps({k: out[k] for k in keys if k in out}))
-    return 0
+        calibration_fit(out, path)
+
+    return _fit_and_write(args, lambda **kw: cal.fit(prob, **kw), prob.fixed, names, "fit", record, out_path,
+                          plot_path, plot)
 
 
 def main(argv=None) -> int:

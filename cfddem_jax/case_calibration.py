@@ -327,10 +327,9 @@ def fit_problem(prob: CaseProblem, starts: int = 3, method: str = "lm", **option
                    [r.hi_open for r in ranges], starts=starts, method=method, **options)
 
 
-def observation_table(prob: CaseProblem, result: FitResult) -> List[dict]:
-    """Each measured value beside the fitted simulation's: run, key, measured, simulated, uncertainty."""
+def observation_table(prob: CaseProblem, simulated: Sequence[float]) -> List[dict]:
+    """Each measured value beside the simulation's (``simulated``: a fit's ``speeds``, in the order of
+    :meth:`CaseProblem.pairs`): run, key, its settings, measured, simulated, uncertainty."""
     obs = prob.observations()
     return [dict(run=i + 1, key=k, set=dict(prob.runs[i].sets), measured=float(m), simulated=float(s),
-                 uncertainty=float(e)) for (i, k), m, s, e in zip(prob.pairs(), obs.values, result.speeds, obs.errors)]
-
-
+                 uncertainty=float(e)) for (i, k), m, s, e in zip(prob.pairs(), obs.values, simulated, obs.errors)]
