@@ -13,7 +13,8 @@ of the first evaluation held, as the fit holds them), within the configuration's
 The target is chi^2 within 1 % of our optimum's. Printed per optimizer: the forward-simulation
 equivalents to reach it (a forward run of one member is 1; ours counts each batched value +
 Jacobian as (value + gradient time) / (value time) forwards per start, that ratio measured here at
-the fit's batch size), the batched calls and the wall time after compilation.
+the fit's batch size), the batched calls and the wall time after compilation (every side's programs
+compiled before its clock starts).
 
     pip install cma
     python benchmarks/calibration_derivative_free.py [--problems ab,abcde] [--out docs/calibration_derivative_free.json]
@@ -72,8 +73,11 @@ def run(name, box, max_evaluations, log):
     out = {"problem": name, "rows": len(rows), "fitted": list(names)}
 
     # Ours, with the loss after every iteration.
-    losses = []
     t0 = time.perf_counter()
+    cal.fit(prob, starts=3)
+    compile_and_fit_s = time.perf_counter() - t0
+    losses = []
+    t0 = time.perf_counter()  # again, the compiled program reused: the wall time the others are given
     result = cal.fit(prob, starts=3, callback=lambda it, loss, values: losses.append(loss))
     ours_s = time.perf_counter() - t0
     total = float(obs.weights.sum())
@@ -85,12 +89,18 @@ def run(name, box, max_evaluations, log):
     value3 = cal.value_function(prob, 3)
     value_s = timed(value3, np.tile(x0, (3, 1)))
     ratio = jac_s / value_s
+    # The wall time to the target: the share of the fit's evaluations it took.
     out["ours"] = dict(chi2=result.chi2, params=result.params, evaluations=reached + 1,
-                       forward_equivalents=float((reached + 1) * 3 * ratio), gradient_ratio=ratio,
-                       wall_s=ours_s, converged=result.converged, reason=result.reason)
-    log(f"[{name}] ours: chi2 {result.chi2:.4f} after {reached + 1} batched evaluations x 3 starts, "
-        f"value+Jacobian / value = {ratio:.2f}: {out['ours']['forward_equivalents']:.0f} forward equivalents, "
-        f"{ours_s:.1f} s with compilation")
+                       forward_equivalents=float((reached + 1) * 3 * ratio),
+                       forward_equivalents_one_start=float((reached + 1) * ratio), gradient_ratio=ratio,
+                       wall_s=ours_s * (reached + 1) / result.evaluations, fit_wall_s=ours_s,
+                       fit_evaluations=result.evaluations, fit_with_compilation_s=compile_and_fit_s,
+                       converged=result.converged, reason=result.reason)
+    log(f"[{name}] ours: chi2 {result.chi2:.4f}, target reached after {reached + 1} of {result.evaluations} batched "
+        f"evaluations x 3 starts, value+Jacobian / value = {ratio:.2f}: "
+        f"{out['ours']['forward_equivalents']:.0f} forward equivalents ({out['ours']['forward_equivalents_one_start']:.0f}"
+        f" for one start), {out['ours']['wall_s']:.1f} s ({ours_s:.1f} s to converge; {compile_and_fit_s:.1f} s "
+        "with compilation)")
 
     # The derivative-free side: the same boxes, forward only, chi^2 with the fit's sigma.
     se0 = cal.row_statistics(np.asarray(value_function_one(prob)(x0[None])[0])[0])[1]

@@ -29,6 +29,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from . import observables as obs_mod
+from .calibration import DataError
 from .config import Config, ConfigError, get as config_get, physical_range, with_updates
 from .fitting import Evaluation, FitResult, Observations, fit as run_fit
 from .params import leaves_with_keys, with_leaves
@@ -36,12 +37,8 @@ from .params import leaves_with_keys, with_leaves
 MODEL_ERROR = 1e-3  # relative uncertainty of an observation without a KEY_err column
 
 
-class RunsError(ValueError):
+class RunsError(DataError):
     """A malformed runs file: names the file, the line and the column."""
-
-    def __init__(self, path, line, column, message):
-        where = f"{path}, line {line}" if line else str(path)
-        super().__init__(f"{where}, column {column!r}: {message}" if column else f"{where}: {message}")
 
 
 @dataclass(frozen=True)

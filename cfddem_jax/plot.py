@@ -297,6 +297,11 @@ def save_png(fig, path, dpi=110) -> str:
     return path
 
 
+def _loss_history(ax, history):
+    ax.semilogy(np.arange(len(history)), history, "o-", ms=3)
+    ax.set(xlabel="accepted step", ylabel="loss (chi^2 / sum of weights)", title="Loss history")
+
+
 def calibration_fit(result: dict, path=None):
     """A calibration's loss per iteration, and measured versus fitted settling velocity.
 
@@ -307,8 +312,7 @@ def calibration_fit(result: dict, path=None):
 
     fig = Figure(figsize=(10, 4))
     ax1, ax2 = fig.subplots(1, 2)
-    ax1.semilogy(np.arange(len(result["history"])), result["history"], "o-", ms=3)
-    ax1.set(xlabel="accepted step", ylabel="loss (chi^2 / sum of weights)", title="Loss history")
+    _loss_history(ax1, result["history"])
     eps = np.asarray(result["voidage"])
     order = np.argsort(eps)
     ax2.plot(eps[order], np.asarray(result["measured"])[order], "o", label="data")
@@ -332,8 +336,7 @@ def calibration_runs(result: dict, path=None):
 
     fig = Figure(figsize=(10, 4))
     ax1, ax2 = fig.subplots(1, 2)
-    ax1.semilogy(np.arange(len(result["history"])), result["history"], "o-", ms=3)
-    ax1.set(xlabel="accepted step", ylabel="loss (chi^2 / sum of weights)", title="Loss history")
+    _loss_history(ax1, result["history"])
     for key in dict.fromkeys(o["key"] for o in result["observations"]):
         rows = [o for o in result["observations"] if o["key"] == key]
         measured = np.array([o["measured"] for o in rows])
