@@ -859,8 +859,10 @@ def balance_model(rows: Sequence[DataRow], fit: Sequence[str], fixed: Optional[D
 
     def model(x):
         u, jac = (np.asarray(v, float) for v in batched(jnp.asarray(x, dtype)))
-        failures = [None if np.all(np.isfinite(u[k])) and np.all(u[k] < 1e3) else
-                    FloatingPointError("no settling speed below 1000 m/s balances the weight at "
+        # A speed at either end of the bracket found no balance inside it.
+        inside = np.isfinite(u) & (u > 1.01e-12) & (u < 0.99e3)
+        failures = [None if np.all(inside[k]) else
+                    FloatingPointError("no settling speed between 1e-12 and 1000 m/s balances the weight at "
                                        + ", ".join(f"{n}={v:.6g}" for n, v in zip(fit, x[k])))
                     for k in range(u.shape[0])]
         return Evaluation(u, np.zeros_like(u), jac, failures)

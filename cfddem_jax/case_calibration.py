@@ -90,6 +90,8 @@ def read_runs(path, case: str) -> Tuple[Run, ...]:
         for c in measured + [c for c in columns if c.endswith("_err")] + (["weight"] if "weight" in row else []):
             if row[c] == "":
                 continue
+            if c.endswith("_err") and row[c[:-4]] == "":
+                raise RunsError(path, number, c, f"an uncertainty without its value (column {c[:-4]!r} is empty)")
             try:
                 v = float(row[c])
             except ValueError:
@@ -188,11 +190,6 @@ def problem(case: str, fit: Sequence[str], runs: Sequence[Run], init: Optional[D
     twice = sorted({k for k in fit if fit.count(k) > 1})
     if twice:
         raise ConfigError("--fit", ",".join(fit), f"names {', '.join(twice)} twice; name each constant once")
-    base = case_config(case, precision=precision)
-    allowed = traced_keys(base)
-    for key in fit:
-        if key not in allowed:
-            raise ConfigError("--fit", key, "must be a traced constant of the case: " + ", ".join(allowed))
     for key in init or {}:
         if key not in fit:
             raise ConfigError(f"--init {key}", init[key], "must be one of the fitted keys: " + ", ".join(fit))
@@ -206,7 +203,12 @@ def problem(case: str, fit: Sequence[str], runs: Sequence[Run], init: Optional[D
             configs.append(case_config(case, r.sets, precision))
         except ConfigError as err:
             raise ConfigError(f"run {number}: {err.key}", err.value, err.allowed) from None
-    start = {k: float(config_get(base, k)) for k in fit}
+    # The runs' own laws decide what can be fitted (set.contact.model=hertz has youngs_modulus, not stiffness).
+    allowed = traced_keys(configs[0])
+    for key in fit:
+        if key not in allowed:
+            raise ConfigError("--fit", key, "must be a traced constant of the runs: " + ", ".join(allowed))
+    start = {k: float(config_get(configs[0], k)) for k in fit}
     for k, v in (init or {}).items():
         physical_range(k).check(k, v)
         start[k] = float(v)
@@ -214,7 +216,13 @@ def problem(case: str, fit: Sequence[str], runs: Sequence[Run], init: Optional[D
         state, params = ensemble_of(configs)
     except ConfigError as err:
         why = err.allowed.replace("ensemble members", "runs").replace("members may", "runs may")
-        raise ConfigError(f"set.{err.key}", err.value, why + "; run such runs as separate fits") from None
+        differing = sorted({k for r in runs for k, v in r.sets if v != dict(runs[0].sets).get(k)})
+        if err.key in differing:
+            raise ConfigError(f"set.{err.key}", err.value, why + "; run such runs as separate fits") from None
+        columns = ", ".join(f"set.{k}" for k in differing) or "the runs' settings"
+        values = [dict(r.sets).get(differing[0]) for r in runs] if differing else ""
+        raise ConfigError(columns, values, f"these settings make {err.key} differ between runs ({err.value!r} in "
+                          f"one), and {err.key} {why}; run such runs as separate fits") from None
     keys = tuple(dict.fromkeys(k for r in runs for k, _ in r.measured))
     return CaseProblem(case, tuple(runs), fit, start, keys, configs, make_step(configs[0]), state, params)
 

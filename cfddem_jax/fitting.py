@@ -115,10 +115,11 @@ class FitResult:
 
 
 def scales(x0, lower, upper) -> np.ndarray:
-    """Each constant's scale: |x0|, else the width of a finite box, else 1."""
+    """Each constant's scale: |x0|, else the width of its bounds up to 1 (a constant that starts at
+    0 moves in units of at most 1 of its own)."""
     x0, lower, upper = (np.asarray(v, float) for v in (x0, lower, upper))
     width = np.where(np.isfinite(upper - lower), upper - lower, 1.0)
-    return np.where(np.abs(x0) > 0, np.abs(x0), np.where(width > 0, width, 1.0))
+    return np.where(np.abs(x0) > 0, np.abs(x0), np.where(width > 0, np.minimum(width, 1.0), 1.0))
 
 
 def effective_bounds(lower, upper, lower_open, upper_open, scale):
@@ -128,19 +129,24 @@ def effective_bounds(lower, upper, lower_open, upper_open, scale):
     return lower, upper
 
 
-def start_points(x0, starts: int, lower, upper, spread: float = 0.4):
+def start_points(x0, starts: int, lower, upper, spread: float = 0.4, scale=None):
     """``starts`` points inside the bounds: ``x0`` first, then ``x0`` moved by ``spread`` (relative:
-    x0 exp(+-spread) for a positive constant, x0 +- spread for another) in patterns of alternating
-    signs (k = 1: +-+-..., k = 2: -+-+..., k = 3: all +, k = 4: all -, then again at twice the spread),
-    so the first two cross the a-b valley on either side; each clipped into the bounds."""
+    x0 exp(+-spread) for a positive constant, x0 +- spread times its scale for another) in the
+    distinct patterns of signs (+-+-..., -+-+..., all +, all -; one constant: +, -), then again at
+    twice the spread, so the first two cross the a-b valley on either side; each clipped into the
+    bounds."""
     x0 = np.asarray(x0, float)
     p = x0.size
+    scale = np.ones(p) if scale is None else np.asarray(scale, float)
     alternating = np.array([(-1.0) ** j for j in range(p)])
-    patterns = [alternating, -alternating, np.ones(p), -np.ones(p)]
+    patterns = []
+    for pattern in (alternating, -alternating, np.ones(p), -np.ones(p)):
+        if not any(np.array_equal(pattern, q) for q in patterns):
+            patterns.append(pattern)
     points = [x0]
     for k in range(1, starts):
-        move = spread * (1 + (k - 1) // 4) * patterns[(k - 1) % 4]
-        points.append(np.where(x0 > 0, x0 * np.exp(move), x0 + move))
+        move = spread * (1 + (k - 1) // len(patterns)) * patterns[(k - 1) % len(patterns)]
+        points.append(np.where(x0 > 0, x0 * np.exp(move), x0 + move * scale))
     return np.clip(np.stack(points), lower, upper)
 
 
@@ -182,14 +188,31 @@ def is_optimal(predicted, largest, chi2, gtol, xtol, slack=1.0) -> bool:
     return predicted <= slack * gtol * max(chi2, 1e-300) and largest <= slack * xtol
 
 
-def uncertainty(jac, residuals, fitted, values, dof, scale=None, held=()):
+def uncertainty(jac, residuals, fitted, values, dof, scale=None, held=(), fixed=None):
     """``(params_std, singular_values, undetermined, covariance)`` from the weighted Jacobian ``jac``
     (rows, fitted; d r / dx in the constants' units) and the weighted residuals at the optimum.
     ``scale``: each constant's scale (default |value|, else 1), used to compare the columns;
-    ``held``: names on a bound (their standard deviation is the curvature's there, one-sided in
-    truth, and is not compared with their value)."""
+    ``held``: names on a bound (their standard deviation is not compared with their value);
+    ``fixed``: a mask of the constants the optimum holds on a bound. The others' covariance is
+    then the one with those held where they are (the constrained estimate); a held constant's own
+    variance is its curvature's alone, (J_j^T J_j)^-1, uncorrelated (one-sided in truth)."""
     if not len(fitted):
         return {}, [], [], np.zeros((0, 0))
+    fixed = np.zeros(len(fitted), bool) if fixed is None else np.asarray(fixed, bool)
+    if fixed.any():
+        free = np.flatnonzero(~fixed)
+        names = [fitted[j] for j in free]
+        std, singular, undetermined, sub = uncertainty(jac[:, free], residuals, names, values, dof,
+                                                       None if scale is None else np.asarray(scale)[free], held)
+        chi2 = float(residuals @ residuals)
+        factor = max(1.0, chi2 / dof) if dof > 0 else 1.0
+        cov = np.zeros((len(fitted), len(fitted)))
+        cov[np.ix_(free, free)] = sub
+        for j in np.flatnonzero(fixed):
+            curvature = float(jac[:, j] @ jac[:, j])
+            cov[j, j] = factor / curvature if curvature > 0 else math.inf
+        std = {n: (std[n] if n in std else float(math.sqrt(cov[j, j]))) for j, n in enumerate(fitted)}
+        return std, singular, undetermined, cov
     values_arr = np.array([values[n] for n in fitted], float)
     scale = np.where(np.abs(values_arr) > 0, np.abs(values_arr), 1.0) if scale is None else np.asarray(scale, float)
     scaled = jac * scale
@@ -278,12 +301,22 @@ def fit(model: Callable[[np.ndarray], Evaluation], observations: Observations, n
     def values_of(x):
         return {**fixed, **{n: float(v) for n, v in zip(names, x)}}
 
-    points = start_points(x0, starts, lo, hi, spread)
+    if not (np.all(np.isfinite(weight)) and np.all(weight >= 0) and total > 0 and math.isfinite(total)):
+        raise ValueError("observations: the weights must be finite, >= 0 and have a positive sum")
+    if not np.all(np.isfinite(data_err) & (data_err >= 0)):
+        raise ValueError("observations: every uncertainty must be a finite number >= 0")
+    points = start_points(x0, starts, lo, hi, spread, scale)
     means, se, jac, failures = run(points)
     if failures[0] is not None:
         raise failures[0]
     initial = [float(v) for v in means[0]]
     sigma = np.sqrt(data_err**2 + se[0] ** 2 + (model_error * measured) ** 2)
+    if not np.all(np.isfinite(sigma)):
+        raise ValueError("the model's standard errors at the starting constants are not finite")
+    zero = np.flatnonzero((sigma <= 0) & (weight > 0))
+    if zero.size:
+        raise ValueError(f"observation {zero[0] + 1} (measured {measured[zero[0]]:g}) has no uncertainty: give "
+                         "its standard uncertainty, or a model_error > 0 for a value that is not 0")
     root_w = np.sqrt(weight)
 
     def weighted(mean_row, jac_row):
@@ -296,6 +329,7 @@ def fit(model: Callable[[np.ndarray], Evaluation], observations: Observations, n
     else:
         x, at_best, history, it, converged, reason, log = _gradient_method(problem, points[0], means[0], se[0],
                                                                            jac[0], iterations, method, lr)
+    it = counter[0] - 1  # batched evaluations after the first
     best_means, best_se, best_jac = at_best
     r, jr = weighted(best_means, best_jac)
     chi2 = float(r @ r)
@@ -306,7 +340,7 @@ def fit(model: Callable[[np.ndarray], Evaluation], observations: Observations, n
     at_bound = {n: ("lower" if x[j] <= lo[j] + 1e-12 * scale[j] else "upper")
                 for j, n in enumerate(names) if held[j]}
     std, singular, undetermined, cov = uncertainty(jr, r, names, values, dof, np.maximum(np.abs(x), scale),
-                                                   held=set(at_bound))
+                                                   held=set(at_bound), fixed=held)
     d = np.sqrt(np.diag(cov))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(d, d)
@@ -342,7 +376,7 @@ class _Problem:
 
     def optimal_reason(self, predicted, largest):
         return (f"first-order optimum: the projected Gauss-Newton step would lower chi^2 by "
-                f"{max(predicted, 0.0):.2g} (relative: <= {self.gtol:g}) and move no constant by more than "
+                f"{max(predicted, 0.0) + 0.0:.2g} (relative: <= {self.gtol:g}) and move no constant by more than "
                 f"{largest:.2g} of its scale (<= {self.xtol:g})")
 
     def at(self, x):
@@ -420,7 +454,13 @@ def _levenberg_marquardt(pr: _Problem, points, means, se, jac, failures, iterati
                     reason[k] = ("no step lowers chi^2 and " + (pr.optimal_reason(predicted, largest) + " to 100x"
                                  if converged[k] else f"the optimality test fails (predicted gain {predicted:.3g}, "
                                  f"step {largest:.3g} of the scale): not at an optimum"))
-    best = int(np.argmin(cost))
+    for k in np.flatnonzero(~done):
+        # The iteration limit: the last accepted point may be an optimum all the same.
+        predicted, largest, _, _ = optimality(x[k], r[k], jr[k], pr.lower, pr.upper, pr.at(x[k]))
+        if is_optimal(predicted, largest, cost[k], pr.gtol, pr.xtol):
+            converged[k], reason[k] = True, pr.optimal_reason(predicted, largest)
+    # The best start; among equal chi^2 one that passed the test itself rather than joined another.
+    best = min(range(n_starts), key=lambda k: (cost[k], reason[k].startswith("joined")))
     log = [dict(start=pr.values(points[k]), params=pr.values(x[k]), loss=float(cost[k] / pr.total),
                 converged=bool(converged[k]), reason=reason[k]) for k in range(n_starts)]
     return x[best], at[best], histories[best], it, bool(converged[best]), reason[best], log
@@ -467,6 +507,8 @@ def _gradient_method(pr: _Problem, x, means, se, jac, iterations, method, lr):
         if it == iterations:
             break
         grad = gradient(r, jr)
+        held = active_set(x, grad, pr.lower, pr.upper, pr.at(x))
+        grad = np.where(held, 0.0, grad)  # a constant held on its bound takes no part in the step
         if method == "adam":
             updates, state = opt.update(grad, state, z)
             z = np.asarray(optax.apply_updates(z, updates))
@@ -484,12 +526,14 @@ def _gradient_method(pr: _Problem, x, means, se, jac, iterations, method, lr):
                 new_state = opt.update(grad, opt.init(z), z)[1]
                 down = -grad
             state = new_state
-            down = pr.cap(x, down * pr.scale) / pr.scale
+            down = np.where(held, 0.0, pr.cap(x, down * pr.scale) / pr.scale)
             t, moved = 1.0, None
             for _ in range(20):
                 trial = pr.project((z + t * down) * pr.scale)
+                # Armijo along the projected path; a projected step that points uphill is refused.
+                slope = min(float(grad @ (trial / pr.scale - z)), 0.0) * pr.total
                 result = evaluate(trial)
-                if result is not None and result[0] <= cost + 1e-4 * float(grad @ (trial / pr.scale - z)) * pr.total:
+                if result is not None and result[0] < cost and result[0] <= cost + 1e-4 * slope:
                     moved = (trial, result)
                     break
                 t *= 0.5

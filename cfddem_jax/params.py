@@ -49,6 +49,11 @@ def leaves_with_keys(params: Params):
 def with_leaves(params: Params, values) -> Params:
     """``params`` with the leaves of the configuration keys in ``values`` (``{"fluid.mu": x}``)
     replaced by the given arrays (traced or not; their shapes must fit the leaves')."""
+    known = [k for k, _ in leaves_with_keys(params)]
+    unknown = [k for k in values if k not in known]
+    if unknown:
+        raise KeyError(f"{unknown[0]}: not a traced constant of these params; they hold " + ", ".join(known))
+
     def pick(path, leaf):
         key = ".".join(p.name for p in path)
         return values[key] if key in values else leaf

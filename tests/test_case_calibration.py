@@ -38,8 +38,9 @@ def test_fit_recovers_the_viscosity_from_terminal_velocities(tmp_path, capsys):
     assert f"wrote {out}" in capsys.readouterr().err
     result = json.loads(out.read_text())
     mu, std = result["params"]["fluid.mu"], result["params_std"]["fluid.mu"]
-    assert mu == pytest.approx(0.02, rel=0.01) and abs(mu - 0.02) <= std < 0.002, (mu, std)
-    assert result["converged"] and result["reason"].startswith(("first-order optimum", "joined"))
+    # Measured: 5e-5 off with a standard deviation of 5e-3 (relative).
+    assert mu == pytest.approx(0.02, rel=1e-3) and abs(mu - 0.02) <= std < 0.02 * 0.01, (mu, std)
+    assert result["converged"] and result["reason"].startswith("first-order optimum")
     assert result["consistent"] and result["at_bound"] == {} and result["dof"] == 2
     assert result["bounds"]["fluid.mu"][0] == 0.0 and len(result["covariance"]) == 1
     assert [o["set"]["particles.rho"] for o in result["observations"]] == ["2000.0", "2500.0", "4000.0"]
@@ -55,10 +56,13 @@ def test_fit_recovers_the_viscosity_from_terminal_velocities(tmp_path, capsys):
     ("terminal_velocity,bed_height_err", "0.1,0.01", [], "column 'bed_height_err': an uncertainty needs its column"),
     ("terminal_velocity", "fast", [], "line 2, column 'terminal_velocity': 'fast' is not a number"),
     ("terminal_velocity,terminal_velocity_err", "0.1,0", [], "must be a positive uncertainty"),
-    ("terminal_velocity", "0.1", ["--fit", "time.dt"], "--fit = 'time.dt': must be a traced constant of the case"),
+    ("terminal_velocity", "0.1", ["--fit", "time.dt"], "--fit = 'time.dt': must be a traced constant of the runs"),
     ("terminal_velocity", "0.1", ["--fit", "fluid.mu,fluid.mu"], "names fluid.mu twice"),
     ("terminal_velocity", "0.1", ["--init", "fluid.mu=-1"], "fluid.mu = -1.0: must be a finite number > 0"),
     ("terminal_velocity", "0.1", ["--law", "beetstra"], "--law: applies to settling data"),
+    ("set.contact.model,set.coupling.substeps,terminal_velocity", "hertz,400,0.1", ["--fit", "contact.stiffness"],
+     "--fit = 'contact.stiffness': must be a traced constant of the runs: "),
+    ("terminal_velocity,terminal_velocity_err", ",0.01", [], "an uncertainty without its value"),
 ])
 def test_case_fit_refuses_before_computing(tmp_path, capsys, monkeypatch, header, row, args, words):
     data = tmp_path / "runs.csv"

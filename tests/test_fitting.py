@@ -88,9 +88,10 @@ def test_fit_reaches_the_trust_region_optimum(name):
     lo, hi = fitting.effective_bounds(lower, upper, lower_open, upper_open, scale)
     best, chi2 = reference(model, obs, x0, lo, hi)
     ours = np.array([result.params[n] for n in names])
-    assert result.converged and result.reason.startswith(("first-order optimum", "joined")), result.reason
-    assert np.all(np.abs(ours - best) <= 1e-3 * np.maximum(np.abs(best), scale)), (ours, best)
-    assert result.chi2 == pytest.approx(chi2, rel=1e-6)
+    assert result.converged and result.reason.startswith("first-order optimum"), result.reason
+    # Measured: within 3e-7 of each scale and 1e-11 in chi^2 on these seven problems.
+    assert np.all(np.abs(ours - best) <= 1e-5 * np.maximum(np.abs(best), scale)), (ours, best)
+    assert result.chi2 == pytest.approx(chi2, rel=1e-9)
     assert result.at_bound == on_bound
     for n in on_bound:
         assert result.params[n] == 0.0 and result.projected_gradient[n] == 0.0
@@ -119,25 +120,51 @@ def test_optimum_on_a_bound_reached_from_every_start():
     assert max(abs(x) for x in result.row_residuals) < 0.005
 
 
-def test_fit_takes_any_model_and_stops_on_an_upper_bound():
-    # fit(model) knows nothing of the simulator: y = x0 (1 - exp(-x1 t)) with x1 capped at 0.5
-    # below the data's 0.8; compared with SciPy on the same residuals.
-    t = np.linspace(0.5, 5.0, 8)
-    y = 2.0 * (1 - np.exp(-0.8 * t))
+T = np.linspace(0.5, 5.0, 8)
+Y = 2.0 * (1 - np.exp(-0.8 * T))
 
-    def model(x):
-        e = np.exp(-x[:, 1:2] * t)
-        means = x[:, :1] * (1 - e)
-        jac = np.stack([1 - e, x[:, :1] * t * e], axis=-1)
-        return fitting.Evaluation(means, np.zeros_like(means), jac, [None] * x.shape[0])
 
-    obs = fitting.Observations.of(y, np.full_like(y, 0.01))
-    result = fitting.fit(model, obs, ("amplitude", "rate"), [1.0, 0.2], [0.0, 0.0], [10.0, 0.5])
-    ref = least_squares(lambda x: (model(x[None]).means[0] - y) / 0.01, [1.0, 0.2], bounds=([0, 0], [10, 0.5]),
+def saturation(x):
+    """y = x0 (1 - exp(-x1 t)) and its Jacobian: a model that knows nothing of the simulator."""
+    e = np.exp(-x[:, 1:2] * T)
+    means = x[:, :1] * (1 - e)
+    jac = np.stack([1 - e, x[:, :1] * T * e], axis=-1)
+    return fitting.Evaluation(means, np.zeros_like(means), jac, [None] * x.shape[0])
+
+
+@pytest.mark.parametrize("method", fitting.METHODS)
+def test_fit_takes_any_model_and_stops_on_an_upper_bound(method):
+    # The rate capped at 0.5 below the data's 0.8: every method ends on the bound at SciPy's optimum.
+    obs = fitting.Observations.of(Y, np.full_like(Y, 0.01))
+    result = fitting.fit(saturation, obs, ("amplitude", "rate"), [1.0, 0.2], [0.0, 0.0], [10.0, 0.5], method=method,
+                         iterations=400)
+    ref = least_squares(lambda x: (saturation(x[None]).means[0] - Y) / 0.01, [1.0, 0.2], bounds=([0, 0], [10, 0.5]),
                         method="trf", ftol=1e-15, xtol=1e-15, gtol=1e-15)
+    assert result.converged and result.reason.startswith("first-order optimum"), result.reason
     assert result.at_bound == {"rate": "upper"} and result.params["rate"] == 0.5
-    assert result.params["amplitude"] == pytest.approx(ref.x[0], rel=1e-6) and result.converged
+    assert result.params["amplitude"] == pytest.approx(ref.x[0], rel=1e-5)
     assert result.bounds == {"amplitude": [0.0, 10.0], "rate": [0.0, 0.5]}
+    assert result.iterations == result.evaluations - 1
+    # With the rate held, the amplitude's variance is its own curvature's: 1 / sum((1 - e^-0.5t) / 0.01)^2.
+    expected = 0.01 / np.sqrt(np.sum((1 - np.exp(-0.5 * T)) ** 2))
+    assert result.params_std["amplitude"] == pytest.approx(expected * np.sqrt(max(1.0, result.chi2 / 6)), rel=1e-6)
+    assert result.covariance[0][1] == 0.0
+
+
+def test_observations_without_uncertainty_are_refused():
+    with pytest.raises(ValueError, match="observation 1 .* has no uncertainty"):
+        fitting.fit(saturation, fitting.Observations.of(Y), ("amplitude", "rate"), [1.0, 0.2], [0.0, 0.0], [10.0, 0.5])
+    with pytest.raises(ValueError, match="weights must be finite, >= 0 and have a positive sum"):
+        fitting.fit(saturation, fitting.Observations.of(Y, np.full_like(Y, 0.01), np.zeros_like(Y)),
+                    ("amplitude", "rate"), [1.0, 0.2])
+
+
+def test_start_points_are_distinct_and_inside_the_bounds():
+    one = fitting.start_points(np.array([2.0]), 5, [0.0], [10.0])
+    assert len({float(v) for v in one[:, 0]}) == 5 and one[1, 0] == pytest.approx(2.0 * np.exp(0.4))
+    # A constant that starts at 0 moves by the spread times its scale; clipped at its bounds.
+    two = fitting.start_points(np.array([0.0, 1.0]), 3, [-0.3, 0.0], [5.0, 10.0], scale=np.array([1.0, 1.0]))
+    assert two[1].tolist() == pytest.approx([0.4, np.exp(-0.4)]) and two[2, 0] == -0.3
 
 
 def test_a_fit_that_cannot_reach_an_optimum_says_so():

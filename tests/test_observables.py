@@ -53,8 +53,8 @@ def test_observables_equal_the_summary_and_their_gradients_finite_differences(ca
     up, _, _ = f(np.array([[x + h]]))
     down, _, _ = f(np.array([[x - h]]))
     fd = (np.asarray(up)[0, 0] - np.asarray(down)[0, 0]) / (2 * h)
-    for k, g, d in zip(keys, jac, fd):
-        assert g == pytest.approx(d, rel=1e-4, abs=1e-8 * max(abs(v) for v in values) / abs(x)), k
+    for k, v, g, d in zip(keys, values, jac, fd):
+        assert g == pytest.approx(d, rel=1e-4, abs=1e-8 * max(abs(v), 1e-12) / abs(x)), k
 
 
 def test_gradient_is_finite_at_zero_slip():
