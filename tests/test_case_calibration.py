@@ -75,3 +75,13 @@ def test_case_fit_refuses_before_computing(tmp_path, capsys, monkeypatch, header
     err = capsys.readouterr().err
     assert code == 2 and words in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "fit.json").exists()
+
+
+def test_a_setting_that_changes_a_shape_through_the_case_is_named(tmp_path):
+    # packed_bed.voidage is a case parameter: it changes the bed's solid fraction, a shape. The
+    # error names the runs file's column, not only the derived key.
+    data = tmp_path / "runs.csv"
+    data.write_text("set.packed_bed.voidage,superficial_velocity\n0.5,0.01\n0.55,0.01\n")
+    with pytest.raises(cc.ConfigError, match=r"set\.packed_bed\.voidage = \['0\.5', '0\.55'\]: these settings make "
+                       r"particles\.solid_fraction differ between runs"):
+        cc.problem("packed-bed", ("fluid.mu",), cc.read_runs(data, "packed-bed"))
