@@ -14,7 +14,8 @@ import sys
 
 
 def _parser():
-    p = argparse.ArgumentParser(prog="cfddem-calibrate", description="Fit drag constants to settling data by "
+    p = argparse.ArgumentParser(prog="cfddem-calibrate", description="Fit drag constants to settling data, or "
+                                "any traced constant of a case to measured runs of it (fit --case), by "
                                 "gradient-based least squares (Levenberg-Marquardt within the constants' ranges, "
                                 "by default) through the coupled CFD-DEM simulation.")
     sub = p.add_subparsers(dest="command")
