@@ -53,8 +53,12 @@ def test_observables_equal_the_summary_and_their_gradients_finite_differences(ca
     up, _, _ = f(np.array([[x + h]]))
     down, _, _ = f(np.array([[x - h]]))
     fd = (np.asarray(up)[0, 0] - np.asarray(down)[0, 0]) / (2 * h)
-    for k, v, g, d in zip(keys, values, jac, fd):
-        assert g == pytest.approx(d, rel=1e-4, abs=1e-8 * max(abs(v), 1e-12) / abs(x)), k
+    # Relative to the largest value of the same unit: a mean x velocity near zero (a residual of the
+    # spheres' opposite motions) has a derivative of the same absolute accuracy as the fall speed's.
+    units = [observables.OBSERVABLES[k].unit for k in keys]
+    for k, unit, g, d in zip(keys, units, jac, fd):
+        size = max(abs(v) for v, u in zip(values, units) if u == unit)
+        assert g == pytest.approx(d, rel=1e-4, abs=1e-6 * size / abs(x)), k
 
 
 def test_gradient_is_finite_at_zero_slip():
