@@ -22,15 +22,16 @@ Gauss-Newton step on the free constants (projected into the bounds) would lower 
 chi^2 alone never stops it: in the long a-b valley of the drag laws chi^2 barely changes per step
 while the constants are still far from their optimum. A start also stops when no damped step
 lowers chi^2 any more (converged only if the optimality test then holds to 100 x its tolerances:
-a minimum to round-off) or at the iteration limit (not converged).
+a minimum to round-off) or at the iteration limit (not converged, unless its last point passes the
+test).
 
 ``"lbfgs"`` and ``"adam"`` remain, on one start, both projected onto the bounds and stopped by the
 same optimality test.
 
 The report at the best start: ``at_bound`` (constants held on a bound), ``projected_gradient``
 (d chi^2 / dx with the components that push against an active bound removed), the covariance of x
-from the Gauss-Newton approximation (J^T W J)^-1 scaled by chi^2 / (n - p) where that exceeds 1,
-its correlation, ``params_std``, and the constants the data cannot determine (a share in a
+from the Gauss-Newton approximation (J^T W J)^-1 scaled by chi^2 / (n - p) where that exceeds 1
+(with the constants on a bound held there), its correlation, ``params_std``, and the constants the data cannot determine (a share in a
 direction of the column-scaled weighted Jacobian whose singular value is below 1e-3 of the
 largest, or a standard deviation as large as the constant's own scale).
 """
@@ -248,8 +249,8 @@ def fit(model: Callable[[np.ndarray], Evaluation], observations: Observations, n
     ``iterations`` batched evaluations after the first.
 
     ``method="lm"`` (default): projected Levenberg-Marquardt from ``starts`` points
-    (:func:`start_points`); every step capped at ``max_step`` of each constant's scale (its
-    starting magnitude, or the box's width); a start stops as the module docstring says, or when
+    (:func:`start_points`); every step capped at ``max_step`` of each constant's scale (the larger
+    of its magnitude and its start's, :func:`scales`); a start stops as the module docstring says, or when
     its chi^2 / sum w falls below ``atol``, or when it comes within 1e-2 of its scale of a start
     that has converged to a lower chi^2. ``"lbfgs"``: ``optax.scale_by_lbfgs`` directions with a
     projected backtracking line search; ``"adam"``: ``optax.adam`` with a learning rate decaying from
