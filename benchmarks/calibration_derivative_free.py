@@ -34,6 +34,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import numpy as np  # noqa: E402
 
 from cfddem_jax import calibration as cal  # noqa: E402
+from cfddem_jax._pytree import slice_members  # noqa: E402
 from cfddem_jax import fitting  # noqa: E402
 from cfddem_jax.bench import machine  # noqa: E402
 
@@ -114,7 +115,7 @@ def run(name, box, max_evaluations, log):
         for k in range(len(points)):
             means, _ = cal.row_statistics(s[k])
             try:
-                cal.check_runs(prob, cal._slice(diag, k * prob.members, (k + 1) * prob.members))
+                cal.check_runs(prob, slice_members(diag, k * prob.members, (k + 1) * prob.members))
                 r = root_w * (means - obs.values) / sigma
                 values.append(float(r @ r))
             except Exception:

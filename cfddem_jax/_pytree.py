@@ -24,3 +24,15 @@ def pytree_dataclass(cls=None, *, meta=()):
 
 def replace(obj, **changes):
     return dataclasses.replace(obj, **changes)
+
+
+def slice_members(tree, lo: int, hi: int):
+    """Members ``lo`` to ``hi`` of a batched pytree (a leading member axis on every leaf)."""
+    return jax.tree_util.tree_map(lambda x: x[lo:hi], tree)
+
+
+def tile_members(tree, times: int):
+    """A batched pytree with its members repeated ``times`` times along the member axis."""
+    import jax.numpy as jnp
+
+    return tree if times == 1 else jax.tree_util.tree_map(lambda x: jnp.concatenate([x] * times), tree)

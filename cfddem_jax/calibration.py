@@ -32,7 +32,8 @@ from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .fitting import METHODS, FitResult  # noqa: F401  (the calibration's public names)
+from ._pytree import slice_members, tile_members
+from .fitting import METHODS, FitResult, repeated  # noqa: F401  (METHODS, FitResult: the calibration's public names)
 from .config import (Config, ContactConfig, CouplingConfig, DomainConfig, DragConfig, FluidConfig, OutputConfig,
                      ParticlesConfig, TimeConfig, validate)
 
@@ -126,6 +127,21 @@ class SettlingBox:
 # data files
 
 
+def data_lines(path, error=DataError, encoding: str = "utf-8"):
+    """``[(line number, text), ...]`` of a CSV file's lines that are neither blank nor ``#`` comments;
+    an ``error(path, None, None, message)`` if it cannot be read or is not text."""
+    try:
+        with open(path, newline="", encoding=encoding) as f:
+            lines = [(k + 1, line) for k, line in enumerate(f) if line.strip() and not line.lstrip().startswith("#")]
+    except OSError as exc:
+        raise error(path, None, None, f"cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise error(path, None, None, "not a text file (a CSV file in UTF-8 was expected)") from None
+    if any("\0" in line for _, line in lines):
+        raise error(path, None, None, "not a text file (it holds NUL bytes; a CSV file was expected)")
+    return lines
+
+
 def read_csv(path, defaults: Optional[Dict[str, float]] = None, min_voidage: Optional[float] = None
              ) -> Tuple[DataRow, ...]:
     """Rows of a data file. Lines starting with ``#`` are comments; the header names the columns.
@@ -136,15 +152,7 @@ def read_csv(path, defaults: Optional[Dict[str, float]] = None, min_voidage: Opt
     """
     defaults = dict(defaults or {})
     min_voidage = SettlingBox().min_voidage if min_voidage is None else min_voidage
-    try:
-        with open(path, newline="", encoding="utf-8") as f:
-            lines = [(k + 1, line) for k, line in enumerate(f) if line.strip() and not line.lstrip().startswith("#")]
-    except OSError as exc:
-        raise DataError(path, None, None, f"cannot read: {exc.strerror}") from None
-    except UnicodeDecodeError:
-        raise DataError(path, None, None, "not a text file (a CSV file in UTF-8 was expected)") from None
-    if any("\0" in line for _, line in lines):
-        raise DataError(path, None, None, "not a text file (it holds NUL bytes; a CSV file was expected)")
+    lines = data_lines(path)
     if not lines:
         raise DataError(path, None, None, "no header row (and no data)")
     header_line, header = lines[0]
@@ -464,7 +472,7 @@ def check_constants(law: str, fit: Sequence[str] = (), init: Optional[Dict[str, 
     for name in fit:
         if name not in names:
             raise ConfigError("--fit", name, allowed)
-    twice = sorted({n for n in fit if list(fit).count(n) > 1})
+    twice = repeated(fit)
     if twice:
         raise ConfigError("--fit", ",".join(fit), f"names {', '.join(twice)} twice; name each constant once")
     for k, v in (init or {}).items():
@@ -568,19 +576,6 @@ def problem(rows: Sequence[DataRow], fit: Sequence[str] = ("a", "b"), init: Opti
                    params, law)
 
 
-def _slice(tree, lo, hi):
-    import jax
-
-    return jax.tree_util.tree_map(lambda x: x[lo:hi], tree)
-
-
-def _tiled(tree, times: int):
-    import jax
-    import jax.numpy as jnp
-
-    return tree if times == 1 else jax.tree_util.tree_map(lambda x: jnp.concatenate([x] * times), tree)
-
-
 def series(prob: Problem, law, starts: int = 1, callback=None):
     """Every member's speed series over the measurement window, (starts * members, frames) in m/s,
     and the final (batched) state, with the drag ``law`` (its leaves scalars, or one value per
@@ -593,8 +588,8 @@ def series(prob: Problem, law, starts: int = 1, callback=None):
 
     n = starts * prob.members
     batched_law = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,)), law)
-    state = _tiled(prob.state, starts)
-    params = dataclasses.replace(_tiled(prob.params, starts), drag=batched_law)
+    state = tile_members(prob.state, starts)
+    params = dataclasses.replace(tile_members(prob.params, starts), drag=batched_law)
     cfg = prob.scaled[0]
     final, frames = rollout(prob.step, state, params, n_steps=cfg.n_steps, save_every=cfg.save_every,
                             callback=callback)
@@ -768,7 +763,7 @@ def settling_model(prob: Problem, starts: int) -> Callable:
         s, jac = np.asarray(s, float), np.asarray(jac, float)
         failures = []
         for k in range(x.shape[0]):
-            one = _slice(diag, k * prob.members, (k + 1) * prob.members)
+            one = slice_members(diag, k * prob.members, (k + 1) * prob.members)
             try:
                 check_runs(prob, one)
                 failures.append(None)

@@ -29,9 +29,10 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from . import observables as obs_mod
-from .calibration import DataError
-from .config import Config, ConfigError, get as config_get, physical_range, with_updates
-from .fitting import Evaluation, FitResult, Observations, fit as run_fit
+from ._pytree import slice_members, tile_members
+from .calibration import DataError, bounds, data_lines
+from .config import Config, ConfigError, check_physical, get as config_get, with_updates
+from .fitting import Evaluation, FitResult, Observations, fit as run_fit, repeated
 from .params import leaves_with_keys, with_leaves
 
 MODEL_ERROR = 1e-3  # relative uncertainty of an observation without a KEY_err column
@@ -55,20 +56,13 @@ class Run:
 def read_runs(path, case: str) -> Tuple[Run, ...]:
     """The runs of ``path`` for case ``case`` (its name: which observables it has)."""
     known = obs_mod.for_case(case)
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as f:
-            lines = [(k + 1, line) for k, line in enumerate(f) if line.strip() and not line.lstrip().startswith("#")]
-    except OSError as exc:
-        raise RunsError(path, None, None, f"cannot read: {exc.strerror}") from None
-    except UnicodeDecodeError:
-        raise RunsError(path, None, None, "not a text file (a CSV file in UTF-8 was expected)") from None
+    lines = data_lines(path, RunsError, encoding="utf-8-sig")
     if not lines:
         raise RunsError(path, None, None, "no header row (and no runs)")
     header_line, header = lines[0]
     columns = [c.strip() for c in next(csv.reader([header]))]
-    if len(set(columns)) != len(columns):
-        twice = sorted({c for c in columns if columns.count(c) > 1})
-        raise RunsError(path, header_line, twice[0], "named twice in the header")
+    if repeated(columns):
+        raise RunsError(path, header_line, repeated(columns)[0], "named twice in the header")
     measured = [c for c in columns if not c.startswith("set.") and not c.endswith("_err") and c != "weight"]
     for c in measured:
         if c not in known:
@@ -187,7 +181,7 @@ def problem(case: str, fit: Sequence[str], runs: Sequence[Run], init: Optional[D
     fit = tuple(fit)
     if not fit:
         raise ConfigError("--fit", "", "name at least one traced constant")
-    twice = sorted({k for k in fit if fit.count(k) > 1})
+    twice = repeated(fit)
     if twice:
         raise ConfigError("--fit", ",".join(fit), f"names {', '.join(twice)} twice; name each constant once")
     for key in init or {}:
@@ -210,7 +204,7 @@ def problem(case: str, fit: Sequence[str], runs: Sequence[Run], init: Optional[D
             raise ConfigError("--fit", key, "must be a traced constant of the runs: " + ", ".join(allowed))
     start = {k: float(config_get(configs[0], k)) for k in fit}
     for k, v in (init or {}).items():
-        physical_range(k).check(k, v)
+        check_physical(k, v)
         start[k] = float(v)
     try:
         state, params = ensemble_of(configs)
@@ -225,13 +219,6 @@ def problem(case: str, fit: Sequence[str], runs: Sequence[Run], init: Optional[D
                           f"one), and {err.key} {why}; run such runs as separate fits") from None
     keys = tuple(dict.fromkeys(k for r in runs for k, _ in r.measured))
     return CaseProblem(case, tuple(runs), fit, start, keys, configs, make_step(configs[0]), state, params)
-
-
-def _tiled(tree, times: int):
-    import jax
-    import jax.numpy as jnp
-
-    return tree if times == 1 else jax.tree_util.tree_map(lambda x: jnp.concatenate([x] * times), tree)
 
 
 def observables_function(prob: CaseProblem, starts: int) -> Callable:
@@ -249,8 +236,8 @@ def observables_function(prob: CaseProblem, starts: int) -> Callable:
     cfg = prob.configs[0]
     n_runs = len(prob.runs)
     fns = [obs_mod.get(k, prob.name).fn for k in prob.keys]
-    state = _tiled(prob.state, starts)
-    base = _tiled(prob.params, starts)
+    state = tile_members(prob.state, starts)
+    base = tile_members(prob.params, starts)
     dtype = jax.tree_util.tree_leaves(prob.params)[0].dtype
 
     def member_values(x_members):
@@ -287,13 +274,11 @@ def case_model(prob: CaseProblem, starts: int) -> Callable:
     n_runs = len(prob.runs)
 
     def model(x):
-        import jax
-
         values, jac, final = f(np.asarray(x, float))
         values, jac = np.asarray(values, float), np.asarray(jac, float)
         failures = []
         for k in range(x.shape[0]):
-            one = jax.tree_util.tree_map(lambda a: a[k * n_runs:(k + 1) * n_runs], final)
+            one = slice_members(final, k * n_runs, (k + 1) * n_runs)
             try:
                 check(one)
                 failures.append(None)
@@ -325,11 +310,9 @@ def calibrate(case: str, fit: Sequence[str], runs, init: Optional[Dict[str, floa
 
 def fit_problem(prob: CaseProblem, starts: int = 3, method: str = "lm", **options) -> FitResult:
     """:func:`calibrate` on a problem already set up (:func:`problem`)."""
-    ranges = [physical_range(k) for k in prob.fit]
     starts = starts if method == "lm" else 1
     return run_fit(case_model(prob, starts), prob.observations(), prob.fit, [prob.start[k] for k in prob.fit],
-                   [r.lo for r in ranges], [r.hi for r in ranges], [r.lo_open for r in ranges],
-                   [r.hi_open for r in ranges], starts=starts, method=method, **options)
+                   *bounds(prob.fit), starts=starts, method=method, **options)
 
 
 def observation_table(prob: CaseProblem, simulated: Sequence[float]) -> List[dict]:

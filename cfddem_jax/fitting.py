@@ -115,6 +115,12 @@ class FitResult:
         return dataclasses.asdict(self)
 
 
+def repeated(names: Sequence[str]) -> List[str]:
+    """The names that occur more than once in ``names``, sorted."""
+    names = list(names)
+    return sorted({n for n in names if names.count(n) > 1})
+
+
 def scales(x0, lower, upper) -> np.ndarray:
     """Each constant's scale: |x0|, else the width of its bounds up to 1 (a constant that starts at
     0 moves in units of at most 1 of its own)."""
@@ -267,9 +273,8 @@ def fit(model: Callable[[np.ndarray], Evaluation], observations: Observations, n
     names = list(names)
     if not names:
         raise ValueError("nothing to fit: no constant is named")
-    if len(set(names)) != len(names):
-        twice = sorted({n for n in names if names.count(n) > 1})
-        raise ValueError(f"fit = {','.join(names)}: {', '.join(twice)} named twice")
+    if repeated(names):
+        raise ValueError(f"fit = {','.join(names)}: {', '.join(repeated(names))} named twice")
     p = len(names)
     x0 = np.asarray(x0, float).reshape(p)
     full = lambda v, default: np.full(p, default, float) if v is None else np.asarray(v, float).reshape(p)  # noqa: E731

@@ -297,9 +297,23 @@ def save_png(fig, path, dpi=110) -> str:
     return path
 
 
-def _loss_history(ax, history):
-    ax.semilogy(np.arange(len(history)), history, "o-", ms=3)
-    ax.set(xlabel="accepted step", ylabel="loss (chi^2 / sum of weights)", title="Loss history")
+def _calibration_figure(result: dict, path, draw, xlabel: str, ylabel: str):
+    """The loss per accepted step beside ``draw(ax)``'s data against the fit, titled with the
+    fitted constants; returns the figure, or writes it to ``path`` (PNG)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4))
+    ax1, ax2 = fig.subplots(1, 2)
+    ax1.semilogy(np.arange(len(result["history"])), result["history"], "o-", ms=3)
+    ax1.set(xlabel="accepted step", ylabel="loss (chi^2 / sum of weights)", title="Loss history")
+    draw(ax2)
+    fitted = ", ".join(f"{k} = {result['params'][k]:.4g}" for k in result.get("fitted", []))
+    ax2.set(xlabel=xlabel, ylabel=ylabel, title=fitted)
+    ax2.legend()
+    fig.tight_layout()
+    if path is None:
+        return fig
+    return save_png(fig, path)
 
 
 def calibration_fit(result: dict, path=None):
@@ -308,22 +322,14 @@ def calibration_fit(result: dict, path=None):
     ``result``: the JSON object ``cfddem-calibrate fit`` writes (or ``FitResult.to_json()`` plus
     ``voidage``, ``measured`` and ``fitted``). Returns the figure, or writes it to ``path`` (PNG).
     """
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(10, 4))
-    ax1, ax2 = fig.subplots(1, 2)
-    _loss_history(ax1, result["history"])
     eps = np.asarray(result["voidage"])
     order = np.argsort(eps)
-    ax2.plot(eps[order], np.asarray(result["measured"])[order], "o", label="data")
-    ax2.plot(eps[order], np.asarray(result["speeds"])[order], "x-", label="simulated, fitted constants")
-    fitted = ", ".join(f"{k} = {result['params'][k]:.4g}" for k in result.get("fitted", []))
-    ax2.set(xlabel="voidage", ylabel="settling velocity (m/s)", title=fitted)
-    ax2.legend()
-    fig.tight_layout()
-    if path is None:
-        return fig
-    return save_png(fig, path)
+
+    def draw(ax):
+        ax.plot(eps[order], np.asarray(result["measured"])[order], "o", label="data")
+        ax.plot(eps[order], np.asarray(result["speeds"])[order], "x-", label="simulated, fitted constants")
+
+    return _calibration_figure(result, path, draw, "voidage", "settling velocity (m/s)")
 
 
 def calibration_runs(result: dict, path=None):
@@ -332,21 +338,11 @@ def calibration_runs(result: dict, path=None):
     ``result``: the JSON ``cfddem-calibrate fit --case`` writes (``history``, ``observations``,
     ``params``, ``fitted``). Returns the figure, or writes it to ``path`` (PNG).
     """
-    from matplotlib.figure import Figure
+    def draw(ax):
+        for key in dict.fromkeys(o["key"] for o in result["observations"]):
+            rows = [o for o in result["observations"] if o["key"] == key]
+            ax.errorbar([o["measured"] for o in rows], [o["simulated"] / o["measured"] - 1 for o in rows],
+                        yerr=[o["uncertainty"] / abs(o["measured"]) for o in rows], fmt="o", label=key)
+        ax.axhline(0.0, color="0.5", lw=0.8)
 
-    fig = Figure(figsize=(10, 4))
-    ax1, ax2 = fig.subplots(1, 2)
-    _loss_history(ax1, result["history"])
-    for key in dict.fromkeys(o["key"] for o in result["observations"]):
-        rows = [o for o in result["observations"] if o["key"] == key]
-        measured = np.array([o["measured"] for o in rows])
-        ax2.errorbar(measured, [o["simulated"] / o["measured"] - 1 for o in rows],
-                     yerr=[o["uncertainty"] / abs(o["measured"]) for o in rows], fmt="o", label=key)
-    ax2.axhline(0.0, color="0.5", lw=0.8)
-    fitted = ", ".join(f"{k} = {result['params'][k]:.4g}" for k in result.get("fitted", []))
-    ax2.set(xlabel="measured value", ylabel="simulated / measured - 1", title=fitted)
-    ax2.legend()
-    fig.tight_layout()
-    if path is None:
-        return fig
-    return save_png(fig, path)
+    return _calibration_figure(result, path, draw, "measured value", "simulated / measured - 1")
