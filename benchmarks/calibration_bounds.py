@@ -21,9 +21,9 @@ import numpy as np
 from scipy.optimize import brentq, least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from cfddem_jax import calibration as cal  # noqa: E402
 from cfddem_jax import fitting  # noqa: E402
-from cfddem_jax.bench import machine  # noqa: E402
+from cfddem_jax import calibration as cal  # noqa: E402
+from cfddem_jax.lab.bench import machine  # noqa: E402
 
 
 def garside_al_dibouni(radius, rho_p, rho_f, mu, voidages=(0.6, 0.7, 0.8, 0.9), err=0.02):

@@ -33,10 +33,10 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import numpy as np  # noqa: E402
 
+from cfddem_jax import fitting  # noqa: E402
 from cfddem_jax import calibration as cal  # noqa: E402
 from cfddem_jax._pytree import slice_members  # noqa: E402
-from cfddem_jax import fitting  # noqa: E402
-from cfddem_jax.bench import machine  # noqa: E402
+from cfddem_jax.lab.bench import machine  # noqa: E402
 
 DATA = os.path.join(os.path.dirname(__file__), "..", "calibrate", "data")
 PROBLEMS = {"ab": (("run16", "run4"), ("a", "b")),

@@ -17,7 +17,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from cfddem_jax import calibration as cal  # noqa: E402
-from cfddem_jax.bench import machine, value_and_grad_times  # noqa: E402
+from cfddem_jax.lab.bench import machine, value_and_grad_times  # noqa: E402
 
 
 def main():

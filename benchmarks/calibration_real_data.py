@@ -27,10 +27,11 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from cfddem_jax import calibration as cal  # noqa: E402
 from cfddem_jax import exchange  # noqa: E402
+from cfddem_jax import calibration as cal  # noqa: E402
+from cfddem_jax.correlations import garside_al_dibouni_n  # noqa: E402
 from cfddem_jax.drag import DiFelice  # noqa: E402
-from cfddem_jax.validation import fit_exponent, garside_al_dibouni_n  # noqa: E402
+from cfddem_jax.lab.validation import fit_exponent  # noqa: E402
 
 DATA = os.path.join(os.path.dirname(__file__), "..", "calibrate", "data")
 FIT = ("richardson_zaki_1954_run16.csv", "richardson_zaki_1954_run4.csv")

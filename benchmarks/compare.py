@@ -91,7 +91,7 @@ def scaling_plot(points, path):
 
 
 def main():
-    from cfddem_jax.bench import peers_file
+    from cfddem_jax.lab.bench import peers_file
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--peers", default=peers_file(), help="the peers' scripts (default: $CFDDEM_PEERS or "

@@ -35,7 +35,7 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import cfddem_jax as cd  # noqa: E402
-from cfddem_jax.bench import machine  # noqa: E402
+from cfddem_jax.lab.bench import machine  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCRIPT = os.path.join(HERE, "peers", "liggghts", "in.contact")

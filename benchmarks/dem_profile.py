@@ -21,8 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfddem_jax import bench, dem
-from cfddem_jax.setup import init, make_step
+from cfddem_jax import dem
+from cfddem_jax.lab import bench
+from cfddem_jax.simulation import init, make_step
 from cfddem_jax.step import advance_chunk, with_mass
 
 

@@ -2,7 +2,7 @@
 
 Runs OpenFOAM's DPMFoam tutorial "Goldschmidt" (24,750 spheres d = 2.5 mm, rho 2526, air rho 1.2,
 mu 1.2e-5, inlet 1.875 m/s, 15 x 150 x 450 mm on 2 x 30 x 90 cells, dt 2e-5 s, ErgunWenYu drag) and
-``cfddem_jax.bench.goldschmidt_config`` (the same spheres at the same centres, Gidaspow drag, the
+``cfddem_jax.lab.bench.goldschmidt_config`` (the same spheres at the same centres, Gidaspow drag, the
 same grid and step) for ``--time`` simulated seconds and compares, at the same times:
 
 * the mean vertical particle velocity (all spheres are equal, so mass-weighted = plain mean);
@@ -53,7 +53,7 @@ came from ``--merge goldschmidt_peer.json --skip-peer --variants '' --air-at 0.0
 ``--air-variants`` DPMFoam, DPMFoam-cells-5x25x75, DPMFoam-U-cell, ours-configured, ours-central,
 ours-centroid, ours-centroid+central and ours-cells-5x25x75 (DPMFoam about 5 minutes each here).
 
-The JSON's ``runs`` feed ``cfddem validate --peer FILE`` (``cfddem_jax.peer``), which adds the
+The JSON's ``runs`` feed ``cfddem validate --peer FILE`` (``cfddem_jax.lab.peer``), which adds the
 comparison to the validation report without rerunning it.
 
 Install the peer (Debian 12, OpenFOAM v1912): ``apt-get install -y openfoam openfoam-examples``.
@@ -444,7 +444,8 @@ def run_ours(t_end, every, write_every, variant):
     import jax
 
     import cfddem_jax as cd
-    from cfddem_jax import bench, exchange
+    from cfddem_jax import exchange
+    from cfddem_jax.lab import bench
 
     parts = variant.split("+")  # "perturbed-1+substeps-24": both changes in one run
     perturbed = next((x for x in parts if x.startswith("perturbed-")), None)
@@ -553,7 +554,7 @@ def run_ours(t_end, every, write_every, variant):
 
 
 def report(result):
-    from cfddem_jax.peer import table
+    from cfddem_jax.lab.peer import table
 
     runs = result["runs"]
     t_end = result["time"]
@@ -641,7 +642,7 @@ def main(argv=None):
         result = _read_json(a.from_json, "--from-json")
         report(result)
         if a.plot:
-            from cfddem_jax.peer import plot
+            from cfddem_jax.lab.peer import plot
             plot(result, a.plot)
         return
     _refuse_existing([a.out, a.plot], a.force)
@@ -733,7 +734,7 @@ def main(argv=None):
     os.replace(tmp, a.out)
     report(result)
     if a.plot:
-        from cfddem_jax.peer import plot
+        from cfddem_jax.lab.peer import plot
         plot(result, a.plot)
     print(f"wrote {a.out}")
 

@@ -25,7 +25,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import numpy as np  # noqa: E402
 
 from cfddem_jax import case_calibration as cc  # noqa: E402
-from cfddem_jax.bench import machine  # noqa: E402
+from cfddem_jax.lab.bench import machine  # noqa: E402
 
 KEYS = ("bed_height", "pressure_drop")
 CONSTANT = "domain.inlet_velocity"

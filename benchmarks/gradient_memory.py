@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 import cfddem_jax as cd
-from cfddem_jax import bench
+from cfddem_jax.lab import bench
 
 
 def main():

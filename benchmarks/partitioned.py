@@ -37,7 +37,8 @@ PROBLEMS = ("small-cloud", "hindered-settling", "goldschmidt")
 
 
 def config(problem, goldschmidt_time):
-    from cfddem_jax import bench, cases
+    from cfddem_jax import cases
+    from cfddem_jax.lab import bench
 
     if problem == "goldschmidt":
         return bench.goldschmidt_config(t_end=goldschmidt_time)

@@ -31,10 +31,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cfddem_jax import bench, fluid, multigrid
+from cfddem_jax import fluid, multigrid
 from cfddem_jax.config import (Config, CouplingConfig, DomainConfig, OutputConfig, ParticlesConfig, TimeConfig,
                                validate, with_updates)
-from cfddem_jax.setup import init, layout, make_step
+from cfddem_jax.lab import bench
+from cfddem_jax.simulation import init, layout, make_step
 from cfddem_jax.step import advance_chunk
 
 TOL = 1e-6

@@ -19,7 +19,7 @@ from .config import Config, ConfigError, validate, with_updates  # noqa: E402
 from .dem import HertzContact, LinearContact  # noqa: E402
 from .drag import Beetstra, DiFelice, Gidaspow, KochHill, Rong, SchillerNaumann, Stokes  # noqa: E402
 from .params import Params  # noqa: E402
-from .setup import ensemble, init, make_step, params_of, static_of, with_params  # noqa: E402
+from .simulation import ensemble, init, make_step, params_of, static_of, with_params  # noqa: E402
 from .step import Frame, SimulationError, State, Static, Step, check, rollout  # noqa: E402
 
 __version__ = "0.1.0"

@@ -32,15 +32,25 @@ from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from . import drag, fitting
 from ._pytree import slice_members, tile_members
-from .fitting import METHODS, FitResult, repeated  # noqa: F401  (METHODS, FitResult: the calibration's public names)
-from .config import (Config, ContactConfig, CouplingConfig, DomainConfig, DragConfig, FluidConfig, OutputConfig,
-                     ParticlesConfig, TimeConfig, validate)
+from .config import (RELAXED_MAX_SOLID_FRACTION, Config, ConfigError, ContactConfig, CouplingConfig, DomainConfig,
+                     DragConfig, FluidConfig, OutputConfig, ParticlesConfig, TimeConfig, check_physical, contact_time,
+                     get, physical_range, validate)
+from .correlations import GRAVITY
+from .drag import sphere_volume
+from .exchange import drag_along_slip, settling_velocity
+from .fitting import Evaluation, Observations, repeated
+from .fitting import METHODS, FitResult  # noqa: F401  (the calibration's public names)
+from .fluid import face_voidage
+from .packing import periodic_cube
+from .paths import write_text
+from .simulation import dtype_of, init as init_state, static_of, terminal_velocity
+from .step import SimulationError, Step, check, rollout, stack_states
 
 CONSTANTS = ("a", "b", "c", "d", "e")  # the default law's (Di Felice); any law's: law_constants
 DEFAULT_LAW = "di_felice"
 PROPERTIES = ("radius", "rho_p", "rho_f", "mu")  # m, kg/m^3, kg/m^3, Pa s
-GRAVITY = 9.81
 FLUID_STEP_MARGIN = 0.5
 # The box's numerical error, relative: the largest of the convergence study (0.09 %, docs/calibration.md),
 # rounded up. Part of every row's uncertainty, so exact data fit by a near-exact box keep a finite chi^2.
@@ -102,8 +112,6 @@ class SettlingBox:
     cg_tol: float = 1e-12  # tight: finite-difference checks of the gradient need a converged pressure
 
     def __post_init__(self):
-        from .config import ConfigError
-
         for name, low in (("spheres", 2), ("cells", 2), ("steps", 2), ("substeps", 1), ("save_every", 1),
                           ("replicas", 1)):
             value = getattr(self, name)
@@ -118,8 +126,6 @@ class SettlingBox:
     @property
     def min_voidage(self) -> float:
         # The spheres start as a random packing (packing.relaxed_random), possible up to 0.6 solid.
-        from .config import RELAXED_MAX_SOLID_FRACTION
-
         return 1.0 - RELAXED_MAX_SOLID_FRACTION
 
 
@@ -214,8 +220,6 @@ def write_csv(path, rows: Sequence[DataRow], comments: Iterable[str] = ()) -> No
     or a temporary one behind)."""
     import io
 
-    from .paths import write_text
-
     buffer = io.StringIO()
     for c in comments:
         buffer.write(f"# {c}\n")
@@ -237,8 +241,6 @@ def write_csv(path, rows: Sequence[DataRow], comments: Iterable[str] = ()) -> No
 
 def _reference_velocity(row: DataRow) -> float:
     """Single-sphere terminal velocity with the default constants (m/s): sets the time scale only."""
-    from .setup import terminal_velocity
-
     probe = Config(name="probe", fluid=FluidConfig(rho=row.rho_f, mu=row.mu),
                    particles=ParticlesConfig(count=1, radius=row.radius, rho=row.rho_p))
     return terminal_velocity(probe)
@@ -253,9 +255,6 @@ def fluid_step_limit(row: DataRow, drag: DragConfig = DragConfig()) -> float:
     relaxation time at the uniform-suspension balance. Heavy suspensions (phi > 2) grow the
     disturbance once dt is long enough; the limit keeps the factor in [-0, 1): dt <= tau ln(phi / (phi - 1)).
     """
-    from .drag import sphere_volume
-    from .exchange import drag_along_slip, settling_velocity
-
     law = make_law(drag.law, {k: getattr(drag, k) for k in law_constants(drag.law, allow_none=True)})
     eps = row.voidage
     slip = settling_velocity(law, row.radius, row.rho_p, row.rho_f, row.mu, GRAVITY, eps) / eps
@@ -283,10 +282,6 @@ def row_config(row: DataRow, drag: DragConfig = DragConfig(), box: SettlingBox =
                steps: Optional[int] = None, seed: Optional[int] = None) -> Config:
     """The validated periodic settling box of one data row (independent of the constants fitted):
     ``steps`` fluid steps (default :func:`row_steps`), the packing of ``seed`` (default ``box.seed``)."""
-    from .config import contact_time
-    from .drag import sphere_volume
-    from .packing import periodic_cube
-
     steps = row_steps(row, box) if steps is None else steps
     seed = box.seed if seed is None else seed
     side = (box.spheres * sphere_volume(row.radius) / (1.0 - row.voidage)) ** (1.0 / 3.0)  # exact voidage
@@ -355,8 +350,6 @@ def dimensionless(cfg: Config):
                                        ("particles.radius_range", cfg.particles.radius_range),
                                        ("contact.skin", cfg.contact.skin)) if value]
     if unscaled or len(set(cfg.domain.size)) != 1:
-        from .config import ConfigError, get
-
         key = unscaled[0] if unscaled else "domain.size"
         raise ConfigError(key, get(cfg, key), "not scaled by calibration.dimensionless, which takes the "
                           "calibration's periodic cube of equal spheres with linear contacts")
@@ -389,9 +382,6 @@ def speed_series(lay, radius, frames, box_volume=1.0):
     """
     import jax
     import jax.numpy as jnp
-
-    from .drag import sphere_volume
-    from .fluid import face_voidage
 
     volume = sphere_volume(radius)
     v_p = jnp.sum(volume * frames.velocity[:, :, 2], axis=1) / jnp.sum(volume)
@@ -449,9 +439,6 @@ def row_statistics(series) -> Tuple[np.ndarray, np.ndarray]:
 def law_constants(law: str = DEFAULT_LAW, allow_none: bool = False) -> Tuple[str, ...]:
     """The constants of drag law ``law`` (``drag.*`` keys without the prefix); a ConfigError naming
     ``--law`` for an unknown law, or for one without constants unless ``allow_none``."""
-    from . import drag
-    from .config import ConfigError
-
     if law not in drag.LAWS:
         raise ConfigError("--law", law, "must be one of " + ", ".join(drag.LAWS))
     names = drag.constants(law)
@@ -465,8 +452,6 @@ def check_constants(law: str, fit: Sequence[str] = (), init: Optional[Dict[str, 
     """The constants of ``law`` after checking that ``fit`` and ``init`` name only them, each once
     (a ConfigError naming ``--fit`` or ``--init NAME`` and the allowed constants), and that every
     ``init`` value is within its ``drag.*`` range."""
-    from .config import ConfigError, check_physical
-
     names = law_constants(law)
     allowed = f"must be among {', '.join(names)} (the constants of drag law {law})"
     for name in fit:
@@ -486,8 +471,6 @@ def make_law(law: str, values: Dict[str, float], dtype=None):
     """The drag law ``law`` at constants ``values`` (arrays of ``dtype`` if given; Di Felice with
     superficial slip, the rows' convention)."""
     import jax.numpy as jnp
-
-    from . import drag
 
     return drag.LAWS[law](**{k: values[k] if dtype is None else jnp.asarray(values[k], dtype)
                              for k in drag.constants(law)})
@@ -522,8 +505,6 @@ class Problem:
 
     @property
     def dtype(self):
-        from .setup import dtype_of
-
         return dtype_of(self.configs[0])
 
     @property
@@ -549,10 +530,6 @@ def problem(rows: Sequence[DataRow], fit: Sequence[str] = ("a", "b"), init: Opti
             box: SettlingBox = SettlingBox(), law: str = DEFAULT_LAW) -> Problem:
     """Set up the rows' simulations with drag law ``law``; ``init`` gives starting (fitted) or held
     (others) constants of that law, the rest keep their defaults (``DragConfig``'s)."""
-    from .setup import init as init_state
-    from .setup import static_of
-    from .step import Step, stack_states
-
     names = check_constants(law, fit, init)
     values = {k: getattr(DragConfig(), k) for k in names}
     values.update({k: float(v) for k, v in (init or {}).items()})
@@ -583,8 +560,6 @@ def series(prob: Problem, law, starts: int = 1, callback=None):
     fit). Traced under jit/grad; ``callback(state)`` after every saved chunk when ``law`` is concrete."""
     import jax
     import jax.numpy as jnp
-
-    from .step import rollout
 
     n = starts * prob.members
     batched_law = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,)), law)
@@ -703,8 +678,6 @@ def check_runs(prob: Problem, diagnostics, final=None) -> None:
     arose). ``diagnostics``: the members' (one start's)."""
     import jax.numpy as jnp
 
-    from .step import SimulationError, check
-
     cfg = prob.scaled[0]
     n = prob.members
     state = final if final is not None else prob.state
@@ -720,8 +693,6 @@ def row_error(prob: Problem, err: Exception) -> Exception:
     """A batched run's SimulationError ("member k: ... t = T ...", box units) in the data row's terms:
     the row's number, voidage and replica, times in s."""
     import re
-
-    from .step import SimulationError
 
     text = str(err)
     match = re.match(r"member (\d+): (.*)", text, flags=re.S)
@@ -742,8 +713,6 @@ def row_error(prob: Problem, err: Exception) -> Exception:
 def bounds(keys: Sequence[str]):
     """``(lower, upper, lower_open, upper_open)`` arrays of the configuration's ranges of the dotted
     ``keys`` (``config.PHYSICAL``, the table ``validate`` checks)."""
-    from .config import physical_range
-
     ranges = [physical_range(k) for k in keys]
     return (np.array([r.lo for r in ranges], float), np.array([r.hi for r in ranges], float),
             np.array([r.lo_open for r in ranges]), np.array([r.hi_open for r in ranges]))
@@ -753,9 +722,6 @@ def settling_model(prob: Problem, starts: int) -> Callable:
     """The rows' boxes as a :func:`cfddem_jax.fitting.fit` model: ``model(x)`` for ``x`` (starts,
     fitted) gives each row's mean speed (m/s), its standard error (:func:`row_statistics`), the
     Jacobian and, per start, the SimulationError of a run that failed its checks."""
-    from .fitting import Evaluation
-    from .step import SimulationError
-
     f = jacobian_function(prob, starts)
 
     def model(x):
@@ -777,8 +743,6 @@ def settling_model(prob: Problem, starts: int) -> Callable:
 
 def observations(rows: Sequence[DataRow]):
     """The rows' measured speeds (m/s), their uncertainties and weights, for :func:`cfddem_jax.fitting.fit`."""
-    from .fitting import Observations
-
     return Observations.of([r.settling_velocity for r in rows], [r.settling_velocity_err or 0.0 for r in rows],
                            [r.weight for r in rows])
 
@@ -787,8 +751,6 @@ def fit(prob: Problem, starts: int = 3, method: str = "lm", **options):
     """Fit the constants ``prob.fit`` to the rows through their boxes, within the configuration's
     ranges (``drag.*`` of ``config.PHYSICAL``), the box's relative error ``BOX_ERROR`` in every
     row's uncertainty: :func:`cfddem_jax.fitting.fit` (options there)."""
-    from . import fitting
-
     if not prob.fit:
         raise ValueError("nothing to fit: the problem's fit names no constant")
     starts = starts if method == "lm" else 1
@@ -810,10 +772,6 @@ def balance_model(rows: Sequence[DataRow], fit: Sequence[str], fixed: Optional[D
     data ask for."""
     import jax
     import jax.numpy as jnp
-
-    from .drag import sphere_volume
-    from .fitting import Evaluation
-    from .setup import dtype_of
 
     dtype = dtype_of(Config(precision="float64"))
     names = law_constants(law)
@@ -870,8 +828,6 @@ def balance_rows(rows: Sequence[DataRow], values: Dict[str, float], law: str = D
     """The rows with ``settling_velocity`` replaced by the uniform-suspension force balance of drag
     law ``law`` (default Di Felice) at constants ``values`` (:func:`cfddem_jax.exchange.settling_velocity`):
     data no box produced, for recovery checks free of the box's own numerical error."""
-    from .exchange import settling_velocity
-
     law = make_law(law, values)
     return tuple(dataclasses.replace(r, settling_velocity=settling_velocity(law, r.radius, r.rho_p, r.rho_f, r.mu,
                                                                             GRAVITY, r.voidage),
@@ -883,8 +839,6 @@ def synthesize(rows: Sequence[DataRow], values: Dict[str, float], box: SettlingB
     """The rows with ``settling_velocity`` replaced by the simulator's with drag law ``law`` at
     constants ``values``, and ``settling_velocity_err`` by its standard error (:func:`row_statistics`);
     ``callback(state)`` after each saved chunk."""
-    from .step import SimulationError
-
     prob = problem(rows, fit=(), init=values, box=box, law=law)
     try:
         s, final = series(prob, _to_law(prob.fixed, prob.dtype, prob.law), callback=callback)

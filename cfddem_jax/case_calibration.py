@@ -28,12 +28,15 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from . import observables as obs_mod
+from . import cases, observables as obs_mod
 from ._pytree import slice_members, tile_members
 from .calibration import DataError, bounds, data_lines
+from .casefile import read_toml
 from .config import Config, ConfigError, check_physical, get as config_get, with_updates
 from .fitting import Evaluation, FitResult, Observations, fit as run_fit, repeated
 from .params import leaves_with_keys, with_leaves
+from .simulation import ensemble_of, make_step, params_of
+from .step import SimulationError, check, rollout
 
 MODEL_ERROR = 1e-3  # relative uncertainty of an observation without a KEY_err column
 
@@ -120,12 +123,8 @@ def read_runs(path, case: str) -> Tuple[Run, ...]:
 def case_config(case: str, sets: Sequence[Tuple[str, str]] = (), precision: str = "float64") -> Config:
     """The configuration of a built-in case or a TOML case file ``case`` with the ``--set``
     overrides ``sets`` (and ``precision``, float64 by default: the gradients are checked there)."""
-    from . import cases
-
     sets = list(sets)
     if case.endswith(".toml"):
-        from .casefile import read_toml
-
         return with_updates(read_toml(case), [*sets, ("precision", precision)])
     params, rest = cases.split_parameters(case, sets)
     return with_updates(cases.get(case, params), [*rest, ("precision", precision)])
@@ -167,8 +166,6 @@ class CaseProblem:
 
 def traced_keys(cfg: Config) -> List[str]:
     """The scalar traced constants of ``cfg`` (what ``--fit`` may name)."""
-    from .setup import params_of
-
     return [k for k, _ in leaves_with_keys(params_of(cfg)) if k != "gravity"]
 
 
@@ -176,8 +173,6 @@ def problem(case: str, fit: Sequence[str], runs: Sequence[Run], init: Optional[D
             precision: str = "float64") -> CaseProblem:
     """Set up the runs of ``case`` (a built-in case's name or a TOML file) for fitting ``fit``
     (dotted traced keys), starting from ``init`` or the case's values."""
-    from .setup import ensemble_of, make_step
-
     fit = tuple(fit)
     if not fit:
         raise ConfigError("--fit", "", "name at least one traced constant")
@@ -228,8 +223,6 @@ def observables_function(prob: CaseProblem, starts: int) -> Callable:
     import jax
     import jax.numpy as jnp
 
-    from .step import rollout
-
     built = prob.__dict__.setdefault("_functions", {})
     if starts in built:
         return built[starts]
@@ -265,8 +258,6 @@ def observables_function(prob: CaseProblem, starts: int) -> Callable:
 def case_model(prob: CaseProblem, starts: int) -> Callable:
     """The runs as a :func:`cfddem_jax.fitting.fit` model: the measured (run, key) pairs' simulated
     values and their Jacobian; a start whose runs fail a runtime check reports its SimulationError."""
-    from .step import SimulationError, check
-
     f = observables_function(prob, starts)
     pairs = prob.pairs()
     index = [(i, prob.keys.index(k)) for i, k in pairs]

@@ -9,12 +9,12 @@ key's unit and allowed values, the one source for these comments and docs/config
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import re
 from typing import Dict, Tuple
 
 from .config import (ADVECTION_SCHEMES, CONTACT_MODELS, DRAG_COUPLINGS, DRAG_LAWS, FACE_KINDS, FORMULATIONS, KERNELS,
-                     PRECISIONS, PRECONDITIONERS, SCHEMES, SLIP_CONVENTIONS,
-                     Config, ConfigError, keys, with_updates)
+                     PRECISIONS, PRECONDITIONERS, SCHEMES, SLIP_CONVENTIONS, Config, ConfigError, keys, with_updates)
 
 _FACE = ("-", " | ".join(FACE_KINDS))
 _NUMBER = "a number"
@@ -192,3 +192,35 @@ def read_toml(path) -> Config:
         else:
             raise ConfigError(f"{path}, line {_line_of(text, '', name)}: {name}", value, "unknown key")
     return with_updates(Config(), updates)
+
+
+def reference_markdown() -> str:
+    """The configuration reference (docs/config-reference.md), generated from these dataclasses."""
+    def row(key, value):
+        unit, allowed = KEYS[key]
+        allowed = allowed.replace("|", r"\|")  # a bare | would split the table's cell
+        return f"| `{key}` | `{value!r}` | {unit} | {allowed} |"
+
+    lines = ["# Configuration reference", "",
+             "Generated from `cfddem_jax/config.py` by `cfddem reference > docs/config-reference.md`;",
+             "a test fails when this file and the dataclasses disagree. Every key can be set with",
+             "`cfddem run --set KEY=VALUE`, `cfddem_jax.with_updates(cfg, {KEY: VALUE})` or in a case file",
+             "(`cfddem show CASE > my.toml`, then `cfddem run my.toml`). SI units.", ""]
+    cfg = Config()
+    top = [f for f in dataclasses.fields(cfg) if not dataclasses.is_dataclass(getattr(cfg, f.name))]
+    head = ["| key | default | unit | allowed |", "| --- | --- | --- | --- |"]
+    lines += ["## Top level", "", *head]
+    lines += [row(f.name, getattr(cfg, f.name)) for f in top]
+    for f in dataclasses.fields(cfg):
+        section = getattr(cfg, f.name)
+        if not dataclasses.is_dataclass(section):
+            continue
+        doc = inspect.cleandoc(type(section).__doc__ or "")
+        lines += ["", f"## `{f.name}`", "", doc, "", *head]
+        lines += [row(f"{f.name}.{g.name}", getattr(section, g.name)) for g in dataclasses.fields(section)]
+    lines += ["", "Allowed values: boundary faces " + ", ".join(FACE_KINDS) + "; drag laws " + ", ".join(DRAG_LAWS)
+              + "; slip conventions " + ", ".join(SLIP_CONVENTIONS) + "; contact models " + ", ".join(CONTACT_MODELS)
+              + "; kernels " + ", ".join(KERNELS) + "; advection " + ", ".join(ADVECTION_SCHEMES)
+              + "; pressure preconditioners " + ", ".join(PRECONDITIONERS)
+              + "; precision " + ", ".join(PRECISIONS) + ".", ""]
+    return "\n".join(lines)

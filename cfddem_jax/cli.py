@@ -175,9 +175,9 @@ def _prepare(args):
     """(cfg, state, params, writer, n_steps) for a new run or a restart; raises on bad input."""
     from . import cases
     from .config import ConfigError, particle_count, with_updates
-    from .io import OutputError, Writer, read_config, restore_state
+    from .output import OutputError, Writer, read_config, restore_state
     from .paths import check_output
-    from .setup import init
+    from .simulation import init
 
     if args.restart is None:
         if args.case and args.case.endswith(".toml"):
@@ -259,7 +259,7 @@ def _partitioned(args, cfg):
 def cmd_run(args) -> int:
     from . import cases
     from .config import ConfigError
-    from .io import OutputError
+    from .output import OutputError
     from .partitioned import PartitionError
 
     wall0 = time.perf_counter()
@@ -273,7 +273,7 @@ def cmd_run(args) -> int:
     import jax
     from tqdm import tqdm
 
-    from .setup import make_step
+    from .simulation import make_step
     from .step import SimulationError, advance_chunk, check, frame_of
 
     if coupled is None:
@@ -383,7 +383,7 @@ def _sweep_members(args):
 
 
 def _check_sweep_folder(folder: str, force: bool):
-    from .io import OutputError
+    from .output import OutputError
 
     if os.path.exists(folder) and not os.path.isdir(folder):
         raise OutputError(f"--out {folder} is a file, not a folder")
@@ -402,7 +402,7 @@ def _check_sweep_folder(folder: str, force: bool):
 def cmd_sweep(args) -> int:
     from . import cases
     from .config import ConfigError, particle_count, with_updates
-    from .io import OutputError
+    from .output import OutputError
 
     wall0 = time.perf_counter()
     try:
@@ -420,8 +420,8 @@ def cmd_sweep(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from .io import Writer
-    from .setup import ensemble, make_step
+    from .output import Writer
+    from .simulation import ensemble, make_step
     from .step import SimulationError, advance_chunk, check, frame_of, member_mesh
 
     try:
@@ -528,7 +528,7 @@ def _jsonable(obj):
 
 
 def cmd_info(args) -> int:
-    from .io import OutputError, read
+    from .output import OutputError, read
 
     try:
         data = read(args.file)
@@ -558,8 +558,7 @@ def cmd_info(args) -> int:
 
 def cmd_plot(args) -> int:
     from . import plot
-    from .io import OutputError
-
+    from .output import OutputError
     from .paths import check_output
 
     try:
@@ -577,14 +576,14 @@ def cmd_plot(args) -> int:
 
 
 def cmd_reference(args) -> int:
-    from .config import reference_markdown
+    from .casefile import reference_markdown
 
     sys.stdout.write(reference_markdown())
     return 0
 
 
 def cmd_validate(args) -> int:
-    from . import report, validation
+    from .lab import report, validation
 
     only = None
     if args.only:
@@ -596,7 +595,7 @@ def cmd_validate(args) -> int:
         return _fail(f"--out {args.out}: a report is already there; use --force to replace it")
     peer_section = None
     if args.peer:
-        from .peer import PeerFileError, section
+        from .lab.peer import PeerFileError, section
 
         try:
             peer_section = section(args.peer)
@@ -615,8 +614,8 @@ def cmd_validate(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from . import bench
     from .config import ConfigError
+    from .lab import bench
 
     if args.bench is None:
         return _fail("bench: name one of dem, goldschmidt, fluid, grad (cfddem bench --help)")

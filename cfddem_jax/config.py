@@ -4,7 +4,7 @@ Everything that changes array shapes or control flow (grid, boundary types,
 particle count, substeps, contact model, drag law) becomes the hashable
 ``Static`` part that :func:`cfddem_jax.make_step` compiles; every physical
 constant (``PHYSICAL`` below lists them with their ranges) becomes the traced
-``Params`` pytree made by :func:`cfddem_jax.init` (see :mod:`cfddem_jax.setup`).
+``Params`` pytree made by :func:`cfddem_jax.init` (see :mod:`cfddem_jax.simulation`).
 
 All quantities are SI: metres, seconds, kilograms, pascals.
 
@@ -15,12 +15,18 @@ command line's ``--set KEY=VALUE`` goes through :func:`with_updates`, and
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Tuple
 
+import jax.numpy as jnp
 import numpy as np
+
+from . import dem, drag, exchange, fluid
+from .correlations import GRAVITY
+from .drag import sphere_volume
 
 FACE_KINDS = ("periodic", "wall", "inlet", "outlet")
 FACE_NAMES = ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi")
@@ -280,7 +286,7 @@ class Config:
     coupling: CouplingConfig = field(default_factory=CouplingConfig)
     time: TimeConfig = field(default_factory=TimeConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
-    gravity: Tuple[float, float, float] = (0.0, 0.0, -9.81)
+    gravity: Tuple[float, float, float] = (0.0, 0.0, -GRAVITY)
     precision: str = "float32"
 
     # -- derived, host-side -------------------------------------------------
@@ -324,10 +330,8 @@ def keys(cfg: Config | None = None):
     return out
 
 
-def _parse_value(key: str, text: str, current: Any):
+def parse_value(key: str, text: str, current: Any):
     """Turn command-line text into the type of the current value."""
-    import ast
-
     if isinstance(current, bool):
         low = text.strip().lower()
         if low in ("true", "1", "yes", "on"):
@@ -368,7 +372,7 @@ def with_updates(cfg: Config, updates) -> Config:
         parts = key.split(".")
         if len(parts) == 1 and parts[0] in {f.name for f in dataclasses.fields(cfg)} and parts[0] not in _sections(cfg):
             current = getattr(cfg, parts[0])
-            top[parts[0]] = _parse_value(key, raw, current) if isinstance(raw, str) else raw
+            top[parts[0]] = parse_value(key, raw, current) if isinstance(raw, str) else raw
             continue
         if len(parts) != 2 or parts[0] not in _sections(cfg):
             raise ConfigError(key, raw, "unknown key; known keys: " + ", ".join(keys(cfg)))
@@ -378,7 +382,7 @@ def with_updates(cfg: Config, updates) -> Config:
             raise ConfigError(key, raw, "unknown key; known keys in this section: "
                               + ", ".join(k for k in keys(cfg) if k.startswith(sec + ".")))
         current = getattr(sub, name)
-        value = _parse_value(key, raw, current) if isinstance(raw, str) else raw
+        value = parse_value(key, raw, current) if isinstance(raw, str) else raw
         if sec == "particles" and name == "count" and cfg.particles.positions is not None \
                 and "particles.positions" not in dict(items):
             raise ConfigError(key, raw, "this configuration places its particles explicitly "
@@ -519,8 +523,6 @@ def particle_radii_bounds(cfg: Config) -> Tuple[float, float]:
 
 def smallest_particle(cfg: Config):
     """(mass kg, radius m) of the smallest configured sphere."""
-    from .drag import sphere_volume
-
     r_min, _ = particle_radii_bounds(cfg)
     return cfg.particles.rho * sphere_volume(r_min), r_min
 
@@ -528,8 +530,6 @@ def smallest_particle(cfg: Config):
 def contact_time(cfg: Config) -> float:
     """Duration of the shortest particle–particle contact (s): the linear law's, or Hertz's at
     ``contact.impact_velocity`` (formulas in :mod:`cfddem_jax.dem`)."""
-    from . import dem
-
     m, r = smallest_particle(cfg)
     c = cfg.contact
     if c.model == "linear":
@@ -543,9 +543,6 @@ def drag_relaxation_time(cfg: Config) -> float:
     law at voidages from ``coupling.eps_floor`` to 1 and slips up to the larger of the single
     sphere's terminal velocity and the inlet velocity over the floor: the explicit drag's stability
     limit (in a dense bed 10-100 times shorter than Stokes' m / (6 pi mu r))."""
-    from . import exchange
-    from .setup import drag_law  # the law's constructor lives at the edge
-
     m, r = smallest_particle(cfg)
     law = drag_law(cfg)
     g = math.sqrt(sum(x * x for x in cfg.gravity))
@@ -705,8 +702,6 @@ def _check_cells(cfg: Config) -> None:
 
 def _check_time_steps(cfg: Config) -> None:
     """Stability limits known before the run starts (the run checks CFL too)."""
-    from . import fluid  # the formula lives there
-
     dt_visc = fluid.viscous_time_step_limit(cfg.fluid.mu / cfg.fluid.rho, cfg.domain.spacing, cfg.coupling.eps_floor)
     if cfg.time.dt > dt_visc:
         raise ConfigError("time.dt", cfg.time.dt,
@@ -765,37 +760,19 @@ def from_dict(data: dict) -> Config:
     return validate(Config(**kwargs))
 
 
-def reference_markdown() -> str:
-    """The configuration reference (docs/config-reference.md), generated from these dataclasses."""
-    import inspect
+# ---------------------------------------------------------------------------
+# the configured laws (their constants as arrays: the traced part starts here)
 
-    from .casefile import KEYS
 
-    def row(key, value):
-        unit, allowed = KEYS[key]
-        allowed = allowed.replace("|", r"\|")  # a bare | would split the table's cell
-        return f"| `{key}` | `{value!r}` | {unit} | {allowed} |"
+def drag_law(cfg: Config, dtype=jnp.float32):
+    """The configured drag law with its constants (``drag.law``, ``drag.slip``, ``drag.a`` ...)."""
+    cls = drag.LAWS[cfg.drag.law]
+    names = [f.name for f in dataclasses.fields(cls) if f.name != "slip"]
+    values = {n: jnp.asarray(getattr(cfg.drag, n), dtype) for n in names}
+    return cls(**values, slip=cfg.drag.slip) if cls is drag.DiFelice else cls(**values)
 
-    lines = ["# Configuration reference", "",
-             "Generated from `cfddem_jax/config.py` by `cfddem reference > docs/config-reference.md`;",
-             "a test fails when this file and the dataclasses disagree. Every key can be set with",
-             "`cfddem run --set KEY=VALUE`, `cfddem_jax.with_updates(cfg, {KEY: VALUE})` or in a case file",
-             "(`cfddem show CASE > my.toml`, then `cfddem run my.toml`). SI units.", ""]
-    cfg = Config()
-    top = [f for f in dataclasses.fields(cfg) if not dataclasses.is_dataclass(getattr(cfg, f.name))]
-    head = ["| key | default | unit | allowed |", "| --- | --- | --- | --- |"]
-    lines += ["## Top level", "", *head]
-    lines += [row(f.name, getattr(cfg, f.name)) for f in top]
-    for f in dataclasses.fields(cfg):
-        section = getattr(cfg, f.name)
-        if not dataclasses.is_dataclass(section):
-            continue
-        doc = inspect.cleandoc(type(section).__doc__ or "")
-        lines += ["", f"## `{f.name}`", "", doc, "", *head]
-        lines += [row(f"{f.name}.{g.name}", getattr(section, g.name)) for g in dataclasses.fields(section)]
-    lines += ["", "Allowed values: boundary faces " + ", ".join(FACE_KINDS) + "; drag laws " + ", ".join(DRAG_LAWS)
-              + "; slip conventions " + ", ".join(SLIP_CONVENTIONS) + "; contact models " + ", ".join(CONTACT_MODELS)
-              + "; kernels " + ", ".join(KERNELS) + "; advection " + ", ".join(ADVECTION_SCHEMES)
-              + "; pressure preconditioners " + ", ".join(PRECONDITIONERS)
-              + "; precision " + ", ".join(PRECISIONS) + ".", ""]
-    return "\n".join(lines)
+
+def contact_law(cfg: Config, dtype=jnp.float32):
+    """The configured contact law with its constants (``contact.model``, ``contact.stiffness`` ...)."""
+    cls = dem.LAWS[cfg.contact.model]
+    return cls(**{f.name: jnp.asarray(getattr(cfg.contact, f.name), dtype) for f in dataclasses.fields(cls)})

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import native
+from ._jax_md import load
 from ._pytree import pytree_dataclass
 from ._safe import safe_norm, safe_pow
 from .drag import sphere_volume
@@ -188,8 +189,6 @@ class Box:
 
 @functools.lru_cache(maxsize=32)
 def _neighbour_fn(sides: tuple, cutoff: float, skin: float, capacity_multiplier: float):
-    from ._jax_md import load
-
     partition, space = load("partition", "space")
 
     displacement, _ = space.periodic(jnp.asarray(sides))
@@ -482,8 +481,6 @@ def _update_on_cpu(box: Box, nbrs, position, history):
     build, and flag an overflow when a row needs more slots than the list has. jax-md's own
     rebuild sorts every candidate of every row: 178-244 ms at N = 20,216 here, against 3-6 ms.
     """
-    from ._jax_md import load
-
     (partition,) = load("partition")
     idx = nbrs.idx.astype(jnp.int32)
     reference, idx, history, _, occupancy = _in_place_update(box, position, nbrs.reference_position, idx, history)

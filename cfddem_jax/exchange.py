@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .correlations import bisect
 from .drag import reynolds, sphere_volume  # noqa: F401  (reynolds: part of this module's interface)
-
 
 # ---------------------------------------------------------------------------
 # deposition kernel
@@ -155,15 +155,4 @@ def settling_velocity(law, radius: float, rho_p: float, rho_f: float, mu: float,
     def residual(u):
         return drag_along_slip(law, u / eps, eps, radius, rho_f, mu) - weight
 
-    lo, hi = 0.0, 1.0
-    while residual(hi) < 0:
-        hi *= 2.0
-    for _ in range(iterations):
-        mid = 0.5 * (lo + hi)
-        if residual(mid) < 0:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo < 1e-12 * hi:
-            break
-    return 0.5 * (lo + hi)
+    return bisect(residual, 0.0, 1.0, grow=True, iterations=iterations)

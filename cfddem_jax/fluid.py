@@ -25,7 +25,7 @@ Every term is in flux form, so in a periodic box the fluid momentum changes
 only by the body force, the particle source and the pressure term, which
 :mod:`cfddem_jax.step` balances exactly with the particles.
 
-The cell centres are ``jax_cfd.base.grids.Grid``'s, (i + 1/2) dx (``setup.cell_centres``,
+The cell centres are ``jax_cfd.base.grids.Grid``'s, (i + 1/2) dx (``simulation.cell_centres``,
 built on the host; a test checks them against the Grid); the operators are written here
 because jax-cfd has neither a variable-coefficient projection nor wall-bounded limiter
 advection (see docs/design.md).

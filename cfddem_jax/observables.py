@@ -23,6 +23,7 @@ import numpy as np
 
 from ._safe import safe_norm
 from .fluid import face_voidage
+from .simulation import layout
 
 
 @dataclass(frozen=True)
@@ -38,8 +39,6 @@ class Observable:
 
 
 def _layout(cfg):
-    from .setup import layout
-
     return layout(cfg)
 
 

@@ -15,6 +15,7 @@ import warnings
 
 import numpy as np
 
+from ._jax_md import load
 from .config import Config, ConfigError
 
 
@@ -60,8 +61,6 @@ def _relaxed_random(key, max_iterations, chunk):
     """Centres in diameters (sigma = 1) for ``_key``'s problem."""
     import jax
     import jax.numpy as jnp
-
-    from ._jax_md import load
 
     energy, minimize, space = load("energy", "minimize", "space")
 

@@ -20,7 +20,7 @@ import os
 
 import numpy as np
 
-from .io import OutputError, read
+from .output import OutputError, read, read_frame, read_times
 
 COLORS = ("radius", "speed")
 BACKGROUNDS = ("eps", "speed")
@@ -65,8 +65,6 @@ def _frame_index(times, time):
 def check_time(path, time) -> None:
     """Raise ValueError if ``time`` (s) is outside the frames of the result file ``path`` or its frame
     holds NaN (what ``side_view`` would refuse), without drawing: it reads the times and that frame."""
-    from .io import read_frame, read_times
-
     path = os.fspath(path)
     times = read_times(path)
     if len(times) == 0:
@@ -217,7 +215,7 @@ def side_view(path, time=None, color="radius", background="eps", out=None, ax=No
         saved); by default a new Figure is made.
 
     Axes are in m with equal aspect. Raises ValueError for an unknown color
-    or background, cfddem_jax.io.OutputError for an unusable file.
+    or background, cfddem_jax.output.OutputError for an unusable file.
     """
     _check("color", color, COLORS)
     _check("background", background, BACKGROUNDS)

@@ -11,8 +11,7 @@ import pytest
 
 import cfddem_jax as cd
 from calibrate import cli as calibrate_cli
-from cfddem_jax import calibration as cal
-from cfddem_jax import cli, io, paths
+from cfddem_jax import calibration as cal, cli, output, paths
 
 MISSING = "/nonexistent-folder"
 
@@ -151,7 +150,7 @@ def test_unwritable_folder_is_refused_before_the_run(tmp_path, capsys, monkeypat
 
 def test_full_disk_keeps_the_frames_written(tmp_path, capsys, monkeypatch):
     out = tmp_path / "r.h5"
-    real, calls = io.Writer.append, []
+    real, calls = output.Writer.append, []
 
     def append(self, state):
         calls.append(1)
@@ -159,10 +158,10 @@ def test_full_disk_keeps_the_frames_written(tmp_path, capsys, monkeypatch):
             raise OSError(28, "No space left on device")
         real(self, state)
 
-    monkeypatch.setattr(io.Writer, "append", append)
+    monkeypatch.setattr(output.Writer, "append", append)
     code, err = _cfddem(_short("output.interval=0.004") + ["--out", str(out)], capsys)
     assert code == 1 and one_line(err) and "No space left on device" in err and "2 frames kept" in err
-    assert len(io.read(str(out))["time"]) == 2
+    assert len(output.read(str(out))["time"]) == 2
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
 
 
@@ -187,7 +186,7 @@ def nan_file(tmp_path_factory):
     state, _ = cd.init(cfg)
     bad = dataclasses.replace(state, time=state.time + 0.01, particles=dataclasses.replace(
         state.particles, velocity=state.particles.velocity.at[0, 2].set(jnp.nan)))
-    with io.Writer(path, cfg, state) as w:
+    with output.Writer(path, cfg, state) as w:
         w.append(state)
         w.append(bad)
     return path
@@ -240,4 +239,4 @@ def test_a_frame_that_fails_a_check_is_not_written(tmp_path, capsys, monkeypatch
     out = tmp_path / "r.h5"
     code, err = _cfddem(_short("output.interval=0.004") + ["--out", str(out)], capsys)
     assert code == 1 and one_line(err) and "2 frames kept" in err
-    assert len(io.read(str(out))["time"]) == 2  # the initial frame and the one that passed
+    assert len(output.read(str(out))["time"]) == 2  # the initial frame and the one that passed

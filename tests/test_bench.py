@@ -11,8 +11,9 @@ import os
 import numpy as np
 import pytest
 
-from cfddem_jax import bench, cli
+from cfddem_jax import cli
 from cfddem_jax.config import contact_time
+from cfddem_jax.lab import bench
 
 
 def settle_csv(tmp_path, n_side=3, layers=2):
@@ -138,7 +139,8 @@ def test_bench_fluid_and_grad_report_their_keys(capsys):
 def test_neighbour_occupancy_counts_entries_and_touching_pairs():
     from types import SimpleNamespace
 
-    from cfddem_jax.bench import neighbour_occupancy
+    from cfddem_jax.lab.bench import neighbour_occupancy
+
     # Three spheres of radius 1 on a line at 0, 1.9 and 4: the first two overlap, the last two sit
     # 0.1 apart within the list's reach; 3 slots each, N = 3 marks an empty slot.
     idx = np.array([[1, 3, 3], [0, 2, 3], [1, 3, 3]])

@@ -4,10 +4,10 @@ import json
 
 import numpy as np
 import pytest
+from util import value_and_gradient
 
 from calibrate import cli as calibrate_cli
 from cfddem_jax import calibration as cal
-from util import value_and_gradient
 
 ROW = dict(radius=1e-3, rho_p=2500.0, rho_f=1000.0, mu=0.02)
 
@@ -118,7 +118,7 @@ def test_a_row_in_its_own_units_settles_as_in_si():
     import math
 
     import cfddem_jax as cd
-    from cfddem_jax.setup import layout
+    from cfddem_jax.simulation import layout
 
     row = cal.DataRow(voidage=0.7, settling_velocity=0.03, **ROW)
     cfg = cal.row_config(row, box=FD_BOX)

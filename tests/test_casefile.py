@@ -62,7 +62,7 @@ def test_run_a_case_file_with_overrides(tmp_path, capsys):
     assert code == 0, captured.err
     summary = json.loads(captured.out.strip().splitlines()[-1])
     assert summary["case"] == "single-sphere" and "terminal_velocity" in summary  # the case's own summary
-    from cfddem_jax.io import read_config
+    from cfddem_jax.output import read_config
 
     cfg = read_config(str(out))
     assert cfg.fluid.mu == 0.01 and cfg.time.t_end == 0.02

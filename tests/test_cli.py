@@ -12,7 +12,7 @@ import h5py
 import numpy as np
 import pytest
 
-from cfddem_jax import cli, io
+from cfddem_jax import cli, output
 
 SHORT = ["--set", "time.t_end=0.04"]
 
@@ -60,7 +60,7 @@ def test_existing_output_is_not_overwritten(tmp_path, capsys):
     assert out_file.read_bytes() == b"precious"
     code, _, err = run_cli(["run", "single-sphere", "--out", str(out_file), "--quiet", "--force"] + SHORT, capsys)
     assert code == 0, err
-    assert io.read(str(out_file))["time"].shape[0] >= 2
+    assert output.read(str(out_file))["time"].shape[0] >= 2
     assert not os.path.exists(str(out_file) + ".partial")
 
 
@@ -105,7 +105,7 @@ def test_killed_run_leaves_a_readable_file(tmp_path):
         time.sleep(0.2)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
-    data = io.read(str(out_file))
+    data = output.read(str(out_file))
     n = len(data["time"])
     assert n >= 3
     assert data["particles/position"].shape == (n, 150, 3)

@@ -5,10 +5,10 @@ import math
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from util import particles_only, run
 
 import cfddem_jax as cd
-from cfddem_jax import dem, setup, step
-from util import particles_only, run
+from cfddem_jax import dem, simulation, step
 
 
 def test_free_fall_matches_half_g_t_squared():
@@ -161,7 +161,7 @@ def test_random_sequential_addition_packs_without_overlap():
     cfg = cd.validate(Config(domain=DomainConfig(size=(0.5, 0.5, 1.0), cells=(5, 5, 10)),
                              particles=ParticlesConfig(count=300, radius_range=(0.005, 0.025), packing="rsa",
                                                        region=region)))
-    pos, vel, rad = setup.initial_particles(cfg)
+    pos, vel, rad = simulation.initial_particles(cfg)
     assert len(pos) == 300 and np.all(vel == 0)
     assert rad.min() >= 0.005 and rad.max() <= 0.025
     assert np.all(pos >= np.array(region[0]) - 1e-12) and np.all(pos <= np.array(region[1]) + 1e-12)

@@ -12,8 +12,7 @@ import pytest
 
 import cfddem_jax as cd
 from calibrate import cli as calibrate_cli
-from cfddem_jax import calibration as cal
-from cfddem_jax import drag, exchange, setup
+from cfddem_jax import calibration as cal, drag, exchange, simulation
 
 RHO, MU, R = 1000.0, 1e-3, 1e-3  # water, a 2 mm sphere
 D = 2 * R
@@ -225,7 +224,7 @@ def test_configuration_keys_ranges_and_params():
     cfg = cd.with_updates(cd.cases.get("single-sphere"), {"drag.law": "koch_hill", "drag.koch_hill_d": 0.03})
     state, params = cd.init(cfg)
     assert isinstance(params.drag, cd.KochHill) and float(params.drag.koch_hill_d) == pytest.approx(0.03)
-    assert [k for k in setup.param_keys(params) if k.startswith("drag.")] == [
+    assert [k for k in simulation.param_keys(params) if k.startswith("drag.")] == [
         "drag.koch_hill_a", "drag.koch_hill_b", "drag.koch_hill_c", "drag.koch_hill_d"]
     assert float(cd.with_params(params, {"drag.koch_hill_a": 9.0}).drag.koch_hill_a) == 9.0
     with pytest.raises(cd.ConfigError, match=r"^drag\.a = .*not a traced constant of these params"):
@@ -254,7 +253,7 @@ def test_single_sphere_settles_at_the_laws_terminal_velocity(name):
     state, params = cd.init(cfg)
     final, frames = cd.rollout(cd.make_step(cfg), state, params, n_steps=cfg.n_steps, save_every=cfg.n_steps)
     summary = cd.cases.summarize(cfg, final, frames)
-    expected = setup.terminal_velocity(cfg)
+    expected = simulation.terminal_velocity(cfg)
     assert summary["terminal_velocity"] == pytest.approx(expected, rel=0.03)
     assert expected == pytest.approx(exchange.settling_velocity(LAWS[name](), 1e-3, 2500.0, 1000.0, 0.073, 9.81),
                                      rel=1e-6)

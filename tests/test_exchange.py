@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import cfddem_jax as cd
-from cfddem_jax import drag, exchange, fluid, setup
+from cfddem_jax import drag, exchange, fluid, simulation
 from cfddem_jax.config import (Config, ContactConfig, CouplingConfig, DomainConfig, FluidConfig, ParticlesConfig,
                                TimeConfig)
 
@@ -171,7 +171,7 @@ def _periodic_suspension(kernel, law="di_felice", drag="explicit", formulation="
 
 
 def _total_momentum(cfg, state):
-    lay = setup.layout(cfg)
+    lay = simulation.layout(cfg)
     p_f = fluid.fluid_momentum(lay, state.fluid, cfg.fluid.rho)
     p_p = jnp.sum(state.particles.mass[:, None] * state.particles.velocity, axis=0)
     scale = float(jnp.sum(state.particles.mass * jnp.linalg.norm(state.particles.velocity, axis=1)))
@@ -192,7 +192,7 @@ def test_fluid_plus_particle_momentum_is_conserved(kernel, law, drag, formulatio
     final, _ = cd.rollout(cd.make_step(cfg), state, params, n_steps=15, save_every=5)
     p1, _ = _total_momentum(cfg, final)
     # The exchange really happened: the fluid picked up momentum of the particles' order.
-    p_fluid = np.asarray(fluid.fluid_momentum(setup.layout(cfg), final.fluid, cfg.fluid.rho))
+    p_fluid = np.asarray(fluid.fluid_momentum(simulation.layout(cfg), final.fluid, cfg.fluid.rho))
     assert np.abs(p_fluid).max() > 1e-3 * scale
     assert np.abs(p1 - p0).max() < 1e-10 * scale
     assert float(final.fluid.eps.min()) < 0.97  # a genuinely non-uniform voidage

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import cfddem_jax as cd
-from cfddem_jax import fluid, setup
+from cfddem_jax import fluid, simulation
 from cfddem_jax.config import Config, CouplingConfig, DomainConfig, FluidConfig, ParticlesConfig, TimeConfig
 
 
@@ -74,9 +74,9 @@ def test_projection_satisfies_eps_weighted_continuity():
     # Walls, an inlet and an outlet are all present so every boundary face kind is exercised.
     faces = ("wall", "wall", "periodic", "periodic", "inlet", "outlet")
     cfg = fluid_only((1.0, 1.0, 2.0), (6, 5, 8), faces, mu=0.01, inlet_velocity=0.3)
-    lay = setup.layout(cfg)
+    lay = simulation.layout(cfg)
     key = jax.random.PRNGKey(1)
-    xs = setup.cell_centres(cfg, jnp.float64)
+    xs = simulation.cell_centres(cfg, jnp.float64)
     eps_old = 0.7 + 0.2 * jnp.sin(3 * xs[0]) * jnp.cos(2 * xs[2])
     eps_new = eps_old + 0.05 * jnp.cos(4 * xs[1] + xs[2])
     u = _random_faces(lay, key)
@@ -118,7 +118,7 @@ def test_constant_eps_projection_matches_jax_cfd():
 
     n = (8, 6, 4)
     cfg = fluid_only((1.0, 0.75, 0.5), n, ("periodic",) * 6)
-    lay = setup.layout(cfg)
+    lay = simulation.layout(cfg)
     u = _random_faces(lay, jax.random.PRNGKey(4))
     ones = jnp.ones(n)
     q = u
@@ -127,7 +127,7 @@ def test_constant_eps_projection_matches_jax_cfd():
     g = fluid.gradient(lay, phi, 0.0)
     ours = tuple(q[d] - g[d] for d in range(3))
 
-    grid = setup.jax_cfd_grid(cfg)
+    grid = simulation.jax_cfd_grid(cfg)
     bc = boundaries.periodic_boundary_conditions(3)
     v = tuple(grids.GridVariable(grids.GridArray(jnp.roll(u[d], -1, d), grid.cell_faces[d], grid), bc)
               for d in range(3))
@@ -142,13 +142,13 @@ def test_cell_centres_are_jax_cfds_and_the_initial_pressure_is_hydrostatic():
     # initial pressure against rho_f g (H - z) + p_out, a closed form (water, 2 m column).
     cfg = fluid_only((1.0, 0.75, 2.0), (5, 3, 8), ("periodic",) * 4 + ("inlet", "outlet"), rho=1000.0,
                      gravity=(0.0, 0.0, -9.81), inlet_velocity=0.3)
-    for ours, theirs in zip(setup.host_cell_centres(cfg), setup.jax_cfd_grid(cfg).mesh()):
+    for ours, theirs in zip(simulation.host_cell_centres(cfg), simulation.jax_cfd_grid(cfg).mesh()):
         np.testing.assert_allclose(ours, np.asarray(theirs), rtol=1e-6)
     cfg = cd.with_updates(cfg, {"domain.outlet_pressure": 250.0})
     z = (np.arange(8) + 0.5) * 0.25
-    p = np.asarray(setup.hydrostatic_pressure(cfg, jnp.float64))
+    p = np.asarray(simulation.hydrostatic_pressure(cfg, jnp.float64))
     np.testing.assert_allclose(p, np.broadcast_to(1000.0 * 9.81 * (2.0 - z) + 250.0, p.shape), rtol=1e-12)
-    u = setup.initial_velocity(cfg, jnp.float32)
+    u = simulation.initial_velocity(cfg, jnp.float32)
     assert [float(np.abs(c).max()) for c in u] == [0.0, 0.0, pytest.approx(0.3)]
 
 
@@ -158,7 +158,7 @@ def test_drag_on_the_faces_of_a_voidage_step_gives_each_half_cell_its_gradient()
     # pressure gradient and a face inside the bed G, and the bed's drop is G times its length.
     # The plain face average, mean(f) / mean(eps), gives the end faces G eps_b / (1 + eps_b).
     faces = ("periodic",) * 4 + ("inlet", "outlet")
-    lay = setup.layout(fluid_only((0.02, 0.02, 0.1), (2, 2, 10), faces, mu=1e-3, rho=1000.0, inlet_velocity=0.01))
+    lay = simulation.layout(fluid_only((0.02, 0.02, 0.1), (2, 2, 10), faces, mu=1e-3, rho=1000.0, inlet_velocity=0.01))
     eps_b, grad = 0.4, 2.0e3
     bed = (np.arange(10) >= 3) & (np.arange(10) <= 6)
     eps = jnp.asarray(np.where(bed, eps_b, 1.0) * np.ones((2, 2, 1)))
@@ -178,7 +178,7 @@ def test_face_forces_gain_exactly_what_the_particles_pressure_correction_takes()
     # Momentum balance of the pair: over a periodic box the face forces exceed the cells' forces
     # by sum (1 - eps) c dV, c the pressure-gradient correction the particles (volume (1 - eps) dV
     # per cell) receive as -V c; so fluid and particles together gain nothing, for any fields.
-    lay = setup.layout(fluid_only((0.4, 0.5, 0.6), (4, 5, 6), ("periodic",) * 6, mu=1e-3))
+    lay = simulation.layout(fluid_only((0.4, 0.5, 0.6), (4, 5, 6), ("periodic",) * 6, mu=1e-3))
     key = jax.random.PRNGKey(3)
     eps = jax.random.uniform(key, lay.shape, minval=0.35, maxval=1.0)
     f = 1e3 * jax.random.normal(jax.random.fold_in(key, 1), lay.shape + (3,))
@@ -198,7 +198,7 @@ def test_float32_pressure_solve_of_a_tiny_right_hand_side(scale):
     # the Goldschmidt grid, gave 0.33 phi at s = 1e-15, NaN at 1e-19 and 0 at 1e-25 (its squared
     # residuals underflow); all three scales fail here without the rescaling.
     faces = ("wall", "wall", "periodic", "periodic", "inlet", "outlet")
-    lay = setup.layout(fluid_only((0.015, 0.15, 0.45), (2, 6, 18), faces, mu=1e-5, inlet_velocity=1.0))
+    lay = simulation.layout(fluid_only((0.015, 0.15, 0.45), (2, 6, 18), faces, mu=1e-5, inlet_velocity=1.0))
     eps_f = fluid.face_voidage(lay, jnp.full(lay.shape, 0.6, jnp.float32))
     rhs = jax.random.normal(jax.random.PRNGKey(0), lay.shape, jnp.float32)
     unit = fluid.solve_pressure(lay, eps_f, rhs, 1e-6, 400)

@@ -16,11 +16,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from util import particles_only, run
 
 import cfddem_jax as cd
-from cfddem_jax import dem, native, setup, step
+from cfddem_jax import config, dem, native, simulation, step
 from cfddem_jax.step import chunk_fn
-from util import particles_only, run
 
 HAVE_COMPILER = bool(os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++"))
 
@@ -59,7 +59,7 @@ def _contact_inputs(cfg, seed=0):
 
 def _geometry(cfg):
     """(box, contact law) of ``cfg``: what dem.contact_forces takes."""
-    return setup.box(cfg), setup.contact_law(cfg, setup.dtype_of(cfg))
+    return simulation.box(cfg), config.contact_law(cfg, simulation.dtype_of(cfg))
 
 
 # float64 on both geometries; float32 (the other instantiation of the same kernel) on the periodic

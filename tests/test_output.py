@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from cfddem_jax import cli, config, io
+from cfddem_jax import casefile, cli, output
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -46,7 +46,7 @@ def _resolve(item, folder):
 
 
 def test_xdmf_sidecar_describes_every_frame(cloud_file):
-    data = io.read(str(cloud_file))
+    data = output.read(str(cloud_file))
     tree = ET.parse(str(cloud_file).replace(".h5", ".xdmf"))
     series = tree.getroot().find("Domain/Grid")
     assert series.get("CollectionType") == "Temporal"
@@ -80,12 +80,12 @@ def test_restart_is_bit_identical_and_grows_the_file(tmp_path, capsys):
     common = ["--quiet", "--set", "particles.count=30"]
     assert _run(["run", "small-cloud", "--out", str(whole), "--t-end", "0.2"] + common, capsys)[0] == 0
     assert _run(["run", "small-cloud", "--out", str(part), "--t-end", "0.1"] + common, capsys)[0] == 0
-    assert len(io.read(str(part))["time"]) == 3
+    assert len(output.read(str(part))["time"]) == 3
     code, out, err = _run(["run", "--restart", str(part), "--t-end", "0.2", "--quiet", "--json"], capsys)
     assert code == 0, err
-    a, b = io.read(str(whole)), io.read(str(part))
+    a, b = output.read(str(whole)), output.read(str(part))
     assert len(b["time"]) == len(a["time"]) == 5
-    for name in io.SERIES:
+    for name in output.SERIES:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
     np.testing.assert_array_equal(a["time"], b["time"])
     assert json.loads(b["attrs"]["config"])["time"]["t_end"] == 0.2
@@ -123,4 +123,4 @@ def test_info_describes_the_file(cloud_file, capsys):
 def test_config_reference_is_current():
     # docs/config-reference.md is generated (`cfddem reference`); regenerate it when this fails.
     with open(os.path.join(ROOT, "docs", "config-reference.md")) as f:
-        assert f.read() == config.reference_markdown()
+        assert f.read() == casefile.reference_markdown()

@@ -11,11 +11,11 @@ import time
 
 import numpy as np
 import pytest
+from util import monolithic, partitioned
 
 import cfddem_jax as cd
-from cfddem_jax import cases, io, partitioned as pt
+from cfddem_jax import cases, output, partitioned as pt
 from cfddem_jax.partitioned import messages, transport
-from util import monolithic, partitioned
 
 
 def f64(name, **updates):
@@ -129,7 +129,7 @@ def test_missing_liggghts_says_what_to_install(monkeypatch):
 
 def test_hello_of_another_protocol_or_units_is_refused():
     endpoint = transport.Endpoint(pt.OwnDem)
-    cfg_json = io.config_json(cases.get("single-sphere"))
+    cfg_json = output.config_json(cases.get("single-sphere"))
     kind, fields, _ = endpoint.handle("hello", dict(protocol=pt.PROTOCOL + 1, units="SI", config=cfg_json), {})
     assert kind == "error" and "protocol" in fields["message"] and endpoint.dem is None
     kind, fields, _ = endpoint.handle("hello", dict(protocol=pt.PROTOCOL, units="cgs", config=cfg_json), {})
@@ -140,7 +140,7 @@ def test_hello_of_another_protocol_or_units_is_refused():
 
 def test_a_second_hello_is_refused():
     endpoint = transport.Endpoint(pt.OwnDem)
-    hello = messages.hello(config=io.config_json(cases.get("single-sphere")), dt=0.005)
+    hello = messages.hello(config=output.config_json(cases.get("single-sphere")), dt=0.005)
     assert endpoint.handle(*hello)[0] == "hello"
     kind, fields, _ = endpoint.handle(*hello)
     assert kind == "error" and "second hello" in fields["message"]
@@ -159,7 +159,7 @@ def test_a_dem_sending_the_wrong_count_is_refused():
 def test_a_dem_child_that_exits_is_named_with_its_code():
     link = transport.spawn("own", timeout=120.0)
     try:
-        link.start(dict(config=io.config_json(f64("single-sphere")), dt=0.005))
+        link.start(dict(config=output.config_json(f64("single-sphere")), dt=0.005))
         link.process.kill()
         link.process.wait()
         with pytest.raises(pt.PartitionError, match=r"DEM process at ipc://.* exited \(code -9\)"):
@@ -184,7 +184,7 @@ def test_dem_serve_refuses_a_bad_hello_then_stops_when_the_fluid_goes_quiet(tmp_
                                "3"], stderr=subprocess.PIPE, text=True)
     try:
         link = pt.ZmqLink(address, timeout=120.0, process=server)
-        cfg_json = io.config_json(cases.get("single-sphere"))
+        cfg_json = output.config_json(cases.get("single-sphere"))
         kind, fields, _ = link._call("hello", dict(protocol=99, units="SI", config=cfg_json), {}, "the hello")
         assert kind == "error" and "protocol 99" in fields["message"]
         link.start(dict(config=cfg_json, dt=0.005))  # a good hello: the DEM starts, then nothing more
@@ -225,7 +225,7 @@ def test_killed_dem_process_stops_the_fluid_with_a_message_and_a_readable_file(t
         assert time.monotonic() - killed < 5 + 15
         assert f"the DEM at {address} did not answer" in text and "within 5 s" in text
         assert "Traceback" not in text
-        data = io.read(str(out))
+        data = output.read(str(out))
         assert len(data["time"]) >= 2 and np.all(np.isfinite(data["particles/position"]))
     finally:
         server.kill()
@@ -244,8 +244,8 @@ def test_cli_partitioned_run_writes_the_summary_with_its_timing(tmp_path, capsys
     summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["scheme"] == "serial" and summary["dem"] == "cfddem-jax DEM"
     assert summary["fluid_s"] > 0 and summary["dem_wait_s"] > 0 and summary["exchange_s"] > 0
-    assert io.read_config(str(out)).coupling.scheme == "serial"
-    assert io.read(str(out))["time"][-1] == pytest.approx(0.05, rel=1e-6)
+    assert output.read_config(str(out)).coupling.scheme == "serial"
+    assert output.read(str(out))["time"][-1] == pytest.approx(0.05, rel=1e-6)
     # A partitioned file does not restart: the DEM's state is not in it.
     code = cli.main(["run", "--restart", str(out), "--t-end", "0.1"])
     assert code == 2 and "partitioned run's DEM state" in capsys.readouterr().err

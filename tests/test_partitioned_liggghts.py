@@ -9,11 +9,11 @@ missing; CI installs it (.ci/run).
 
 import numpy as np
 import pytest
+from util import monolithic, partitioned
 
 import cfddem_jax as cd
 from cfddem_jax import cases, partitioned as pt
-from cfddem_jax.validation import mu_for_reynolds
-from util import monolithic, partitioned
+from cfddem_jax.lab.validation import mu_for_reynolds
 
 
 def liggghts_available():

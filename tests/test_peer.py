@@ -6,8 +6,9 @@ import os
 
 import pytest
 
-from cfddem_jax import cli, peer, report
-from cfddem_jax.validation import PEER
+from cfddem_jax import cli
+from cfddem_jax.lab import peer, report
+from cfddem_jax.lab.validation import PEER
 
 SHIPPED = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "goldschmidt_peer.json")
 G = 9.81

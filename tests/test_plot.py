@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from cfddem_jax import cli, io, plot
+from cfddem_jax import cli, output, plot
 
 RADIUS = 0.008  # m: the single-sphere case with a sphere large enough to check in pixels
 
@@ -18,7 +18,7 @@ def result(tmp_path_factory):
     code = cli.main(["run", "single-sphere", "--out", str(path), "--quiet", "--t-end", "0.04",
                      "--set", f"particles.radius={RADIUS}"])
     assert code == 0
-    data = io.read(str(path))
+    data = output.read(str(path))
     assert len(data["time"]) == 3  # frames at 0, 0.02, 0.04 s
     return path, data
 
@@ -158,7 +158,7 @@ def test_movie_formats_it_cannot_write(result, tmp_path, monkeypatch):
 
 
 def test_not_a_result_file(tmp_path):
-    with pytest.raises(io.OutputError):
+    with pytest.raises(output.OutputError):
         plot.side_view(tmp_path / "missing.h5")
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import cfddem_jax as cd
-from cfddem_jax import calibration, config, exchange, setup
+from cfddem_jax import calibration, config, exchange, simulation
 
 # Glass spheres of d = 100 um in water at eps = 0.8: the drag relaxation time at the voidage floor
 # (0.3) is 5.3e-5 s, the box's fluid step 4.7e-4 s.
@@ -42,9 +42,9 @@ def test_semi_implicit_suspension_settles_at_the_force_balance_at_nine_times_the
     assert cfg.dt_dem > 8 * config.drag_relaxation_time(cfg)
     state, params = cd.init(cfg)
     final, frames = cd.rollout(cd.make_step(cfg), state, params, n_steps=cfg.n_steps, save_every=1)
-    speeds = np.asarray(calibration.speed_series(setup.layout(cfg), final.particles.radius, frames,
+    speeds = np.asarray(calibration.speed_series(simulation.layout(cfg), final.particles.radius, frames,
                                                  float(np.prod(cfg.domain.size))))
-    law = setup.drag_law(cfg, jax.numpy.float64)
+    law = config.drag_law(cfg, jax.numpy.float64)
     expected = exchange.settling_velocity(law, FINE.radius, FINE.rho_p, FINE.rho_f, FINE.mu, 9.81, FINE.voidage)
     assert np.all(np.isfinite(speeds))
     assert speeds[len(speeds) // 2:].mean() == pytest.approx(expected, rel=1e-4)

@@ -10,11 +10,11 @@ import json
 import math
 
 import pytest
-
-from cfddem_jax import cli, validation
-from cfddem_jax.cases import fluidized_bed as fb
 from test_fluidized_bed import G, ergun_gradient
 from test_single_sphere import analytic_terminal_velocity
+
+from cfddem_jax import cli, correlations
+from cfddem_jax.lab import fluidized_bed as sweeps, validation
 
 
 @pytest.fixture(scope="module")
@@ -73,9 +73,9 @@ def test_standard_drag_curve_against_published_values():
     # 1.09 (Re = 100: 0.24 (1 + 0.1935 * 100^0.6305)) and 0.471 (Re = 1000: log10 C_D = 1.6435 - 1.1242 w
     # + 0.1558 w^2, w = 3). Brown & Lawler give 27.6, 1.073 and 0.463: within 2%.
     for re, table in ((1.0, 27.2), (100.0, 1.09), (1000.0, 0.471)):
-        assert validation.brown_lawler_cd(re) == pytest.approx(table, rel=0.02)
+        assert correlations.brown_lawler_cd(re) == pytest.approx(table, rel=0.02)
     # Stokes' limit: v_t = (rho_p - rho_f) g d^2 / (18 mu) for a 0.1 mm glass sphere in glycerol-like fluid.
-    v = validation.standard_terminal_velocity(5e-5, 2500.0, 1000.0, 1.0)
+    v = correlations.terminal_velocity(correlations.brown_lawler_cd, 1e-4, 2500.0, 1000.0, 1.0)
     assert v == pytest.approx(1500 * 9.81 * 1e-8 / 18.0, rel=1e-4)
 
 
@@ -146,8 +146,8 @@ def test_fixed_bed_follows_ergun(quick):
 def test_minimum_fluidization_velocity_and_expansion(quick):
     # U_mf where Ergun at the fixed bed's voidage meets the plateau, against Wen & Yu's correlation.
     runs = _fluidized_runs(quick)
-    u_mf = fb.measured_minimum_fluidization_velocity(list(runs.values()))
-    assert u_mf == pytest.approx(fb.wen_yu_minimum_fluidization_velocity(2e-3, 2500, 1000, 1e-3), rel=0.2)
+    u_mf = sweeps.measured_minimum_fluidization_velocity(list(runs.values()))
+    assert u_mf == pytest.approx(correlations.wen_yu_minimum_fluidization_velocity(2e-3, 2500, 1000, 1e-3), rel=0.2)
     # The bed expands with U; its voidage is the drag law's uniform-bed balance (the model's own
     # prediction, measured within 0.014 from 1.5 to 3 U_mf) and lies near Richardson & Zaki (the
     # closure differs from their correlation: up to 0.06 above it here).
@@ -161,7 +161,7 @@ def test_minimum_fluidization_velocity_and_expansion(quick):
 
 def test_garside_al_dibouni_at_the_papers_reynolds_number():
     # Garside & Al-Dibouni (1977) at Re = 50: n = 3.25.
-    assert validation.garside_al_dibouni_n(49.6) == pytest.approx(3.25, abs=0.01)
+    assert correlations.garside_al_dibouni_n(49.6) == pytest.approx(3.25, abs=0.01)
 
 
 def test_exponent_fit_recovers_a_power_law():

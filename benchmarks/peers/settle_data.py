@@ -3,7 +3,7 @@
     python benchmarks/peers/settle_data.py N PREFIX
 
 writes PREFIX.csv (what ``cfddem bench dem --data`` reads) and PREFIX.data (a LIGGGHTS
-granular data file) for the column of ``cfddem_jax.bench.settle_column(N)``: equal spheres
+granular data file) for the column of ``cfddem_jax.lab.bench.settle_column(N)``: equal spheres
 d = 5 mm, rho = 2500 kg/m^3, on a cubic lattice with 0.05 mm gaps, seeded random velocities up
 to 0.05 m/s per component, in a closed box 1.2 times the column's height. N is rounded up to
 whole lattice layers. Prints the sphere count and the box.
@@ -13,7 +13,7 @@ import sys
 
 import numpy as np
 
-from cfddem_jax.bench import SETTLE_DIAMETER, SETTLE_DENSITY, settle_column, write_settle_csv
+from cfddem_jax.lab.bench import SETTLE_DENSITY, SETTLE_DIAMETER, settle_column, write_settle_csv
 
 
 def write_liggghts_data(path, pos, vel, box):

@@ -28,16 +28,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
-from typing import Callable, Optional, Sequence
 
 import numpy as np
 
 from ..config import (Config, ConfigError, ContactConfig, CouplingConfig, DomainConfig, DragConfig, FluidConfig,
-                      OutputConfig, ParticlesConfig, TimeConfig)
-from . import Case, ergun_pressure_gradient, register
+                      OutputConfig, ParticlesConfig, TimeConfig, drag_law)
+from ..correlations import (GRAVITY, bisect, ergun_drag_slope, ergun_minimum_fluidization_velocity,
+                            ergun_pressure_gradient, richardson_zaki, wen_yu_minimum_fluidization_velocity)
+from ..dem import linear_contact_time
+from ..drag import sphere_volume
+from ..exchange import drag_along_slip
+from .registry import Case, register
 
-GRAVITY = 9.81  # m/s^2, the case's gravity (downwards along z)
 # The initial random packing's solid fraction, by side kind. It settles to a voidage of about 0.40
 # between periodic sides; between walls, which keep the centres a radius away, relaxation cannot
 # reach 0.59 (the walled bed settles to a looser packing).
@@ -54,76 +56,12 @@ PARAMETERS = (("velocity_ratio", 2.0), ("velocity", None), ("diameter", 2.0e-3),
               ("rho_f", 1000.0), ("mu", 1.0e-3), ("sides", "periodic"), ("size", "quick"))
 
 
-# ---------------------------------------------------------------------------
-# correlations (plain Python: references independent of the code's drag laws)
-
-
-def archimedes_number(d, rho_p, rho_f, mu, g=GRAVITY):
-    """Ar = d^3 rho_f (rho_p - rho_f) g / mu^2 (-); d in m, densities in kg/m^3, mu in Pa s, g in m/s^2."""
-    return d**3 * rho_f * (rho_p - rho_f) * g / mu**2
-
-
-def wen_yu_minimum_fluidization_velocity(d, rho_p, rho_f, mu, g=GRAVITY):
-    """Minimum fluidization velocity (m/s) of Wen & Yu (1966, AIChE J. 12, 610):
-    Re_mf = sqrt(33.7^2 + 0.0408 Ar) - 33.7, U_mf = Re_mf mu / (rho_f d).
-
-    d: sphere diameter (m); rho_p, rho_f: solid and fluid densities (kg/m^3); mu: viscosity (Pa s);
-    g: gravity (m/s^2)."""
-    re = math.sqrt(33.7**2 + 0.0408 * archimedes_number(d, rho_p, rho_f, mu, g)) - 33.7
-    return re * mu / (rho_f * d)
-
-
-def ergun_minimum_fluidization_velocity(eps, d, rho_p, rho_f, mu, g=GRAVITY):
-    """The superficial velocity (m/s) at which Ergun's pressure gradient through a bed of voidage
-    ``eps`` equals the bed's buoyant weight per volume, (1 - eps)(rho_p - rho_f) g: where the
-    fixed-bed branch of the pressure-drop curve meets the plateau. Units as
-    :func:`wen_yu_minimum_fluidization_velocity`."""
-    # Ergun / (1 - eps) = a U + b U^2: a quadratic with one positive root.
-    a = 150.0 * mu * (1.0 - eps) / (eps**3 * d**2)
-    b = 1.75 * rho_f / (eps**3 * d)
-    c = (rho_p - rho_f) * g
-    return 2.0 * c / (a + math.sqrt(a * a + 4.0 * b * c))
-
-
-def schiller_naumann_terminal_velocity(d, rho_p, rho_f, mu, g=GRAVITY):
-    """Terminal velocity (m/s) of one sphere in unbounded fluid with the standard drag curve of
-    Schiller & Naumann (1933), C_D = 24/Re (1 + 0.15 Re^0.687) for Re < 1000 and 0.44 above,
-    solved by bisection (plain Python, independent of the code's drag laws). Units as
-    :func:`wen_yu_minimum_fluidization_velocity`."""
-    def excess(u):  # drag minus buoyant weight, per unit sphere volume (N/m^3)
-        re = rho_f * u * d / mu
-        cd = 24.0 / re * (1.0 + 0.15 * re**0.687) if re < 1000.0 else 0.44
-        return 0.75 * cd * rho_f * u * u / d - (rho_p - rho_f) * g
-
-    lo, hi = 0.0, (rho_p - rho_f) * g * d**2 / (18.0 * mu)  # Stokes' speed bounds it from above
-    for _ in range(100):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if excess(mid) > 0.0 else (mid, hi)
-    return 0.5 * (lo + hi)
-
-
-def richardson_zaki(u, d, rho_p, rho_f, mu, g=GRAVITY):
-    """Richardson & Zaki (1954) expansion at superficial velocity ``u`` (m/s): U / u_t = eps^n, with
-    u_t from :func:`schiller_naumann_terminal_velocity` and n from Garside & Al-Dibouni (1977),
-    (5.1 - n) / (n - 2.7) = 0.1 Re_t^0.9. Returns (voidage, n, u_t m/s, Re_t)."""
-    from ..validation import garside_al_dibouni_n  # validation imports the cases: import here, not above
-
-    u_t = schiller_naumann_terminal_velocity(d, rho_p, rho_f, mu, g)
-    re_t = rho_f * u_t * d / mu
-    n = garside_al_dibouni_n(re_t)
-    return (u / u_t) ** (1.0 / n), n, u_t, re_t
-
-
 def force_balance_voidage(cfg: Config, u: float) -> float:
     """The voidage (-) at which the configured drag law holds a uniform bed at rest in a superficial
     flow ``u`` (m/s): drag(slip = u / eps, eps) = eps V g (rho_p - rho_f), the model's own
     prediction of the expansion (model A: the pressure gradient carries the mixture's weight).
     Bisection in [0.3, 0.999]; where the law jumps (Gidaspow at 0.8) it returns the jump. NaN
     where even a bed of voidage 0.3 would not be lifted (the bed stays fixed)."""
-    from ..drag import sphere_volume
-    from ..exchange import drag_along_slip
-    from ..setup import drag_law
-
     r, rho_p, rho_f, mu = cfg.particles.radius, cfg.particles.rho, cfg.fluid.rho, cfg.fluid.mu
     g = math.sqrt(sum(x * x for x in cfg.gravity))
     law = drag_law(cfg)
@@ -136,10 +74,7 @@ def force_balance_voidage(cfg: Config, u: float) -> float:
         return hi
     if excess(lo) < 0.0:
         return float("nan")
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if excess(mid) < 0.0 else (mid, hi)
-    return 0.5 * (lo + hi)
+    return bisect(excess, lo, hi, iterations=40)
 
 
 # ---------------------------------------------------------------------------
@@ -187,8 +122,6 @@ def _fluidized_bed(velocity_ratio=2.0, velocity=None, diameter=2.0e-3, rho_p=250
     # about 1% of d at most (0.1% on average) with the whole weight on contacts (U = 0).
     weight = count * volume * (rho_p - rho_f) * GRAVITY / (width * width)
     stiffness = STIFFNESS_FACTOR * weight * diameter
-    from ..dem import linear_contact_time
-
     restitution = 0.5
     mass = rho_p * volume
     t_contact = linear_contact_time(0.5 * mass, stiffness, restitution)
@@ -198,8 +131,7 @@ def _fluidized_bed(velocity_ratio=2.0, velocity=None, diameter=2.0e-3, rho_p=250
     eps0 = 0.4
     phi = rho_p * (1.0 - eps0) / (rho_f * eps0)
     slip = max(u, 3.0 * u_mf) / eps0  # the fastest of a sweep to 3 U_mf: one step for all of it
-    slope = 150.0 * (1.0 - eps0) * mu / (eps0 * diameter**2) + 2.0 * 1.75 * rho_f * slip / diameter  # Ergun, per V
-    tau = rho_p / slope
+    tau = rho_p / ergun_drag_slope(slip, eps0, diameter, rho_f, mu)
     limit = 0.5 * tau * math.log(phi / (phi - 1.0)) if phi > 1.0 else math.inf
     limit = min(limit, 0.3 * cell * eps0 / max(u, 1e-12))  # CFL 0.3 in the bed
     dt = FRAME_INTERVAL / max(50, math.ceil(FRAME_INTERVAL / limit))  # frames on whole steps
@@ -351,62 +283,3 @@ register(Case("fluidized-bed", "1000 glass spheres (d = 2 mm) in a periodic colu
               "velocity inlet, Gidaspow drag; fluidized_bed.velocity_ratio sets U / U_mf (Wen-Yu, 2 by default); "
               "pressure drop against the bed's weight and Ergun (under a minute)",
               _fluidized_bed, fluidized_bed_summary, namespace="fluidized_bed", parameters=PARAMETERS))
-
-
-# ---------------------------------------------------------------------------
-# the sweep behind the pressure-drop curve
-
-
-def run(cfg: Config):
-    """(final state, frames, summary) of one run of ``cfg`` in memory (no output file)."""
-    from ..setup import init, make_step
-    from ..step import rollout
-    from . import summarize
-
-    state, params = init(cfg)
-    final, frames = rollout(make_step(cfg), state, params, n_steps=cfg.n_steps, save_every=cfg.save_every)
-    return final, frames, summarize(cfg, final, frames)
-
-
-def sweep(ratios: Sequence[float], log: Optional[Callable[[str], None]] = None, **case_params) -> list:
-    """Summaries of the case at inlet velocities ``ratio`` x U_mf (Wen & Yu) for each of ``ratios``,
-    the other case parameters (``rho_p``, ``mu``, ``sides``, ``size`` ...) as given. Runs one after
-    another in this process: the packing and the compiled step are made once and reused. ``log``
-    gets one line per run."""
-    if "velocity" in case_params or "velocity_ratio" in case_params:
-        raise ConfigError("fluidized_bed.velocity", case_params.get("velocity", case_params.get("velocity_ratio")),
-                          "the sweep sets the velocity from its ratios")
-    from . import get
-
-    out = []
-    for k, ratio in enumerate(ratios):
-        cfg = get("fluidized-bed", {**case_params, "velocity_ratio": float(ratio)})
-        t0 = time.time()
-        _, _, summary = run(cfg)
-        out.append(summary)
-        if log is not None:
-            log(f"fluidized-bed U/U_mf = {ratio:g} ({k + 1}/{len(ratios)}): dp/W' = "
-                f"{summary['pressure_drop_ratio']:.3f}, eps = {summary['voidage']:.3f}, {time.time() - t0:.1f} s")
-    return out
-
-
-def measured_minimum_fluidization_velocity(summaries: Sequence[dict]) -> float:
-    """U_mf (m/s) where the fixed-bed branch meets the plateau of a sweep's pressure-drop curve.
-
-    The fixed-bed runs are those whose pressure drop is below 90% of the bed's buoyant weight
-    (``bed_weight_pressure``), the plateau the mean drop of the others. The fixed-bed branch is
-    Ergun at the fixed runs' mean voidage over their mean bed height, so U_mf solves
-    Ergun(U, eps_fixed) H_fixed = plateau. NaN without runs on both sides.
-    """
-    fixed = [s for s in summaries if s["pressure_drop"] < 0.9 * s["bed_weight_pressure"]]
-    floating = [s for s in summaries if s["pressure_drop"] >= 0.9 * s["bed_weight_pressure"]]
-    if not fixed or not floating:
-        return float("nan")
-    eps = float(np.mean([s["voidage"] for s in fixed]))
-    height = float(np.mean([s["bed_height"] for s in fixed]))
-    plateau = float(np.mean([s["pressure_drop"] for s in floating]))
-    d, rho, mu = fixed[0]["diameter"], fixed[0]["fluid_density"], fixed[0]["viscosity"]
-    # Ergun's drop over the bed, a U + b U^2 = plateau: its positive root.
-    a = 150.0 * mu * (1.0 - eps) ** 2 * height / (eps**3 * d**2)
-    b = 1.75 * rho * (1.0 - eps) * height / (eps**3 * d)
-    return 2.0 * plateau / (a + math.sqrt(a * a + 4.0 * b * plateau))

@@ -27,13 +27,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import fluid, io
-from .. import step as _step
+from .. import fluid, output, simulation, step as _step
 from ..config import with_updates
-from .. import setup
 from ..dem import ParticleState
 from ..drag import sphere_volume
 from ..fluid import FluidState
+from . import transport
+from .dem_side import OwnDem
+from .liggghts import LiggghtsDem
 from .messages import FORCING, PartitionError
 
 
@@ -97,12 +98,12 @@ class Coupled:
         self.cfg = cfg = with_updates(cfg, {"coupling.scheme": self.scheme})  # validated for a partitioned run
         link = self.link
         # This side holds the fluid only: the particles are the DEM's, so none are built here.
-        self.static = setup.static_of(cfg)
-        self.dtype = setup.dtype_of(cfg)
-        self.params = setup.params_of(cfg, self.dtype)
-        self.diagnostics = setup.initial_diagnostics(cfg, self.dtype)
+        self.static = simulation.static_of(cfg)
+        self.dtype = simulation.dtype_of(cfg)
+        self.params = simulation.params_of(cfg, self.dtype)
+        self.diagnostics = simulation.initial_diagnostics(cfg, self.dtype)
         self.timing = Timing()
-        self.remote = link.start(dict(config=io.config_json(cfg), dt=self.static.dt))
+        self.remote = link.start(dict(config=output.config_json(cfg), dt=self.static.dt))
         dt_dem = float(self.remote.get("dt_dem", 0.0))
         if abs(dt_dem * self.static.substeps - self.static.dt) > 1e-9 * self.static.dt:
             raise PartitionError(f"the DEM steps {dt_dem:g} s, but time.dt / coupling.substeps = "
@@ -111,7 +112,7 @@ class Coupled:
         t, p = link.particles()
         self._p = self._particles(p, t, 0)
         # The fluid at rest, with the voidage of the DEM's particles (a user's LIGGGHTS input brings its own).
-        self.fl = FluidState(u=setup.initial_velocity(cfg, self.dtype), p=setup.hydrostatic_pressure(cfg, self.dtype),
+        self.fl = FluidState(u=simulation.initial_velocity(cfg, self.dtype), p=simulation.hydrostatic_pressure(cfg, self.dtype),
                              eps=_voidage(self.static, jnp.asarray(self._p["position"]), jnp.asarray(self._p["radius"])))
         self.steps = 0
         self.kick = np.zeros_like(self._p["velocity"])
@@ -235,8 +236,6 @@ def link_for(dem: str, process: bool = False, connect=None, timeout: float = 120
     """The link to the DEM named ``dem`` (``own``, ``liggghts``, ``liggghts:IN_FILE``): in this
     process, in a child process (``process``) or at the address of a running ``cfddem dem-serve``
     (``connect``); ``log``: where LIGGGHTS in this process writes its log."""
-    from . import transport
-
     if connect:
         return transport.ZmqLink(connect, timeout=timeout)
     if process:
@@ -248,11 +247,7 @@ def dem_factory(dem: str, log=None):
     """``cfg -> DEM side`` for ``own`` or ``liggghts[:IN_FILE]`` (``log``: where LIGGGHTS writes its log)."""
     name, _, path = dem.partition(":")
     if name == "own" and not path:
-        from .dem_side import OwnDem
-
         return OwnDem
     if name == "liggghts":
-        from .liggghts import LiggghtsDem
-
         return lambda cfg: LiggghtsDem(cfg, input_file=path or None, log=log)
     raise PartitionError(f"--dem {dem}: own or liggghts[:IN_FILE]")

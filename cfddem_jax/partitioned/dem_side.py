@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import step as _step
+from ..simulation import init, static_of
 from ..step import Forcing
 from .messages import FORCING, PartitionError
 
@@ -55,8 +56,6 @@ class OwnDem:
     name = "cfddem-jax DEM"
 
     def __init__(self, cfg):
-        from ..setup import init, static_of
-
         state, self.params = init(cfg)
         self.static = static_of(cfg)
         self.ps, self.nbrs = state.particles, state.neighbors

@@ -37,6 +37,7 @@ import tempfile
 
 import numpy as np
 
+from ..simulation import initial_particles, neighbour_settings
 from .dem_side import check_interval
 from .messages import PartitionError
 
@@ -123,8 +124,6 @@ def write_data(path, cfg, position, velocity, radius):
 
 def input_commands(cfg, data_path):
     """The LIGGGHTS input for ``cfg`` whose particles are in ``data_path`` (:func:`write_data`)."""
-    from ..setup import initial_particles, neighbour_settings
-
     _, _, radius = initial_particles(cfg)
     masses = cfg.particles.rho * 4.0 / 3.0 * math.pi * np.asarray(radius) ** 3
     _, skin = neighbour_settings(cfg)
@@ -179,8 +178,6 @@ class LiggghtsDem:
             self._setup(cfg, input_file, log)
 
     def _setup(self, cfg, input_file, log):
-        from ..setup import initial_particles
-
         self.log = log
         self.units = "SI"
         if input_file is not None:

@@ -28,6 +28,7 @@ import threading
 import time
 from typing import Callable, Optional
 
+from ..config import from_dict, validate
 from . import messages
 from .messages import PartitionError
 
@@ -52,7 +53,6 @@ class Endpoint:
             if self.dem is not None:
                 raise PartitionError("a second hello: this DEM already serves a run")
             messages.check_hello(fields, "fluid side")
-            from ..config import from_dict, validate
             import json
 
             self.dem = self.make_dem(validate(from_dict(json.loads(fields["config"]))))

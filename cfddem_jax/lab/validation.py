@@ -24,8 +24,17 @@ from typing import Callable, List, Optional
 
 import numpy as np
 
-from . import cases
-from .config import Config, with_updates
+from .. import cases
+from ..cases.fluidized_bed import SIZES
+from ..config import Config, with_updates
+from ..correlations import (brown_lawler_cd, dallavalle_cd, ergun_pressure_gradient, garside_al_dibouni_n,
+                            terminal_velocity)
+from ..drag import sphere_volume
+from ..fluid import face_voidage
+from ..simulation import (drag_along_slip, drag_coefficient, layout, settling_velocity,
+                          terminal_velocity as model_terminal_velocity)
+from .fluidized_bed import measured_minimum_fluidization_velocity
+from .runs import run_case
 
 # Reduced size: a 0.5 x 0.5 x 1 m box on 10 cm cells (1.7 d; the full case has 20 cm cells, 3.3 d).
 # Its voidages (0.65-0.93) are dilute enough for the self-induced slip of small cells to stay
@@ -110,14 +119,7 @@ class Section:
         return not self.unexplained
 
 
-def run_case(cfg: Config):
-    """(final state, frames, summary) of one in-memory run."""
-    from .setup import init, make_step
-    from .step import rollout
 
-    state, params = init(cfg)
-    final, frames = rollout(make_step(cfg), state, params, n_steps=cfg.n_steps, save_every=cfg.save_every)
-    return final, frames, cases.summarize(cfg, final, frames)
 
 
 def _progress(log: Optional[Callable], text: str):
@@ -135,8 +137,6 @@ def mu_for_reynolds(cfg: Config, re: float) -> float:
     From v_t^2 = 4 g D (rho_p - rho_f) / (3 rho_f C_D(Re)) with Re = rho_f v_t D / mu fixed,
     C_D(Re) is known, hence v_t, hence mu = rho_f v_t D / Re.
     """
-    from .setup import drag_coefficient
-
     r, rho = cfg.particles.radius, cfg.fluid.rho
     g = math.sqrt(sum(x * x for x in cfg.gravity))
     d = 2.0 * r
@@ -146,37 +146,12 @@ def mu_for_reynolds(cfg: Config, re: float) -> float:
     return rho * v * d / re
 
 
-def brown_lawler_cd(re: float) -> float:
-    """The standard drag curve of a sphere, Brown & Lawler (2003), Re < 2e5:
-    C_D = 24/Re (1 + 0.150 Re^0.681) + 0.407 / (1 + 8710/Re), fitted to 480 corrected experiments."""
-    return 24.0 / re * (1.0 + 0.150 * re**0.681) + 0.407 / (1.0 + 8710.0 / re)
-
-
-def standard_terminal_velocity(radius: float, rho_p: float, rho_f: float, mu: float, g: float = 9.81) -> float:
-    """Terminal velocity (m/s) of a sphere on the standard drag curve: the root of
-    v^2 = 4 g d (rho_p - rho_f) / (3 rho_f C_D(rho_f v d / mu)), by bisection (plain floats)."""
-    d = 2.0 * radius
-
-    def residual(v):
-        return 3.0 * rho_f * brown_lawler_cd(rho_f * v * d / mu) * v * v - 4.0 * g * d * (rho_p - rho_f)
-
-    lo, hi = 1e-12, 1.0
-    while residual(hi) < 0:
-        hi *= 2.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if residual(mid) < 0 else (lo, mid)
-    return 0.5 * (lo + hi)
-
-
 def _dallavalle_excess(re: float) -> float:
     """C_D = (0.63 + 4.8/sqrt(Re))^2 (Dallavalle, Di Felice's single-sphere drag) over the standard curve."""
-    return (0.63 + 4.8 / math.sqrt(re)) ** 2 / brown_lawler_cd(re) - 1.0
+    return dallavalle_cd(re) / brown_lawler_cd(re) - 1.0
 
 
 def single_sphere(quick: bool, log=None) -> Section:
-    from .setup import terminal_velocity
-
     targets = (0.1, 10.0, 1000.0) if quick else (0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
     base = cases.get("single-sphere")
     r, rho_p, rho_f = base.particles.radius, base.particles.rho, base.fluid.rho
@@ -191,8 +166,8 @@ def single_sphere(quick: bool, log=None) -> Section:
         _, _, s = run_case(cfg)
         _, _, sn = run_case(with_updates(cfg, {"drag.law": "schiller_naumann"}))
         _progress(log, f"single-sphere Re={re:g} ({k + 1}/{len(targets)}): {time.time() - t0:.1f} s")
-        analytic = terminal_velocity(cfg)
-        standard = standard_terminal_velocity(r, rho_p, rho_f, mu, g)
+        analytic = model_terminal_velocity(cfg)
+        standard = terminal_velocity(brown_lawler_cd, 2.0 * r, rho_p, rho_f, mu, g)
         for key, value in (("reynolds", s["reynolds"]), ("simulated", s["terminal_velocity"]), ("analytic", analytic),
                            ("standard", standard), ("schiller_naumann", sn["terminal_velocity"])):
             data[key].append(value)
@@ -255,10 +230,6 @@ def column_balances(cfg: Config, final, frames, t_from: float) -> dict:
     volume flux through a horizontal face (fluid sum eps_f u_z dA, minus the rate of change of the
     solid volume below it) over V_p v; ``speed``: the mean settling speed (m/s).
     """
-    from .drag import sphere_volume
-    from .fluid import face_voidage
-    from .setup import layout
-
     lay = layout(cfg)
     t = np.asarray(frames.time)
     use = t > t_from
@@ -281,8 +252,6 @@ def column_balances(cfg: Config, final, frames, t_from: float) -> dict:
 
 
 def sphere_column(quick: bool, log=None) -> Section:
-    from .setup import terminal_velocity
-
     ratios = (3.0, 4.0) if quick else (2.0, 3.0, 4.0, 6.0)
     verification, validation, data = [], [], {"ratio": [], "speed_ratio": []}
     for k, ratio in enumerate(ratios):
@@ -292,7 +261,7 @@ def sphere_column(quick: bool, log=None) -> Section:
         # After ten relaxation times v_t / g' (0.16 s at Re ~ 10).
         b = column_balances(cfg, final, frames, t_from=0.2)
         _progress(log, f"sphere-column dx/d={ratio:g} ({k + 1}/{len(ratios)}): {time.time() - t0:.1f} s")
-        v_law = terminal_velocity(cfg)
+        v_law = model_terminal_velocity(cfg)
         data["ratio"].append(ratio)
         data["speed_ratio"].append(b["speed"] / v_law)
         label = f"dx/d = {ratio:g}"
@@ -324,8 +293,6 @@ def sphere_column(quick: bool, log=None) -> Section:
 
 
 def _ergun_drop_for_reynolds(cfg: Config, re: float, voidage: float, length: float) -> float:
-    from .cases import ergun_pressure_gradient
-
     d, rho, mu = 2.0 * cfg.particles.radius, cfg.fluid.rho, cfg.fluid.mu
     u = re * mu / (rho * d)
     return ergun_pressure_gradient(u, voidage, d, rho, mu) * length
@@ -337,9 +304,6 @@ def model_bed_drop(cfg: Config, superficial: float, voidage: float, length: floa
     The fluid's momentum balance in a fixed bed is eps dp/dz = n F, n = (1 - eps) / V_p spheres
     per volume, F the drag at interstitial slip U / eps: dp = L (1 - eps) F / (eps V_p).
     """
-    from .drag import sphere_volume
-    from .setup import drag_along_slip
-
     f = drag_along_slip(cfg, superficial / voidage, voidage)
     return length * (1.0 - voidage) * f / (voidage * sphere_volume(cfg.particles.radius))
 
@@ -442,15 +406,7 @@ def fit_exponent(eps, ratio):
     return n, (1.0 - ss_res / ss_tot) if ss_tot > 0 else float("nan")
 
 
-def garside_al_dibouni_n(re: float) -> float:
-    """Garside & Al-Dibouni (1977): (5.1 - n) / (n - 2.7) = 0.1 Re^0.9."""
-    k = 0.1 * re**0.9
-    return (5.1 + 2.7 * k) / (1.0 + k)
-
-
 def hindered_settling(quick: bool, log=None) -> Section:
-    from .setup import settling_velocity
-
     base = cases.get("hindered-settling")
     counts = (774, 332, 155) if quick else (7000, 5000, 3000, 1500, 700)
     runs = []
@@ -509,15 +465,11 @@ def hindered_settling(quick: bool, log=None) -> Section:
 
 
 def _analytic_single(cfg: Config) -> float:
-    """Terminal velocity with C_D = (0.63 + 4.8/sqrt(Re))^2 by fixed-point iteration (independent of exchange)."""
+    """Terminal velocity with C_D = (drag.d + drag.e / sqrt(Re))^2 on the host (independent of exchange)."""
     r, rho, mu = cfg.particles.radius, cfg.fluid.rho, cfg.fluid.mu
     g = math.sqrt(sum(x * x for x in cfg.gravity))
-    v = 0.1
-    for _ in range(500):
-        re = 2.0 * rho * v * r / mu
-        cd_ = (cfg.drag.d + cfg.drag.e / math.sqrt(re)) ** 2
-        v = math.sqrt(8.0 * g * r * (cfg.particles.rho - rho) / (3.0 * rho * cd_))
-    return v
+    return terminal_velocity(lambda re: (cfg.drag.d + cfg.drag.e / math.sqrt(re)) ** 2, 2.0 * r, cfg.particles.rho,
+                             rho, mu, g)
 
 
 # ---------------------------------------------------------------------------
@@ -582,8 +534,6 @@ FIXED_BED_QUICK_T_END = 0.6
 
 
 def fluidized_bed(quick: bool, log=None) -> Section:
-    from .cases import fluidized_bed as fb
-
     ratios = FLUIDIZED_RATIOS_QUICK if quick else FLUIDIZED_RATIOS
     runs, views = [], {}
     for k, ratio in enumerate(ratios):
@@ -615,12 +565,12 @@ def fluidized_bed(quick: bool, log=None) -> Section:
                 f"the model expands to its own drag law's uniform bed ({s['force_balance_voidage']:.3f}, the "
                 "verification row): Gidaspow's Wen-Yu branch, eps^-2.65 beyond eps = 0.8 and Ergun below, is not "
                 "Richardson-Zaki's eps^n with n = " f"{s['richardson_zaki_n']:.2f}; a closure's deviation"))
-    u_mf = fb.measured_minimum_fluidization_velocity(runs)
+    u_mf = measured_minimum_fluidization_velocity(runs)
     validation.append(rel_row("U_mf where the fixed-bed branch meets the plateau (m/s)", u_mf, u_mf_wy, 0.20,
                               "Wen & Yu (1966)", VALIDATION))
     s0 = runs[0]
     notes = [
-        f"{fb.SIZES['quick'][1]} glass spheres (d = {1e3 * s0['diameter']:g} mm, rho_p = "
+        f"{SIZES['quick'][1]} glass spheres (d = {1e3 * s0['diameter']:g} mm, rho_p = "
         f"{s0['particle_density']:g}) in water (mu = {s0['viscosity']:g} Pa s), a column with periodic sides, a "
         "velocity inlet at the bottom (its face is the DEM wall the bed rests on) and a pressure outlet above a "
         "freeboard, gravity, Gidaspow drag (cases/fluidized_bed.py). The inlet velocity is swept from "
@@ -634,7 +584,7 @@ def fluidized_bed(quick: bool, log=None) -> Section:
         "of experiments; the expanded bed's voidage against Richardson & Zaki's U / u_t = eps^n, u_t from "
         "Schiller-Naumann.",
     ] + ([f"Quick sweep: the fixed beds run {FIXED_BED_QUICK_T_END:g} s (at rest on the distributor from 0.1 s), "
-          f"the floating ones {fb.SIZES['quick'][2]:g} s."] if quick else [])
+          f"the floating ones {SIZES['quick'][2]:g} s."] if quick else [])
     data = {"runs": runs, "ratios": list(ratios), "u_mf": u_mf, "u_mf_wen_yu": u_mf_wy, "views": views,
             "width": cfg.domain.size[0], "height": cfg.domain.size[2]}
     return Section("fluidized-bed", "Fluidized bed: pressure drop against the inlet velocity",

@@ -9,8 +9,11 @@ from typing import List
 
 import numpy as np
 
-from .validation import (PAPER_N, PEER, RICHARDSON_ZAKI_BAND, VALIDATION, VERIFICATION, Row, Section,
-                         garside_al_dibouni_n)
+from ..correlations import ergun_pressure_gradient, garside_al_dibouni_n, kozeny_carman_pressure_gradient
+from ..plot import save_png
+from .bench import machine as facts
+from .peer import plot
+from .validation import PAPER_N, PEER, RICHARDSON_ZAKI_BAND, VALIDATION, VERIFICATION, Row, Section
 
 
 def _fmt(x) -> str:
@@ -85,8 +88,6 @@ def fig_sphere_column(section: Section, out_dir: str) -> str:
 
 
 def fig_packed_bed(section: Section, out_dir: str) -> str:
-    from .cases import ergun_pressure_gradient, kozeny_carman_pressure_gradient
-
     plt = _figure()
     fig, ax = plt.subplots(figsize=(6, 4.5))
     g = section.data["gidaspow"]
@@ -105,8 +106,6 @@ def fig_packed_bed(section: Section, out_dir: str) -> str:
 
 
 def fig_packed_bed_inlet(section: Section, out_dir: str) -> str:
-    from .cases import ergun_pressure_gradient
-
     plt = _figure()
     fig, ax = plt.subplots(figsize=(6, 4.5))
     runs = section.data["runs"]
@@ -168,8 +167,6 @@ def fig_cloud_distribution(section: Section, out_dir: str) -> str:
 
 
 def fig_fluidized_bed(section: Section, out_dir: str) -> str:
-    from .cases import ergun_pressure_gradient
-
     plt = _figure()
     d = section.data
     runs = d["runs"]
@@ -209,8 +206,6 @@ def fig_fluidized_bed_side_view(section: Section, out_dir: str) -> str:
 
 
 def fig_peer(section: Section, out_dir: str) -> str:
-    from .peer import plot
-
     plot(section.data["result"], os.path.join(out_dir, "dpmfoam_goldschmidt.png"))
     return "dpmfoam_goldschmidt.png"
 
@@ -224,8 +219,6 @@ FIGURES = {"single-sphere": [fig_single_sphere], "sphere-column": [fig_sphere_co
 def _save(fig, plt, out_dir, name, tight=True) -> str:
     if tight:
         fig.tight_layout()
-    from .plot import save_png
-
     save_png(fig, os.path.join(out_dir, name))
     plt.close(fig)
     return name
@@ -235,8 +228,6 @@ def _save(fig, plt, out_dir, name, tight=True) -> str:
 
 
 def machine() -> str:
-    from .bench import machine as facts
-
     m = facts()
     return f"{m['cpu']}, {m['cores']} cores, jax {m['jax']} on {m['device'].split(':')[0]}"
 

@@ -22,9 +22,11 @@ import json
 import os
 from typing import Dict, List
 
+from ..correlations import GRAVITY
+from ..plot import save_png
 from .validation import PEER, Row, Section, info_row
 
-G = 9.81  # m/s^2, the tutorial's gravity
+G = GRAVITY  # m/s^2, the tutorial's gravity
 REQUIRED_RUNS = ("DPMFoam", "ours-configured")
 ROW_TIMES = (0.002, 0.01, 0.02, 0.05, 0.1)  # s: the start, the falling phase, the end
 
@@ -1103,8 +1105,6 @@ def plot(result: dict, path: str) -> str:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from .plot import save_png
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 5.2))
     runs = result["runs"]

@@ -29,8 +29,12 @@ from typing import Optional
 
 import numpy as np
 
-from .config import (Config, ContactConfig, CouplingConfig, DomainConfig, DragConfig, FluidConfig, OutputConfig,
-                     ParticlesConfig, TimeConfig, validate)
+from .. import cases, native
+from ..config import (Config, ContactConfig, CouplingConfig, DomainConfig, DragConfig, FluidConfig, OutputConfig,
+                      ParticlesConfig, TimeConfig, validate, with_updates)
+from ..correlations import GRAVITY
+from ..simulation import init, make_step
+from ..step import _chunk, advance_chunk, check, rollout
 
 DEM_DT = 1.0e-5  # s, the DEM step of the settling column (LIGGGHTS' too)
 SETTLE_DIAMETER, SETTLE_DENSITY, SETTLE_GAP, SETTLE_VMAX = 0.005, 2500.0, 0.00005, 0.05  # m, kg/m^3, m, m/s
@@ -46,8 +50,6 @@ def machine() -> dict:
             cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    from . import native
-
     dev = jax.devices()[0]
     return dict(cpu=cpu, cores=os.cpu_count(), jax=jax.__version__, device=f"{dev.platform}:{dev.device_kind}",
                 xla_flags=os.environ.get("XLA_FLAGS", ""), native_kernels=native.enabled())
@@ -129,7 +131,7 @@ def dem_config(path, substeps: int = 100, precision: str = "float32") -> Config:
         coupling=CouplingConfig(fluid_forces=False, two_way=False, substeps=substeps),
         time=TimeConfig(dt=DEM_DT * substeps, t_end=DEM_DT * substeps),
         output=OutputConfig(interval=DEM_DT * substeps),
-        gravity=(0.0, 0.0, -9.81), precision=precision))
+        gravity=(0.0, 0.0, -GRAVITY), precision=precision))
 
 
 def goldschmidt_config(positions_path=None, t_end: float = 0.004, precision: str = "float32") -> Config:
@@ -157,7 +159,7 @@ def goldschmidt_config(positions_path=None, t_end: float = 0.004, precision: str
         coupling=CouplingConfig(substeps=12, eps_floor=0.3),
         time=TimeConfig(dt=dt, t_end=t_end),
         output=OutputConfig(interval=t_end),
-        gravity=(0.0, 0.0, -9.81), precision=precision))
+        gravity=(0.0, 0.0, -GRAVITY), precision=precision))
 
 
 def fluid_config(cells: int = 64, steps: int = 10, precision: str = "float32") -> Config:
@@ -176,9 +178,6 @@ def fluid_config(cells: int = 64, steps: int = 10, precision: str = "float32") -
 def _time_chunks(cfg: Config, fluid_steps: int, repeats: int):
     """Compile time and the median wall time of ``fluid_steps`` jitted steps (after one warm-up)."""
     import jax
-
-    from .setup import init, make_step
-    from .step import advance_chunk, check
 
     state, params = init(cfg)
     step = make_step(cfg)
@@ -202,9 +201,6 @@ def dem(path, steps: int = 2000, substeps: int = 100, precision: str = "float32"
     ``window_rates`` particle-steps/s in each window of ``window`` DEM steps; ``particle_steps_per_s``
     over ``wall_s`` and ``total_s`` = compile_s + wall_s."""
     import jax
-
-    from .setup import init, make_step
-    from .step import _chunk, advance_chunk, check
 
     substeps = min(substeps, steps)
     cfg = dem_config(path, substeps, precision)
@@ -303,11 +299,6 @@ def grad(substeps: int = 1000, particles: Optional[int] = None, repeats: int = 3
     import dataclasses
 
     import jax.numpy as jnp
-
-    from . import cases
-    from .config import with_updates
-    from .setup import init, make_step
-    from .step import rollout
 
     cfg = cases.get("small-cloud")
     updates = {"precision": precision, "coupling.substeps": 50}

@@ -45,7 +45,12 @@ SERIES = ("particles/position", "particles/velocity", "fluid/u_x", "fluid/u_y", 
           "fluid/eps", "display/u", "display/p", "display/eps")
 
 
+from . import __version__
+from .config import from_dict
+from .fluid import face_to_cell
 from .paths import OutputError  # noqa: E402  (part of this module's interface)
+from .paths import check_output, write_text
+from .simulation import init
 
 
 def config_json(cfg) -> str:
@@ -63,8 +68,6 @@ def size_classes(radius) -> np.ndarray:
 
 def _display_fields(state, periodic):
     """Cell-centred u (z, y, x, 3), p and eps (z, y, x) of a state, for viewers."""
-    from .fluid import face_to_cell
-
     u = np.stack([np.asarray(face_to_cell(state.fluid.u[d], d, periodic[d])) for d in range(3)], axis=-1)
     return {"display/u": u.transpose(2, 1, 0, 3), "display/p": np.asarray(state.fluid.p).T,
             "display/eps": np.asarray(state.fluid.eps).T}
@@ -102,8 +105,6 @@ class Writer:
         if exists and not force:
             raise OutputError(f"output file {self.path} already exists; pass --force to replace it "
                               f"or --out to write elsewhere")
-        from .paths import check_output
-
         check_output(self.path, force=True, option="output.path")
         self._write_path = self.path + ".partial" if exists else self.path
         self.frames = 0
@@ -119,8 +120,6 @@ class Writer:
             raise
 
     def _create(self, cfg, state) -> None:
-        from . import __version__
-
         f = self._file
         f.attrs["case"] = cfg.name
         f.attrs["config"] = config_json(cfg)
@@ -294,8 +293,6 @@ def write_xdmf(f: h5py.File, xdmf_path: str, h5_name: str) -> None:
             att = ET.SubElement(grid, "Attribute", Name=name, AttributeType=kind, Center="Cell")
             _slab(att, h5_name, f"display/{name}", k, frames, shape, prec)
     ET.indent(root)
-    from .paths import write_text
-
     # Through a temporary file: never a half-written sidecar, and none left behind on a full disk.
     write_text(xdmf_path, '<?xml version="1.0" ?>\n<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n'
                + ET.tostring(root, encoding="unicode") + "\n")
@@ -330,8 +327,6 @@ def _write_checkpoint(f: h5py.File, state) -> None:
 
 def read_config(path: str):
     """The configuration a result file was written with."""
-    from .config import from_dict
-
     with _open(path) as f:
         return from_dict(json.loads(f.attrs["config"]))
 
@@ -339,8 +334,6 @@ def read_config(path: str):
 def restore_state(path: str, cfg):
     """``(state, params)`` exactly as they were after the file's last frame."""
     import jax.numpy as jnp
-
-    from .setup import init
 
     with _open(path) as f:
         if "checkpoint" not in f:

@@ -20,14 +20,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import dem, drag, exchange, fluid
-from .config import Config, ConfigError, check_physical, particle_radii_bounds, validate, with_updates
-from .config import get as config_get
-from .config import keys as config_keys
+from . import dem, exchange, fluid
+from .config import (Config, ConfigError, check_physical, contact_law, drag_law, get as config_get, keys as config_keys,
+                     parse_value, particle_radii_bounds, validate, with_updates)
 from .dem import ParticleState
 from .drag import sphere_volume
 from .fluid import DomainParams, FluidParams, FluidState
-from .params import ParticleParams, Params, leaves_with_keys
+from .packing import relaxed_random
+from .params import Params, ParticleParams, leaves_with_keys
 from .step import Diagnostics, State, Static, Step, stack_states, with_mass
 
 
@@ -83,20 +83,6 @@ def make_step(cfg: Config) -> Step:
 # traced part
 
 
-def drag_law(cfg: Config, dtype=jnp.float32):
-    """The configured drag law with its constants (``drag.law``, ``drag.slip``, ``drag.a`` ...)."""
-    cls = drag.LAWS[cfg.drag.law]
-    names = [f.name for f in dataclasses.fields(cls) if f.name != "slip"]
-    values = {n: jnp.asarray(getattr(cfg.drag, n), dtype) for n in names}
-    return cls(**values, slip=cfg.drag.slip) if cls is drag.DiFelice else cls(**values)
-
-
-def contact_law(cfg: Config, dtype=jnp.float32):
-    """The configured contact law with its constants (``contact.model``, ``contact.stiffness`` ...)."""
-    cls = dem.LAWS[cfg.contact.model]
-    return cls(**{f.name: jnp.asarray(getattr(cfg.contact, f.name), dtype) for f in dataclasses.fields(cls)})
-
-
 def params_of(cfg: Config, dtype=jnp.float32) -> Params:
     """Every physical constant of ``cfg`` as arrays of ``dtype``, under its configuration key."""
     def a(x):
@@ -130,8 +116,6 @@ def with_params(params: Params, updates, cfg: Optional[Config] = None) -> Params
     ``fluid.rho`` starts from the old pressure (the projection corrects it within that step). For
     an initial state of the new constants, ``init(with_updates(cfg, updates))``.
     """
-    from .config import _parse_value
-
     items = dict(updates.items() if isinstance(updates, dict) else updates)
     known = dict(leaves_with_keys(params))
     for key, value in items.items():
@@ -139,7 +123,7 @@ def with_params(params: Params, updates, cfg: Optional[Config] = None) -> Params
             raise ConfigError(key, value, "not a traced constant of these params (changing it recompiles: use "
                               "cfddem_jax.with_updates and make_step); traced: " + ", ".join(known))
         if isinstance(value, str):
-            value = _parse_value(key, value, (0.0, 0.0, 0.0) if key == "gravity" else 0.0)
+            value = parse_value(key, value, (0.0, 0.0, 0.0) if key == "gravity" else 0.0)
         items[key] = value
         if isinstance(value, jax.core.Tracer):
             continue  # a traced value cannot be checked here; the configuration's ranges still apply
@@ -189,8 +173,6 @@ def initial_particles(cfg: Config):
     if p.packing == "rsa":
         return _sequential_addition(cfg)
     if p.packing == "relaxed":
-        from .packing import relaxed_random
-
         pos = relaxed_random(cfg)
         return pos, np.zeros_like(pos), np.full(len(pos), p.radius)
     n = p.count
