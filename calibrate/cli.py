@@ -255,7 +255,9 @@ def cmd_fit_case(args) -> int:
 def _fit_and_write(args, run, start, names, label, record, out_path, plot_path, plot) -> int:
     """Run ``run(iterations=, method=, starts=, lr=, callback=)`` with a progress bar, then write
     ``record(result JSON)`` to ``out_path`` (and the figure ``plot(out, plot_path)``). Interrupted
-    (Ctrl-C), the best constants so far are written and the exit status is 130."""
+    (Ctrl-C, SIGTERM, SIGHUP), the best constants so far are written and the exit status is 128 + the
+    signal's number (130 for Ctrl-C)."""
+    from cfddem_jax import interrupts
     from cfddem_jax.step import SimulationError
 
     bar = None
@@ -278,18 +280,19 @@ def _fit_and_write(args, run, start, names, label, record, out_path, plot_path, 
     try:
         result = run(iterations=args.iterations, method=args.optimizer, starts=args.starts, lr=args.lr,
                      callback=progress)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:  # Ctrl-C, and SIGTERM or SIGHUP (cfddem_jax.interrupts)
         if bar is not None:
             bar.close()
+        how = interrupts.describe(err)
         if best["iterations"] == 0:
-            print("cfddem-calibrate: interrupted before the first iteration; nothing written", file=sys.stderr)
-            return 130
+            print(f"cfddem-calibrate: {how} before the first iteration; nothing written", file=sys.stderr)
+            return interrupts.status(err)
         partial = record(dict(params=best["values"], loss=best["loss"], iterations=best["iterations"],
-                              converged=False, reason="interrupted", interrupted=True))
+                              converged=False, reason=how, interrupted=True))
         written = _write_result(partial, out_path)
-        print(f"cfddem-calibrate: interrupted after {best['iterations']} iterations; the best constants so far "
+        print(f"cfddem-calibrate: {how} after {best['iterations']} iterations; the best constants so far "
               f"(loss {best['loss']:.3e}) are in {written}", file=sys.stderr)
-        return 130
+        return interrupts.status(err)
     except SimulationError as err:
         if bar is not None:
             bar.close()
@@ -379,7 +382,7 @@ def main(argv=None) -> int:
         parser.print_help()
         return 0
     try:
-        from cfddem_jax import compilation_cache
+        from cfddem_jax import compilation_cache, interrupts
         from cfddem_jax.calibration import DataError
         from cfddem_jax.case_calibration import RunsError
         from cfddem_jax.config import ConfigError
@@ -391,15 +394,16 @@ def main(argv=None) -> int:
         print("cfddem-calibrate: interrupted", file=sys.stderr)
         return 130
     try:
-        return {"fit": cmd_fit, "synth": cmd_synth}[args.command](args)
+        with interrupts.as_interrupt():
+            return {"fit": cmd_fit, "synth": cmd_synth}[args.command](args)
     except (DataError, RunsError, ConfigError, OutputError, ValueError) as exc:
         return _fail(str(exc))
     except SimulationError as exc:
         print(f"cfddem-calibrate: stopped: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:  # while starting up or compiling
-        print("cfddem-calibrate: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as err:  # while starting up or compiling
+        print(f"cfddem-calibrate: {interrupts.describe(err)}", file=sys.stderr)
+        return interrupts.status(err)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ import os
 import sys
 import time
 
-from . import compilation_cache
+from . import compilation_cache, interrupts
 
 
 def _parser():
@@ -300,11 +300,12 @@ def cmd_run(args) -> int:
         writer.close(complete=False)
         print(f"cfddem: stopped: {err}; {writer.frames} frames kept in {writer.written_path}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
         bar.close()
         writer.close(complete=False)
-        print(f"cfddem: interrupted; {writer.frames} frames kept in {writer.written_path}", file=sys.stderr)
-        return 130
+        print(f"cfddem: {interrupts.describe(err)}; {writer.frames} frames kept in {writer.written_path}",
+              file=sys.stderr)
+        return interrupts.status(err)
     except OSError as err:
         bar.close()
         kept = writer.frames
@@ -327,13 +328,16 @@ def cmd_run(args) -> int:
         tm = coupled.timing
         summary.update(scheme=coupled.scheme, dem=coupled.remote.get("name"), fluid_s=tm.fluid, dem_wait_s=tm.wait,
                        exchange_s=tm.exchange)
-    summary["output"] = cfg.output.path
+    summary["output"] = writer.written_path
     summary["frames"] = writer.frames
+    if writer.displaced:
+        print(f"cfddem: warning: another run wrote {cfg.output.path} while this one ran; left it as it is, this "
+              f"run's frames are in {writer.written_path}", file=sys.stderr)
     if summary["eps_floor_hits"]:
         print(f"cfddem: warning: voidage clamped at coupling.eps_floor = {cfg.coupling.eps_floor} in "
               f"{summary['eps_floor_hits']} cell-steps", file=sys.stderr)
     print(f"wrote {writer.frames} frames ({float(state.time):.4g} s simulated, {wall:.1f} s wall) "
-          f"to {cfg.output.path} (ParaView: {os.path.splitext(cfg.output.path)[0]}.xdmf)")
+          f"to {writer.written_path} (ParaView: {writer.sidecar})")
     if args.json:
         print(json.dumps(_jsonable(summary)))
     else:
@@ -449,6 +453,8 @@ def cmd_sweep(args) -> int:
     bar = tqdm(total=base.n_steps, unit="step", file=sys.stderr, disable=args.quiet, dynamic_ncols=True,
                desc=f"{base.name} x{n_members} on {devices} device{'s' if devices > 1 else ''} (compiling)")
     chunk_s = []
+    kept = host = jax.device_get(state)  # the state of the last frame written
+    interrupted = None
     try:
         for n in _chunks(base.n_steps, base.save_every):
             t0 = time.perf_counter()
@@ -456,12 +462,13 @@ def cmd_sweep(args) -> int:
             host = jax.device_get(state)
             chunk_s.append(time.perf_counter() - t0)
             check(state, base)  # before writing: a frame that failed a check is not kept
+            frames.append(frame_of(state))
             for m, w in enumerate(writers):
                 w.append(member(host, m))
-            frames.append(frame_of(state))
+            kept = host
             bar.set_description(f"{base.name} x{n_members} on {devices} device{'s' if devices > 1 else ''}")
             bar.update(n)
-    except (SimulationError, KeyboardInterrupt, OSError) as err:
+    except (SimulationError, OSError) as err:
         bar.close()
         for w in writers:
             try:
@@ -471,34 +478,49 @@ def cmd_sweep(args) -> int:
         if isinstance(err, OSError):
             return _fail(f"writing the members' files in {args.out} failed: {err.strerror or err}; "
                          f"{writers[0].frames} frames of each member kept there", 1)
-        stopped = isinstance(err, SimulationError)
-        print(f"cfddem: {'stopped: ' + str(err) if stopped else 'interrupted'}; {writers[0].frames} frames of each "
-              f"member kept in {args.out}", file=sys.stderr)
-        return 1 if stopped else 130
+        print(f"cfddem: stopped: {err}; {writers[0].frames} frames of each member kept in {args.out}",
+              file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as err:
+        interrupted = err  # the members' summaries so far are still written below
     bar.close()
     for w in writers:
-        w.close(complete=True)
+        w.close(complete=interrupted is None)
     wall = time.perf_counter() - wall0
+    if min(w.frames for w in writers) == len(frames):  # interrupted after the last frame was written
+        kept = host
+    frames = frames[:min(w.frames for w in writers)]  # or before: the summaries are of what every file holds
     stacked = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs], axis=1), *frames)
-    host = jax.device_get(state)
+    host = kept
     out = []
     for m, (cfg, path) in enumerate(zip(configs, paths)):
         summary = cases.summarize(cfg, member(host, m), member(stacked, m))
-        summary["output"] = path
+        summary["output"] = writers[m].written_path
+        if writers[m].displaced:
+            print(f"cfddem: warning: another run wrote {path} while this one ran; left it as it is, this "
+                  f"member's frames are in {writers[m].written_path}", file=sys.stderr)
         out.append({"set": {k: _number(v) for k, v in members[m].items()}, "summary": _jsonable(summary)})
     later = sorted(chunk_s[1:])
     compile_s = chunk_s[0] - (later[len(later) // 2] * _chunks(base.n_steps, base.save_every)[0] / base.save_every
-                              if later else 0.0)
-    result = {"members": out, "devices": devices, "compile_s": max(compile_s, 0.0), "wall_s": wall}
+                              if later else 0.0) if chunk_s else float("nan")
+    result = {"members": out, "devices": devices, "compile_s": max(compile_s, 0.0), "wall_s": wall,
+              "complete": interrupted is None}
+    if interrupted is not None:
+        result["stopped"] = interrupts.describe(interrupted)
+        result["time"] = float(np.max(np.asarray(kept.time)))
     from .paths import write_text
 
     try:
-        write_text(os.path.join(args.out, "summary.json"), json.dumps(result, indent=1))
+        write_text(os.path.join(args.out, "summary.json"), json.dumps(_jsonable(result), indent=1))
     except OSError as err:
         print(f"cfddem: error: cannot write {args.out}/summary.json ({err.strerror or err}); the summaries follow "
               f"on stdout", file=sys.stderr)
-        print(json.dumps(result))
+        print(json.dumps(_jsonable(result)))
         return 1
+    if interrupted is not None:
+        print(f"cfddem: {interrupts.describe(interrupted)}; {writers[0].frames} frames of each member kept in "
+              f"{args.out}, their summaries so far in {args.out}/summary.json", file=sys.stderr)
+        return interrupts.status(interrupted)
     print(f"ran {n_members} members of {base.name} on {devices} device(s) in {wall:.1f} s wall; results in "
           f"{args.out}/ (member-NNN.h5, summary.json)")
     if args.json:
@@ -668,9 +690,9 @@ def cmd_dem_serve(args) -> int:
         return _fail(f"--timeout {args.timeout}: must be > 0 seconds")
     try:
         return serve(dem_factory(args.dem, log=args.log), args.bind, timeout=args.timeout, quiet=args.quiet)
-    except KeyboardInterrupt:
-        print("cfddem dem-serve: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as err:
+        print(f"cfddem dem-serve: {interrupts.describe(err)}", file=sys.stderr)
+        return interrupts.status(err)
     except PartitionError as err:
         return _fail(str(err), 1)
     except Exception as err:  # a bind that fails (address in use, bad address) and the like
@@ -694,10 +716,11 @@ def main(argv=None) -> int:
     if args.command in CACHED_COMMANDS:
         compilation_cache.enable()
     try:
-        return handler(args)
-    except KeyboardInterrupt:  # while starting up (imports, compiling) or anywhere not handled nearer
-        print("cfddem: interrupted", file=sys.stderr)
-        return 130
+        with interrupts.as_interrupt():
+            return handler(args)
+    except KeyboardInterrupt as err:  # while starting up (imports, compiling) or anywhere not handled nearer
+        print(f"cfddem: {interrupts.describe(err)}", file=sys.stderr)
+        return interrupts.status(err)
 
 
 if __name__ == "__main__":

@@ -23,8 +23,12 @@ frame, so it only ever names complete frames.
 Frames are appended and flushed one by one, ``/time`` last, so the length of
 ``/time`` is the number of complete frames even in a file whose run was
 killed. A file that exists is never overwritten unless ``force`` is given;
-then the new run writes beside it (``PATH.partial``) and replaces it only when
-it closes, so a failed forced run leaves the old file intact. A restart
+then the new run writes beside it (``PATH.PID-N.partial``, its own name, so two
+runs on one output never write one file) and replaces it only when it closes
+complete, so a failed forced run leaves the old file intact. It replaces only
+the file it found: when another run has written ``PATH`` meanwhile, both results
+are kept and ``displaced`` says so. A new file is created exclusively, so of two
+runs that start on one free name the second writes beside it. A restart
 (``append=True``) grows the file it continues.
 """
 
@@ -32,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import itertools
 import json
 import os
 import xml.etree.ElementTree as ET
@@ -40,17 +45,17 @@ import h5py
 import jax
 import numpy as np
 
-FORMAT_VERSION = 1
-SERIES = ("particles/position", "particles/velocity", "fluid/u_x", "fluid/u_y", "fluid/u_z", "fluid/p",
-          "fluid/eps", "display/u", "display/p", "display/eps")
-
-
 from . import __version__
 from .config import from_dict
 from .fluid import face_to_cell
-from .paths import OutputError  # noqa: E402  (part of this module's interface)
+from .paths import OutputError  # noqa: F401  (part of this module's interface)
 from .paths import check_output, write_text
 from .simulation import init
+
+FORMAT_VERSION = 1
+_WRITERS = itertools.count(1)  # with the process id, a partial file's name no other writer uses
+SERIES = ("particles/position", "particles/velocity", "fluid/u_x", "fluid/u_y", "fluid/u_z", "fluid/p",
+          "fluid/eps", "display/u", "display/p", "display/eps")
 
 
 def config_json(cfg) -> str:
@@ -106,11 +111,22 @@ class Writer:
             raise OutputError(f"output file {self.path} already exists; pass --force to replace it "
                               f"or --out to write elsewhere")
         check_output(self.path, force=True, option="output.path")
-        self._write_path = self.path + ".partial" if exists else self.path
         self.frames = 0
+        self.displaced = False  # another run wrote PATH while this one ran: this one's frames stay beside it
+        self._found = _identity(self.path)
         # The default (earliest) file format: no "open for write" flag that would make a killed
         # run's file unreadable without h5clear.
-        self._file = h5py.File(self._write_path, "w")
+        self._write_path, self._file = self.path, None
+        if self._found is None:
+            try:
+                self._file = h5py.File(self.path, "x")
+            except FileExistsError:  # another run created it since the check above
+                if not force:
+                    raise OutputError(f"output file {self.path} was just created by another run; pass --force "
+                                      f"to replace it or --out to write elsewhere") from None
+        if self._file is None:
+            self._write_path = f"{self.path}.{os.getpid()}-{next(_WRITERS)}.partial"
+            self._file = h5py.File(self._write_path, "w")
         try:
             self._create(cfg, state)
         except BaseException:
@@ -165,25 +181,46 @@ class Writer:
             return
         self._file.close()
         self._file = None
-        if complete and self._write_path != self.path:
-            os.replace(self._write_path, self.path)  # an incomplete forced run leaves the old file alone
-            partial_sidecar = self._sidecar(self._write_path)
-            self._write_path = self.path
-            with h5py.File(self.path, "r") as f:
-                write_xdmf(f, self._sidecar(self.path), h5_name=os.path.basename(self.path))
-            if os.path.exists(partial_sidecar):
-                os.remove(partial_sidecar)
+        if not complete or self._write_path == self.path:
+            return  # an incomplete forced run leaves the old file alone
+        if _identity(self.path) != self._found:
+            # Another run replaced or created PATH since this one began: replacing it now would
+            # destroy that run's result, so this one's stays where it is.
+            self.displaced = True
+            return
+        partial_sidecar = self._sidecar(self._write_path)
+        os.replace(self._write_path, self.path)
+        self._write_path = self.path
+        with h5py.File(self.path, "r") as f:
+            write_xdmf(f, self._sidecar(self.path), h5_name=os.path.basename(self.path))
+        if os.path.exists(partial_sidecar):
+            os.remove(partial_sidecar)
 
     @property
     def written_path(self) -> str:
-        """Where the frames are: PATH, or PATH.partial for a forced run that did not complete."""
+        """Where the frames are: PATH, or PATH.PID-N.partial for a forced run that did not complete or
+        was ``displaced``."""
         return self._write_path
+
+    @property
+    def sidecar(self) -> str:
+        """The XDMF file that describes :attr:`written_path`'s frames."""
+        return self._sidecar(self._write_path)
 
     def __enter__(self):
         return self
 
     def __exit__(self, exc_type, exc, tb):
         self.close(complete=exc_type is None)
+
+
+def _identity(path: str):
+    """What tells one file at ``path`` from another written there later; None when there is none."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return None
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
 
 
 def _xdmf_path(h5_path: str) -> str:

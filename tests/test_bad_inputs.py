@@ -5,6 +5,8 @@ work is lost and no existing file changed."""
 import dataclasses
 import json
 import os
+import signal
+import time
 
 import jax.numpy as jnp
 import pytest
@@ -240,3 +242,65 @@ def test_a_frame_that_fails_a_check_is_not_written(tmp_path, capsys, monkeypatch
     code, err = _cfddem(_short("output.interval=0.004") + ["--out", str(out)], capsys)
     assert code == 1 and one_line(err) and "2 frames kept" in err
     assert len(output.read(str(out))["time"]) == 2  # the initial frame and the one that passed
+
+
+def _signal_on_frame(monkeypatch, n, signum):
+    """Writer.append sends ``signum`` to this process once the ``n``-th frame is written, as a batch
+    system's SIGTERM or a closed terminal's SIGHUP would arrive."""
+    real, calls = output.Writer.append, []
+
+    def append(self, state):
+        real(self, state)
+        calls.append(1)
+        if len(calls) == n:
+            os.kill(os.getpid(), signum)
+            time.sleep(1.0)  # the handler runs here, in the main thread
+
+    monkeypatch.setattr(output.Writer, "append", append)
+
+
+@pytest.mark.parametrize("signum,status", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
+def test_a_signal_during_a_run_keeps_its_frames_and_says_so(tmp_path, capsys, monkeypatch, signum, status):
+    out = tmp_path / "r.h5"
+    _signal_on_frame(monkeypatch, 3, signum)
+    code, err = _cfddem(_short("output.interval=0.004") + ["--out", str(out)], capsys)
+    name = signal.Signals(signum).name
+    assert code == status and one_line(err) and f"stopped by {name}; 3 frames kept in {out}" in err, err
+    assert len(output.read(str(out))["time"]) == 3
+
+
+def test_sigterm_during_a_sweep_writes_the_members_summaries_so_far(tmp_path, capsys, monkeypatch):
+    folder = tmp_path / "sweep"
+    _signal_on_frame(monkeypatch, 2 * 3, signal.SIGTERM)  # two members: the third frame of each
+    code = cli.main(["sweep", "single-sphere", "--set", "fluid.mu=0.05,0.1", "--set", "time.t_end=0.05",
+                     "--set", "output.interval=0.01", "--out", str(folder), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 143 and one_line(err) and "stopped by SIGTERM" in err and "summary.json" in err, err
+    result = json.loads((folder / "summary.json").read_text())
+    assert result["complete"] is False and result["stopped"] == "stopped by SIGTERM"
+    assert len(result["members"]) == 2
+    for m in range(2):
+        assert len(output.read(str(folder / f"member-{m:03d}.h5"))["time"]) == 3
+    # the summaries are of the frames kept: the last one's time
+    assert result["time"] == pytest.approx(0.02, rel=1e-6)
+    assert [m["summary"]["time"] for m in result["members"]] == [pytest.approx(0.02, rel=1e-6)] * 2
+
+
+def test_sigterm_during_a_fit_writes_the_best_constants(tmp_path, capsys, monkeypatch):
+    data = _data(tmp_path, "voidage,settling_velocity\n0.7,0.03\n")
+    out = tmp_path / "fit.json"
+
+    def fit(prob, iterations=200, method="lbfgs", lr=0.05, callback=None, **kw):
+        for it in range(1, 100):
+            callback(it, 1.0 / it, {**prob.fixed, "a": 3.7 - 0.01 * it})
+            if it == 4:
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(1.0)
+        pytest.fail("the signal did not stop the fit")
+
+    monkeypatch.setattr(cal, "fit", fit)
+    code, err = _cal(["fit", "--data", data, *PROPS, "--out", str(out), "--quiet"], capsys)
+    assert code == 143 and one_line(err) and "stopped by SIGTERM after 4 iterations" in err and str(out) in err
+    saved = json.loads(out.read_text())
+    assert saved["interrupted"] and saved["iterations"] == 4 and saved["reason"] == "stopped by SIGTERM"
+    assert saved["params"]["a"] == pytest.approx(3.66)

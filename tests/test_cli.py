@@ -61,7 +61,7 @@ def test_existing_output_is_not_overwritten(tmp_path, capsys):
     code, _, err = run_cli(["run", "single-sphere", "--out", str(out_file), "--quiet", "--force"] + SHORT, capsys)
     assert code == 0, err
     assert output.read(str(out_file))["time"].shape[0] >= 2
-    assert not os.path.exists(str(out_file) + ".partial")
+    assert sorted(os.listdir(tmp_path)) == ["keep.h5", "keep.xdmf"]  # no partial file left beside it
 
 
 @pytest.mark.parametrize("setting,key", [

@@ -8,6 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
+import cfddem_jax as cd
 from cfddem_jax import casefile, cli, output
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -124,3 +125,45 @@ def test_config_reference_is_current():
     # docs/config-reference.md is generated (`cfddem reference`); regenerate it when this fails.
     with open(os.path.join(ROOT, "docs", "config-reference.md")) as f:
         assert f.read() == casefile.reference_markdown()
+
+
+def test_two_forced_runs_on_one_output_keep_every_result(tmp_path):
+    # Two --force runs on one output at once: each writes its own partial file, the first to finish
+    # replaces the file both found, and the second, finding it replaced, keeps its frames beside it.
+    cfg = cd.cases.get("single-sphere")
+    state = cd.init(cfg)[0]
+    path = str(tmp_path / "same.h5")
+    with output.Writer(path, cfg, state) as first:
+        first.append(state)
+    good = output.read(path)["time"].shape[0]
+    a = output.Writer(path, cfg, state, force=True)
+    b = output.Writer(path, cfg, state, force=True)
+    assert a.written_path != b.written_path and path not in (a.written_path, b.written_path)
+    for _ in range(3):
+        a.append(state)
+        b.append(state)
+    b.append(state)
+    a.close()
+    assert not a.displaced and a.written_path == path
+    assert output.read(path)["time"].shape[0] == 3 != good
+    b.close()
+    assert b.displaced and b.written_path.endswith(".partial")
+    assert output.read(path)["time"].shape[0] == 3  # the first run's result stands
+    assert output.read(b.written_path)["time"].shape[0] == 4  # and the second's is kept whole
+
+
+def test_a_run_that_finds_its_free_name_taken_writes_beside_it(tmp_path):
+    cfg = cd.cases.get("single-sphere")
+    state = cd.init(cfg)[0]
+    path = str(tmp_path / "new.h5")
+    a = output.Writer(path, cfg, state)  # created exclusively
+    a.append(state)
+    with pytest.raises(output.OutputError, match="already exists"):
+        output.Writer(path, cfg, state)
+    b = output.Writer(path, cfg, state, force=True)
+    b.append(state)
+    a.append(state)
+    b.close()  # the file it found is still being written by the other run: not replaced
+    assert b.displaced and os.path.exists(b.written_path)
+    a.close()
+    assert output.read(path)["time"].shape[0] == 2
