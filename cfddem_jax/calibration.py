@@ -133,11 +133,12 @@ class SettlingBox:
 # data files
 
 
-def data_lines(path, error=DataError, encoding: str = "utf-8"):
+def data_lines(path, error=DataError):
     """``[(line number, text), ...]`` of a CSV file's lines that are neither blank nor ``#`` comments;
-    an ``error(path, None, None, message)`` if it cannot be read or is not text."""
+    an ``error(path, None, None, message)`` if it cannot be read or is not text. A byte-order mark
+    (a spreadsheet's "CSV UTF-8") is not part of the first column's name."""
     try:
-        with open(path, newline="", encoding=encoding) as f:
+        with open(path, newline="", encoding="utf-8-sig") as f:
             lines = [(k + 1, line) for k, line in enumerate(f) if line.strip() and not line.lstrip().startswith("#")]
     except OSError as exc:
         raise error(path, None, None, f"cannot read: {exc.strerror}") from None

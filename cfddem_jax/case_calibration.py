@@ -59,7 +59,7 @@ class Run:
 def read_runs(path, case: str) -> Tuple[Run, ...]:
     """The runs of ``path`` for case ``case`` (its name: which observables it has)."""
     known = obs_mod.for_case(case)
-    lines = data_lines(path, RunsError, encoding="utf-8-sig")
+    lines = data_lines(path, RunsError)
     if not lines:
         raise RunsError(path, None, None, "no header row (and no runs)")
     header_line, header = lines[0]

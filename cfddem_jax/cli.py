@@ -220,9 +220,11 @@ def _prepare(args):
     state, params = restore_state(args.restart, cfg)
     remaining = int(round((cfg.time.t_end - float(state.time)) / cfg.time.dt))
     if remaining < 1:
-        raise ConfigError("time.t_end", cfg.time.t_end,
-                          f"must be later than the file's last frame at t = {float(state.time):.6g} s; "
-                          f"pass --t-end")
+        last = f"the file's last frame at t = {float(state.time):.6g} s"
+        if args.t_end is not None:
+            raise _UsageError(f"--t-end {args.t_end:g}: must be later than {last}")
+        raise _UsageError(f"{args.restart} is complete ({last} is its time.t_end); pass a later --t-end to "
+                          f"continue it")
     writer = Writer(args.restart, cfg, state, append=True)
     writer.update_config(cfg)
     return cfg, state, params, writer, remaining, None
@@ -650,8 +652,8 @@ def cmd_bench(args) -> int:
             if args.particles is not None and args.particles < 2:
                 return _fail(f"--particles {args.particles}: must be >= 2")
             if args.data is not None and not os.path.exists(args.data):
-                return _fail(f"--data {args.data}: no such file (benchmarks/peers/settle_data.py N PREFIX writes "
-                             f"one, or give --particles N)")
+                return _fail(f"--data {args.data}: no such file (give --particles N to make the column in memory, "
+                             f"or write one with the source tree's benchmarks/peers/settle_data.py N PREFIX)")
             column = args.data if args.data is not None else args.particles
             r = bench.dem(column, steps=args.steps, precision=args.precision)
             line = (f"DEM column: {r['particles']} spheres, the whole run of {r['steps']} steps: "

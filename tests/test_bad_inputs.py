@@ -304,3 +304,11 @@ def test_sigterm_during_a_fit_writes_the_best_constants(tmp_path, capsys, monkey
     saved = json.loads(out.read_text())
     assert saved["interrupted"] and saved["iterations"] == 4 and saved["reason"] == "stopped by SIGTERM"
     assert saved["params"]["a"] == pytest.approx(3.66)
+
+
+def test_a_spreadsheets_csv_with_a_byte_order_mark_reads_as_written(tmp_path):
+    plain = _data(tmp_path, "voidage,settling_velocity\n0.7,0.03\n0.8,0.05\n", "plain.csv")
+    marked = tmp_path / "marked.csv"
+    marked.write_bytes(b"\xef\xbb\xbf" + open(plain, "rb").read())
+    rows = cal.read_csv(str(marked), defaults=dict(zip(("radius", "rho_p", "rho_f", "mu"), (1e-3, 2500.0, 1000.0, 1e-3))))
+    assert [(r.voidage, r.settling_velocity) for r in rows] == [(0.7, 0.03), (0.8, 0.05)]

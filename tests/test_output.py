@@ -95,7 +95,11 @@ def test_restart_is_bit_identical_and_grows_the_file(tmp_path, capsys):
 
 def test_restart_errors_are_one_line(tmp_path, capsys, cloud_file):
     code, _, err = _run(["run", "--restart", str(cloud_file), "--t-end", "0.05", "--quiet"], capsys)
-    assert code == 2 and err.startswith("cfddem: error: time.t_end") and err.count("\n") == 1
+    assert code == 2 and err.count("\n") == 1
+    assert err.startswith("cfddem: error: --t-end 0.05: must be later than the file's last frame at t = 0.1 s"), err
+    assert "pass --t-end" not in err  # it was passed
+    code, _, err = _run(["run", "--restart", str(cloud_file), "--quiet"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "is complete" in err and "pass a later --t-end" in err, err
     code, _, err = _run(["run", "--restart", str(cloud_file), "--set", "fluid.mu=1"], capsys)
     assert code == 2 and "--restart" in err and err.count("\n") == 1
     code, _, err = _run(["run", "--restart", str(tmp_path / "none.h5")], capsys)
