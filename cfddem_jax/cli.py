@@ -19,6 +19,11 @@ import time
 from . import compilation_cache, interrupts
 
 
+# One sweep is one batched ensemble held in memory and compiled once: beyond this many members,
+# several sweeps (each its own cross product) are the way to run them.
+MAX_SWEEP_MEMBERS = 1024
+
+
 def _parser():
     p = argparse.ArgumentParser(prog="cfddem", description="Differentiable CFD-DEM in JAX.")
     sub = p.add_subparsers(dest="command")
@@ -57,10 +62,11 @@ def _parser():
     show.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                       help="override a config value first (repeatable)")
     sweep = sub.add_parser("sweep", help="run a case for every combination of values as one batched ensemble")
-    sweep.add_argument("case", help="built-in case")
+    sweep.add_argument("case", help="built-in case or FILE.toml")
     sweep.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=V1,V2,...",
-                       help="values of a traced constant to sweep (or one value for all members); repeatable: "
-                            "the members are the cross product")
+                       help="values of a traced constant or of a case parameter to sweep (or one value for all "
+                            "members); repeatable: the members are the cross product, at most "
+                            f"{MAX_SWEEP_MEMBERS}")
     sweep.add_argument("--replicas", type=int, default=1, metavar="R",
                        help="R members per combination, with particles.seed = 0, 1, ..., R-1 (default 1)")
     sweep.add_argument("--out", default="cfddem-sweep", metavar="DIR",
@@ -383,9 +389,33 @@ def _sweep_members(args):
     members = [dict(zip([k for k, _ in swept], combo)) for combo in itertools.product(*[v for _, v in swept])]
     if args.replicas > 1:
         members = [{**m, "particles.seed": str(r)} for m in members for r in range(args.replicas)]
+    if len(members) > MAX_SWEEP_MEMBERS:
+        counts = " x ".join(str(len(v)) for _, v in swept) + (f" x {args.replicas} replicas" if args.replicas > 1 else "")
+        raise _UsageError(f"--set: {len(members)} members ({counts}): more than {MAX_SWEEP_MEMBERS} in one sweep; "
+                          f"split it into several sweeps")
     if args.t_end is not None:
         fixed.append(("time.t_end", args.t_end))
     return fixed, members
+
+
+def _sweep_configs(case: str, fixed, members):
+    """Each member's validated configuration: a built-in case with its own parameters (``NAMESPACE.KEY``,
+    which may be swept too: each member builds the case anew) or a case file, then the fixed and the
+    member's configuration keys."""
+    from . import cases
+    from .config import with_updates
+
+    if case.endswith(".toml"):
+        from .casefile import read_toml
+
+        base = with_updates(read_toml(case), fixed)
+        return [with_updates(base, m) for m in members]
+    case_fixed, fixed = cases.split_parameters(case, fixed)
+    configs = []
+    for m in members:
+        case_member, rest = cases.split_parameters(case, list(m.items()))
+        configs.append(with_updates(cases.get(case, {**case_fixed, **case_member}), fixed + rest))
+    return configs
 
 
 def _check_sweep_folder(folder: str, force: bool):
@@ -407,15 +437,14 @@ def _check_sweep_folder(folder: str, force: bool):
 
 def cmd_sweep(args) -> int:
     from . import cases
-    from .config import ConfigError, particle_count, with_updates
+    from .config import ConfigError, particle_count
     from .output import OutputError
 
     wall0 = time.perf_counter()
     try:
         fixed, members = _sweep_members(args)
-        params_, fixed = cases.split_parameters(args.case, fixed)
-        base = with_updates(cases.get(args.case, params_), fixed)
-        configs = [with_updates(base, m) for m in members]
+        configs = _sweep_configs(args.case, fixed, members)
+        base = configs[0]
         if particle_count(base) == 0 and base.particles.packing == "random":
             raise ConfigError("particles.count", 0, "must be >= 1 for cfddem sweep (its output holds particles)")
         _check_sweep_folder(args.out, args.force)
@@ -427,13 +456,17 @@ def cmd_sweep(args) -> int:
     from tqdm import tqdm
 
     from .output import Writer
-    from .simulation import ensemble, make_step
+    from .simulation import ensemble_of, make_step
     from .step import SimulationError, advance_chunk, check, frame_of, member_mesh
 
     try:
-        state, params = ensemble(base, members)
+        state, params = ensemble_of(configs)
     except ConfigError as err:
-        return _fail(str(err))
+        swept = sorted({k for m in members for k in m} - {k for k, _ in cases.split_parameters(
+            args.case, [(k, v) for m in members for k, v in m.items()])[1]}) if not args.case.endswith(".toml") else []
+        hint = (f" (the case parameter {', '.join(swept)} changes it: values that change a shape run as separate "
+                f"sweeps or runs)" if swept else "")
+        return _fail(str(err) + hint)
     step = make_step(base)
     n_members = len(members)
     devices = int(member_mesh(n_members).devices.size)

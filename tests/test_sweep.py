@@ -83,3 +83,41 @@ def test_sweep_replicas_and_refusals(tmp_path, capsys):
     code = cli.main(["sweep", "small-cloud", "--set", "particles.count=20,30", "--out", str(tmp_path / "b")])
     err = capsys.readouterr().err
     assert code == 2 and err.startswith("cfddem: error: particles.count") and err.count("\n") == 1
+
+
+def test_sweep_a_case_parameter_and_a_case_file(tmp_path, capsys):
+    # fluidized_bed.velocity_ratio changes only the inlet velocity (traced) at these two ratios: each
+    # member builds the case anew, so each gets ratio x Wen & Yu's U_mf. d = 2 mm glass in water:
+    # Ar = 117,720, Re_mf = 43.36, U_mf = 0.02168 m/s (by hand, Wen & Yu 1966).
+    folder = tmp_path / "bed"
+    code = cli.main(["sweep", "fluidized-bed", "--set", "fluidized_bed.velocity_ratio=1.5,3", "--t-end", "0.02",
+                     "--out", str(folder), "--quiet", "--json"])
+    out = capsys.readouterr().out
+    assert code == 0
+    members = json.loads(out.strip().splitlines()[-1])["members"]
+    assert [m["set"] for m in members] == [{"fluidized_bed.velocity_ratio": 1.5}, {"fluidized_bed.velocity_ratio": 3}]
+    for m, ratio in zip(members, (1.5, 3.0)):
+        assert m["summary"]["superficial_velocity"] == pytest.approx(ratio * 0.02168, rel=2e-4)
+    case = tmp_path / "sphere.toml"
+    assert cli.main(["show", "single-sphere"]) == 0
+    case.write_text(capsys.readouterr().out)
+    code = cli.main(["sweep", str(case), "--set", "fluid.mu=0.05,0.1", "--t-end", "0.02", "--out", str(tmp_path / "f"),
+                     "--quiet", "--json"])
+    out = capsys.readouterr().out
+    assert code == 0 and len(json.loads(out.strip().splitlines()[-1])["members"]) == 2
+
+
+def test_sweep_refuses_what_cannot_share_one_program(tmp_path, capsys):
+    # the side walls change the box: the case parameter is named as the cause
+    code = cli.main(["sweep", "fluidized-bed", "--set", "fluidized_bed.sides=periodic,wall", "--out",
+                     str(tmp_path / "a"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "cannot differ between ensemble members" in err
+    assert "fluidized_bed.sides" in err and "separate" in err
+    # a cross product beyond one batched ensemble is refused at once, with its size
+    many = ",".join(str(0.01 + 1e-4 * k) for k in range(40))
+    code = cli.main(["sweep", "single-sphere", "--set", f"fluid.mu={many}", "--set", f"drag.a={many}",
+                     "--out", str(tmp_path / "b")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "1600 members (40 x 40)" in err and str(cli.MAX_SWEEP_MEMBERS) in err
+    assert not (tmp_path / "b").exists()
