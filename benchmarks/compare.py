@@ -90,12 +90,11 @@ def scaling_plot(points, path):
     save_png(fig, path)
 
 
-def main():
-    from cfddem_jax.lab.bench import peers_file
-
+def parse(argv=None):
+    """The command line, with the peers' folder checked unless the report is only re-written."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--peers", default=peers_file(), help="the peers' scripts (default: $CFDDEM_PEERS or "
-                    "benchmarks/peers)")
+    ap.add_argument("--peers", default=os.environ.get("CFDDEM_PEERS") or os.path.join(HERE, "peers"),
+                    help="the peers' scripts (default: $CFDDEM_PEERS, else benchmarks/peers beside this script)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--dem-n", type=int, default=20000)
     ap.add_argument("--dem-steps", type=int, default=20000,
@@ -105,7 +104,15 @@ def main():
     ap.add_argument("--scaling-steps", type=int, default=200)
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "performance.md"))
     ap.add_argument("--from-json", default=None, help="re-write the report from a saved JSON (no runs)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    if not args.from_json and not os.path.isfile(os.path.join(args.peers, "settle_data.py")):
+        ap.error(f"--peers {args.peers}: not the peers' folder (it holds settle_data.py, liggghts/ and openfoam/; "
+                 "give it or set CFDDEM_PEERS)")
+    return args
+
+
+def main(argv=None):
+    args = parse(argv)
     if args.from_json:
         with open(args.from_json) as f:
             results = json.load(f)
@@ -113,8 +120,6 @@ def main():
         scaling_plot(results["scaling"], os.path.splitext(args.out)[0] + "_scaling.png")
         write_report(args.out, results, os.path.basename(os.path.splitext(args.out)[0] + "_scaling.png"), args)
         return
-    if args.peers is None:
-        ap.error("--peers: the peers' folder was not found (give it or set CFDDEM_PEERS)")
     peers = os.path.abspath(args.peers)
     have_liggghts = shutil.which("liggghts") is not None
     have_dpmfoam = subprocess.run(["dpkg", "-s", "openfoam-examples"], capture_output=True).returncode == 0

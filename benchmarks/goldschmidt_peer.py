@@ -53,8 +53,10 @@ came from ``--merge goldschmidt_peer.json --skip-peer --variants '' --air-at 0.0
 ``--air-variants`` DPMFoam, DPMFoam-cells-5x25x75, DPMFoam-U-cell, ours-configured, ours-central,
 ours-centroid, ours-centroid+central and ours-cells-5x25x75 (DPMFoam about 5 minutes each here).
 
-The JSON's ``runs`` feed ``cfddem validate --peer FILE`` (``cfddem_jax.lab.peer``), which adds the
-comparison to the validation report without rerunning it.
+``goldschmidt_report.py`` turns the runs into the report's finished section (rows, tables and what
+the variants say) and its figure, written into the same JSON as ``section`` and beside it as a PNG
+(``--plot``, default: ``--out`` with .png); ``cfddem validate --peer FILE`` reads that section and
+adds it to the validation report without rerunning anything.
 
 Install the peer (Debian 12, OpenFOAM v1912): ``apt-get install -y openfoam openfoam-examples``.
 The tutorial is copied from the ``openfoam-examples`` package to a temporary folder (or
@@ -69,7 +71,7 @@ set, and ``blockMesh`` and ``DPMFoam`` run there. On the 2-core development mach
         [--peer-velocity-interpolation cell]
         [--peer-variants perturbed-1+no-drag,perturbed-1+cells-5x25x75+x-walls] [--air-at 0.01 [--air-variants LIST]]
         [--peer-dir DIR] [--merge FILE ...] [--out goldschmidt_peer.json] [--plot goldschmidt_peer.png] [--force]
-    python benchmarks/goldschmidt_peer.py --from-json goldschmidt_peer.json --plot goldschmidt_peer.png
+    python benchmarks/goldschmidt_peer.py --from-json goldschmidt_peer.json [--plot goldschmidt_peer.png]
 """
 
 from __future__ import annotations
@@ -87,6 +89,11 @@ import tempfile
 import time
 
 import numpy as np
+
+# The section's code lives beside this script (goldschmidt_report.py), found however it is loaded.
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import goldschmidt_report as comparison  # noqa: E402
+from goldschmidt_report import table  # noqa: E402
 
 RHO_F, RHO_P, D, G = 1.2, 2526.0, 0.0025, 9.81
 SIZE = (0.015, 0.15, 0.45)
@@ -554,8 +561,6 @@ def run_ours(t_end, every, write_every, variant):
 
 
 def report(result):
-    from cfddem_jax.lab.peer import table
-
     runs = result["runs"]
     t_end = result["time"]
     times = sorted({0.002, 0.01, 0.02, *[round(0.01 * k, 6) for k in range(3, 11)]} & {
@@ -633,7 +638,8 @@ def main(argv=None):
                     help="runs for --air-at: DPMFoam, DPMFoam-V (V as in --peer-variants), ours-V (V as in "
                          "--variants)")
     ap.add_argument("--out", default="goldschmidt_peer.json", help="the JSON written (default goldschmidt_peer.json)")
-    ap.add_argument("--plot", help="also write a PNG of the three comparisons")
+    ap.add_argument("--plot", help="the PNG of the three comparisons, the section's figure (default: --out with "
+                    ".png; with --from-json, none unless given)")
     ap.add_argument("--from-json", help="print the tables (and --plot) of an earlier --out file, run nothing")
     ap.add_argument("--force", action="store_true", help="replace existing --out / --plot files")
     a = ap.parse_args(argv)
@@ -642,9 +648,9 @@ def main(argv=None):
         result = _read_json(a.from_json, "--from-json")
         report(result)
         if a.plot:
-            from cfddem_jax.lab.peer import plot
-            plot(result, a.plot)
+            comparison.plot(result, a.plot)
         return
+    a.plot = a.plot or os.path.splitext(a.out)[0] + ".png"
     _refuse_existing([a.out, a.plot], a.force)
     if a.peer_dir and os.path.isdir(a.peer_dir) and os.listdir(a.peer_dir) and not a.force:
         raise SystemExit(f"goldschmidt_peer: --peer-dir {a.peer_dir} is not empty; its contents would be "
@@ -729,14 +735,15 @@ def main(argv=None):
     if air:
         result["air"] = air  # run name -> how the air crosses the bed at its t
     tmp = a.out + ".tmp"
-    with open(tmp, "w") as f:
+    with open(tmp, "w") as f:  # the runs first: an hour of DPMFoam outlives a section that fails
         json.dump(result, f, indent=1)
     os.replace(tmp, a.out)
+    try:
+        comparison.write(result, a.out, a.plot)
+    except comparison.ComparisonError as e:
+        raise SystemExit(f"goldschmidt_peer: {a.out} holds the runs but no section: {e}") from None
     report(result)
-    if a.plot:
-        from cfddem_jax.lab.peer import plot
-        plot(result, a.plot)
-    print(f"wrote {a.out}")
+    print(f"wrote {a.out} and {a.plot}")
 
 
 if __name__ == "__main__":

@@ -652,12 +652,12 @@ def cmd_validate(args) -> int:
         return _fail(f"--out {args.out}: a report is already there; use --force to replace it")
     peer_section = None
     if args.peer:
-        from .lab.peer import PeerFileError, section
+        from .lab.peer import PeerFileError, read
 
         try:
-            peer_section = section(args.peer)
+            peer_section = read(args.peer)
         except PeerFileError as e:
-            return _fail(str(e))
+            return _fail(f"--peer {e}")
     command = "cfddem validate" + (" --quick" if args.quick else "") + (f" --only {args.only}" if args.only else "") \
         + (f" --peer {args.peer}" if args.peer else "") + f" --out {args.out}"
     t0 = time.time()

@@ -148,3 +148,29 @@ def test_neighbour_occupancy_counts_entries_and_touching_pairs():
                             particles=SimpleNamespace(position=np.array([[0.0, 0, 0], [1.9, 0, 0], [4.0, 0, 0]]),
                                                       radius=np.ones(3)))
     assert neighbour_occupancy(state) == dict(neighbour_slots=3, neighbour_entries=4, contact_pairs=1)
+
+
+def _compare_script():
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "compare.py")
+    spec = importlib.util.spec_from_file_location("compare_script", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_compare_finds_the_peers_beside_it_or_names_the_option(tmp_path, monkeypatch, capsys):
+    # The package holds all that `cfddem bench` runs; only benchmarks/compare.py needs the peers'
+    # scripts, from its own folder, $CFDDEM_PEERS or --peers.
+    compare = _compare_script()
+    monkeypatch.delenv("CFDDEM_PEERS", raising=False)
+    peers = compare.parse([]).peers
+    assert os.path.samefile(peers, os.path.join(os.path.dirname(__file__), "..", "benchmarks", "peers"))
+    monkeypatch.setenv("CFDDEM_PEERS", peers)
+    assert compare.parse([]).peers == peers
+    with pytest.raises(SystemExit):
+        compare.parse(["--peers", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert f"--peers {tmp_path}: not the peers' folder" in err
+    assert compare.parse(["--peers", str(tmp_path), "--from-json", "x.json"]).from_json == "x.json"

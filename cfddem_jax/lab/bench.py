@@ -59,18 +59,6 @@ def machine() -> dict:
 # problems
 
 
-def peers_file(*parts) -> Optional[str]:
-    """A file of the peers' folder: under $CFDDEM_PEERS, else the checkout's ``benchmarks/peers``;
-    None if neither has it (an installed package has no benchmarks folder)."""
-    roots = [os.environ.get("CFDDEM_PEERS"),
-             os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "peers")]
-    for root in filter(None, roots):
-        path = os.path.join(root, *parts)
-        if os.path.exists(path):
-            return os.path.abspath(path)
-    return None
-
-
 def settle_column(n: int, seed: int = 12345):
     """The settling column of about ``n`` spheres: ``(positions (N, 3), velocities (N, 3), box (3,))``.
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 from typing import List
 
 import numpy as np
@@ -12,7 +13,6 @@ import numpy as np
 from ..correlations import ergun_pressure_gradient, garside_al_dibouni_n, kozeny_carman_pressure_gradient
 from ..plot import save_png
 from .bench import machine as facts
-from .peer import plot
 from .validation import PAPER_N, PEER, RICHARDSON_ZAKI_BAND, VALIDATION, VERIFICATION, Row, Section
 
 
@@ -205,15 +205,19 @@ def fig_fluidized_bed_side_view(section: Section, out_dir: str) -> str:
     return _save(fig, plt, out_dir, "fluidized_bed_side_view.png", tight=False)
 
 
-def fig_peer(section: Section, out_dir: str) -> str:
-    plot(section.data["result"], os.path.join(out_dir, "dpmfoam_goldschmidt.png"))
-    return "dpmfoam_goldschmidt.png"
-
-
 FIGURES = {"single-sphere": [fig_single_sphere], "sphere-column": [fig_sphere_column], "packed-bed": [fig_packed_bed],
            "packed-bed-inlet": [fig_packed_bed_inlet], "hindered-settling": [fig_hindered_settling],
            "fluidized-bed": [fig_fluidized_bed, fig_fluidized_bed_side_view],
-           "cloud": [fig_cloud_speeds, fig_cloud_distribution], "dpmfoam-goldschmidt": [fig_peer]}
+           "cloud": [fig_cloud_speeds, fig_cloud_distribution]}
+
+
+def _copied_figure(section: Section, out_dir: str) -> str:
+    """The section's finished PNG copied in, named after the section as the drawn ones are."""
+    name = section.key.replace("-", "_") + ".png"
+    target = os.path.join(out_dir, name)
+    if not (os.path.exists(target) and os.path.samefile(section.figure, target)):
+        shutil.copyfile(section.figure, target)
+    return name
 
 
 def _save(fig, plt, out_dir, name, tight=True) -> str:
@@ -287,8 +291,8 @@ def write(sections: List[Section], out_dir: str, command: str, wall_s: float, qu
     lines += ["", "## The cases"]
     for s in sections:
         lines += ["", f'<a id="{s.key}"></a>', "", f"### {s.title}", ""]
-        for fig in FIGURES.get(s.key, []):
-            name = fig(s, out_dir)
+        names = [fig(s, out_dir) for fig in FIGURES.get(s.key, [])]
+        for name in names + ([_copied_figure(s, out_dir)] if s.figure else []):
             lines += [f"![{s.key}]({name})", ""]
         lines += [note + "\n" for note in s.notes]
     path = os.path.join(out_dir, "report.md")

@@ -105,6 +105,7 @@ class Section:
     data: dict = field(default_factory=dict)  # what the figures and the text need
     notes: List[str] = field(default_factory=list)
     wall_s: float = 0.0
+    figure: str = ""  # a finished PNG the report copies in (a section read from a file, not drawn here)
 
     def of_kind(self, kind: str) -> List[Row]:
         return [r for r in self.rows if r.kind == kind]
