@@ -131,6 +131,7 @@ def with_params(params: Params, updates, cfg: Optional[Config] = None) -> Params
             values = np.asarray(value, float)
         except (TypeError, ValueError):
             raise ConfigError(key, value, "must be a number" + (" triple" if key == "gravity" else "")) from None
+        _check_fits(key, value, values.shape, np.shape(known[key]))
         # Ensemble params hold one value per member: each is checked.
         for v in (values.reshape(-1, 3) if key == "gravity" else values.reshape(-1, 1)):
             check_physical(key, tuple(float(x) for x in v) if key == "gravity" else float(v[0]))
@@ -147,6 +148,19 @@ def with_params(params: Params, updates, cfg: Optional[Config] = None) -> Params
     for key, value in items.items():
         params = replace_path(params, key.split("."), value)
     return params
+
+
+def _check_fits(key: str, value, shape, leaf_shape) -> None:
+    """A ConfigError naming ``key`` unless a value of ``shape`` can stand for the leaf of ``leaf_shape``
+    (one value for every member, or one per member)."""
+    single = (3,) if key == "gravity" else ()
+    members = leaf_shape[:len(leaf_shape) - len(single)]
+    what = "3 numbers (x, y, z) in m/s^2" if key == "gravity" else "one number"
+    if tuple(shape) in (single, tuple(leaf_shape)):
+        return
+    if members:
+        raise ConfigError(key, value, f"must be {what}, or {members[0]} of them (one per member)")
+    raise ConfigError(key, value, f"must be {what} (these params are not an ensemble)")
 
 
 # ---------------------------------------------------------------------------

@@ -312,3 +312,16 @@ def test_a_spreadsheets_csv_with_a_byte_order_mark_reads_as_written(tmp_path):
     marked.write_bytes(b"\xef\xbb\xbf" + open(plain, "rb").read())
     rows = cal.read_csv(str(marked), defaults=dict(zip(("radius", "rho_p", "rho_f", "mu"), (1e-3, 2500.0, 1000.0, 1e-3))))
     assert [(r.voidage, r.settling_velocity) for r in rows] == [(0.7, 0.03), (0.8, 0.05)]
+
+
+def test_with_params_names_the_key_of_a_value_of_the_wrong_shape():
+    cfg = cd.cases.get("single-sphere")
+    _, params = cd.init(cfg)
+    with pytest.raises(cd.ConfigError, match=r"^fluid.mu = \[0.1, 0.2\]: must be one number"):
+        cd.with_params(params, {"fluid.mu": [0.1, 0.2]})
+    with pytest.raises(cd.ConfigError, match=r"^gravity = \(0.0, -9.81\): must be 3 numbers"):
+        cd.with_params(params, {"gravity": (0.0, -9.81)})
+    _, members = cd.ensemble(cfg, [{"fluid.mu": 0.02}, {"fluid.mu": 0.03}])
+    assert float(cd.with_params(members, {"fluid.mu": [0.1, 0.2]}).fluid.mu[1]) == pytest.approx(0.2)
+    with pytest.raises(cd.ConfigError, match=r"^fluid.mu = .*: must be one number, or 2 of them \(one per member\)"):
+        cd.with_params(members, {"fluid.mu": [0.1, 0.2, 0.3]})
