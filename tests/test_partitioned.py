@@ -7,6 +7,7 @@ round-off: both call the same two halves of the step.
 
 import subprocess
 import sys
+import os
 import time
 
 import numpy as np
@@ -204,6 +205,9 @@ def test_killed_dem_process_stops_the_fluid_with_a_message_and_a_readable_file(t
     out = tmp_path / "run.h5"
     server = subprocess.Popen([sys.executable, "-m", "cfddem_jax.cli", "dem-serve", "--bind", address],
                               stderr=subprocess.DEVNULL)
+    bound = time.monotonic() + 120
+    while not os.path.exists(address[len("ipc://"):]) and time.monotonic() < bound:
+        time.sleep(0.2)  # the fluid looks for a listener for at most its --dem-timeout
     fluid = subprocess.Popen([sys.executable, "-m", "cfddem_jax.cli", "run", "single-sphere", "--dem-connect", address,
                               "--dem-timeout", "5", "--t-end", "50", "--out", str(out)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -257,6 +261,9 @@ def test_cli_partitioned_run_writes_the_summary_with_its_timing(tmp_path, capsys
     (["--dem", "own", "--dem-timeout", "0"], "--dem-timeout 0.0: must be > 0"),
     (["--dem", "own", "--dem-connect", "tcp://127.0.0.1:1"], "leave out --dem"),
     (["--dem-connect", "nonsense"], "cannot reach a DEM at 'nonsense'"),
+    # nothing listens: said within the --dem-timeout, not after the hello's startup wait (300 s)
+    (["--dem-connect", "tcp://127.0.0.1:1", "--dem-timeout", "1"], "nothing listens at tcp://127.0.0.1:1"),
+    (["--dem-connect", "ipc:///nonexistent/dem", "--dem-timeout", "1"], "no socket file /nonexistent/dem"),
     (["--set", "coupling.scheme=staggered"], "coupling.scheme = 'staggered': must be one of monolithic, serial, parallel"),
     (["--set", "coupling.scheme=parallel", "--set", "coupling.two_way=false"], "couples moving particles both ways"),
 ])

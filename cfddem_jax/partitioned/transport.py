@@ -22,6 +22,7 @@ from __future__ import annotations
 import os
 import queue
 import shutil
+import socket
 import subprocess
 import sys
 import threading
@@ -185,6 +186,14 @@ class ZmqLink:
         except zmq.ZMQError as err:
             self._sock.close(0)
             raise PartitionError(f"cannot reach a DEM at {address!r}: {err} (tcp://HOST:PORT or ipc://PATH)") from None
+        if process is None:
+            # ZeroMQ queues a request for a peer that may come later, so a wrong address would only
+            # show when the hello's long startup wait ran out: look for a listener now.
+            problem = _nothing_listens(address, min(timeout, 10.0))  # a server started with us may bind late
+            if problem:
+                self._sock.close(0)
+                raise PartitionError(f"nothing listens at {address} ({problem}); start `cfddem dem-serve --bind "
+                                     f"{address}` there first")
         self.log = None  # the DEM's log file, if its hello names one
         self._started = False  # an interval was asked for
 
@@ -240,6 +249,28 @@ class ZmqLink:
                 self.process.kill()
         if self._folder is not None:
             shutil.rmtree(self._folder, ignore_errors=True)
+
+
+def _nothing_listens(address: str, wait: float) -> str:
+    """Why no DEM server is at ``address`` after looking for ``wait`` s ('' when something accepts
+    connections there, or the transport is one this cannot look at)."""
+    scheme, _, rest = address.partition("://")
+    host, _, port = rest.rpartition(":")
+    if scheme not in ("ipc", "tcp") or (scheme == "tcp" and not port.isdigit()):
+        return ""  # the hello's wait decides
+    deadline = time.monotonic() + wait
+    while True:
+        if scheme == "ipc":
+            problem = "" if os.path.exists(rest) else f"no socket file {rest}"
+        else:
+            try:
+                with socket.create_connection((host.strip("[]") or "localhost", int(port)), timeout=wait):
+                    problem = ""
+            except OSError as err:
+                problem = err.strerror or str(err)
+        if not problem or time.monotonic() > deadline:
+            return problem
+        time.sleep(0.2)
 
 
 def _last_error(log) -> str:
