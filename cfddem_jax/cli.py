@@ -316,12 +316,13 @@ def cmd_run(args) -> int:
         return interrupts.status(err)
     except OSError as err:
         bar.close()
-        kept = writer.frames
+        failed_on = writer.written_path
         try:
             writer.close(complete=False)
         except OSError:
             pass
-        return _fail(f"writing {writer.written_path} failed: {err.strerror or err}; {kept} frames kept there", 1)
+        return _fail(f"writing {failed_on} failed: {err.strerror or err}; {writer.frames} frames kept in "
+                     f"{writer.written_path}", 1)
     finally:
         if coupled is not None:
             coupled.close()  # after the message: a DEM that hangs is not waited for

@@ -29,16 +29,20 @@ complete, so a failed forced run leaves the old file intact. It replaces only
 the file it found: when another run has written ``PATH`` meanwhile, both results
 are kept and ``displaced`` says so. A new file is created exclusively, so of two
 runs that start on one free name the second writes beside it. A restart
-(``append=True``) grows the file it continues.
+(``append=True``) grows a copy of the file it continues and puts it in place
+when it closes, complete or interrupted; a write that fails (a full disk) leaves
+the file as it was.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime
+import errno
 import itertools
 import json
 import os
+import shutil
 import xml.etree.ElementTree as ET
 
 import h5py
@@ -100,19 +104,32 @@ class Writer:
         self.cfg = cfg
         self._periodic = cfg.domain.periodic
         exists = os.path.exists(self.path)
+        self.displaced = False  # another run wrote PATH while this one ran: this one's frames stay beside it
+        self._failed = False  # a write failed: what this writer wrote may be incomplete
+        self._appending = append
         if append:
-            self._write_path = self.path
-            self._file = _open(self.path, "a")
+            # A restart grows a copy and puts it in place when it closes: a write that fails (a full
+            # disk) then leaves the frames the file had, not a file HDF5 cannot read.
+            _open(self.path, "r").close()  # the file's own errors first (version, not HDF5)
+            self._found = _identity(self.path)
+            self._write_path = f"{self.path}.{os.getpid()}-{next(_WRITERS)}.partial"
+            try:
+                shutil.copyfile(self.path, self._write_path)
+            except OSError as err:
+                if os.path.exists(self._write_path):
+                    os.remove(self._write_path)
+                raise OutputError(f"cannot continue {self.path}: copying it to grow the copy failed "
+                                  f"({err.strerror or err}); the file is as it was") from None
+            self._file = _open(self._write_path, "a")
             self._series = {name: self._file[name] for name in SERIES}
             self._time = self._file["time"]
-            self.frames = int(self._time.shape[0])
+            self.frames = self._found_frames = int(self._time.shape[0])
             return
         if exists and not force:
             raise OutputError(f"output file {self.path} already exists; pass --force to replace it "
                               f"or --out to write elsewhere")
         check_output(self.path, force=True, option="output.path")
         self.frames = 0
-        self.displaced = False  # another run wrote PATH while this one ran: this one's frames stay beside it
         self._found = _identity(self.path)
         # The default (earliest) file format: no "open for write" flag that would make a killed
         # run's file unreadable without h5clear.
@@ -154,6 +171,13 @@ class Writer:
         f.flush()
 
     def append(self, state) -> None:
+        try:
+            self._append(state)
+        except (OSError, RuntimeError) as err:  # h5py reports a failed write (a full disk) as RuntimeError
+            self._failed = True
+            raise _write_error(err) from None
+
+    def _append(self, state) -> None:
         values = _frame_values(state, self._periodic)
         k = self.frames
         for name, ds in self._series.items():
@@ -177,11 +201,22 @@ class Writer:
         self._file.attrs["config"] = config_json(cfg)
 
     def close(self, complete: bool = True) -> None:
+        """Close the file; a forced run that is ``complete`` (and a restart, complete or not, whose
+        writes did not fail) puts its file in place of the one it found."""
         if self._file is None:
             return
-        self._file.close()
+        try:
+            self._file.close()
+        except (OSError, RuntimeError):
+            self._failed = True
         self._file = None
-        if not complete or self._write_path == self.path:
+        if self._appending and self._failed:  # the file it continues keeps the frames it had
+            for leftover in (self._write_path, self._sidecar(self._write_path)):
+                if os.path.exists(leftover):
+                    os.remove(leftover)
+            self._write_path, self.frames = self.path, self._found_frames
+            return
+        if not (complete or self._appending) or self._write_path == self.path:
             return  # an incomplete forced run leaves the old file alone
         if _identity(self.path) != self._found:
             # Another run replaced or created PATH since this one began: replacing it now would
@@ -212,6 +247,15 @@ class Writer:
 
     def __exit__(self, exc_type, exc, tb):
         self.close(complete=exc_type is None)
+
+
+def _write_error(err: BaseException) -> OSError:
+    """An OSError for a failed write: h5py's text carries the system's errno (28: a full disk)."""
+    if isinstance(err, OSError) and err.errno:
+        return err
+    text = str(err)
+    code = errno.ENOSPC if "errno = 28" in text else errno.EIO
+    return OSError(code, os.strerror(code) if code == errno.ENOSPC else text.splitlines()[0])
 
 
 def _identity(path: str):

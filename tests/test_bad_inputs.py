@@ -325,3 +325,32 @@ def test_with_params_names_the_key_of_a_value_of_the_wrong_shape():
     assert float(cd.with_params(members, {"fluid.mu": [0.1, 0.2]}).fluid.mu[1]) == pytest.approx(0.2)
     with pytest.raises(cd.ConfigError, match=r"^fluid.mu = .*: must be one number, or 2 of them \(one per member\)"):
         cd.with_params(members, {"fluid.mu": [0.1, 0.2, 0.3]})
+
+
+def test_restart_on_a_full_disk_leaves_the_file_as_it_was(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "r.h5"
+    assert cli.main(_short("output.interval=0.01") + ["--out", str(out)]) == 0
+    capsys.readouterr()
+    before = output.read(str(out))["time"]
+    real, calls = output.Writer._append, []
+
+    def append(self, state):  # the second frame of the restart meets a full disk, as h5py reports it
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("Can't flush cache (file write failed: errno = 28, error message = 'No space left "
+                               "on device')")
+        real(self, state)
+
+    monkeypatch.setattr(output.Writer, "_append", append)
+    code, err = _cfddem(["run", "--restart", str(out), "--t-end", "0.1", "--quiet"], capsys)
+    assert code == 1 and one_line(err) and "No space left on device" in err
+    assert f"{len(before)} frames kept in {out}" in err and "Traceback" not in err
+    assert list(output.read(str(out))["time"]) == list(before)
+    assert sorted(os.listdir(tmp_path)) == ["r.h5", "r.xdmf"]
+    # and a disk too full for the copy the restart grows: refused before anything runs
+    monkeypatch.setattr(output.shutil, "copyfile", lambda *a: (_ for _ in ()).throw(OSError(28, "No space left "
+                                                                                          "on device")))
+    code, err = _cfddem(["run", "--restart", str(out), "--t-end", "0.1", "--quiet"], capsys)
+    assert code == 2 and one_line(err) and "cannot continue" in err and "No space left on device" in err
+    assert list(output.read(str(out))["time"]) == list(before)
+    assert sorted(os.listdir(tmp_path)) == ["r.h5", "r.xdmf"]
