@@ -6,7 +6,8 @@ and DPMFoam (``peers/openfoam/run_goldschmidt.sh``)
 where those are installed: A B A B ..., ``--rounds`` times, each in its own process, so both
 see the same machine. Then ``bench fluid``, ``bench grad``, and the DEM cost per particle-step
 from 5,000 to 160,000 spheres (a PNG). Medians and ratios go to the Markdown report with the
-machine (CPU, cores, jax version); the raw figures to a JSON file beside it.
+machine (CPU, cores, jax version), between the current figures (``performance_current.md``) and
+the notes (``performance_notes.md``), both written by hand; the raw figures to a JSON file beside it.
 
     python benchmarks/compare.py [--peers benchmarks/peers] [--rounds 3] [--out docs/performance.md]
         [--scaling 5000,10000,20000,40000,80000,160000] [--from-json docs/performance.json]
@@ -160,8 +161,13 @@ def write_report(path, r, png, args):
     dem = median(r["rows"]["ours_dem"], "particle_steps_per_s")
     gold = median(r["rows"]["ours_goldschmidt"], "wall_per_sim_second")
     gold_pf = median(r["rows"]["ours_goldschmidt"], "particle_fluid_steps_per_s")
-    lines = [
-        "# Performance", "",
+    lines = ["# Performance", ""]
+    current = os.path.join(HERE, "performance_current.md")
+    if os.path.exists(current):  # the latest figure of every benchmark, this script's among them, kept by hand
+        with open(current) as f:
+            lines += [f.read().rstrip(), ""]
+    lines += [
+        "## The last compare.py run", "",
         f"Measured by `python benchmarks/compare.py` in one session ({r['wall_s'] / 60:.0f} min): {m['cpu']}, "
         f"{m['cores']} cores, jax {m['jax']}, device {m['device']}. Each figure is the median of "
         f"{args.rounds} rounds run alternately with the peer (ours, peer, ours, peer, ...), each in its own process; "
@@ -218,7 +224,7 @@ def write_report(path, r, png, args):
                        if "window_rates" in row else "")
             lines.append(f"- {key}: {fig:.4g}" + (f" (compile {row['compile_s']:.1f} s)" if "compile_s" in row else "")
                          + windows)
-    lines += ["", "## DEM scaling", "",
+    lines += ["", "### DEM scaling", "",
               f"The settling column from {r['scaling'][0]['particles']} to {r['scaling'][-1]['particles']} spheres, "
               f"{r['scaling'][0]['steps']} steps each (goal: cost per particle-step within 1.3x over the range).", "",
               "| particles | particle-steps/s | ns per particle-step |", "| --- | --- | --- |"]

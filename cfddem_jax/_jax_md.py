@@ -1,9 +1,9 @@
 """jax-md's submodules, imported without jax-md's package ``__init__``.
 
 ``import jax_md`` runs an ``__init__`` that imports every submodule: rigid bodies, neural-network
-potentials, elasticity. On a 2-core machine that takes 8-10 s, every process, while the neighbour
-list needs only ``partition`` and ``space`` (0.05 s) and the packing ``energy`` and ``minimize``
-(about 2 s). :func:`load` imports just the submodules asked for, under a bare package module, and
+potentials, elasticity. That costs seconds in every process (docs/design.md, "Dependencies"),
+while the neighbour list needs only ``partition`` and ``space`` and the packing ``energy`` and
+``minimize``. :func:`load` imports just the submodules asked for, under a bare package module, and
 takes that module out of ``sys.modules`` again: a later ``import jax_md`` (by the user, say) runs
 jax-md's own ``__init__``, which finds the submodules already loaded and uses the same objects.
 """

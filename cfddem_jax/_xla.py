@@ -1,17 +1,13 @@
 """XLA CPU code-generation settings for the DEM substep: the one place the package sets XLA_FLAGS.
 
-On jaxlib 0.10, two defaults of XLA's CPU backend slow the contact kernels down (measured with
-``jax.profiler`` on the 20,216-sphere column of ``cfddem bench dem``, 2-core Xeon):
+On jaxlib 0.10, two defaults of XLA's CPU backend slow the DEM substep down (the profile and
+the figures are in docs/design.md, "Speed on the CPU"):
 
-* reductions over the neighbour slots are handed to YNNPACK ("ynn fusions"), which were the
-  largest kernels of the pair forces in the trace;
-* the newer fusion emitters; with the classic ones the same substep ran faster again.
+* reductions over the neighbour slots are handed to YNNPACK ("ynn fusions"), which become the
+  largest kernels of the pair forces;
+* the newer fusion emitters write slower loops for the substep than the classic ones.
 
-Turning both off took the DEM substep from 19.0 to 11.1 ms (1.06e6 -> 1.82e6 particle-steps/s)
-and Goldschmidt from 1.40e4 to 1.20e4 wall-s per simulated s (one run each). The VANS step
-alone went from 2.27e7 to 1.96e7 cell-steps/s in that run, within this machine's noise (the
-side-by-side runs with the flags gave 2.07e7 and 1.66e7, the one before them 1.9e7), perhaps a
-little slower. The flags only choose how XLA writes the loops; the arithmetic is the same.
+The flags only choose how XLA writes the loops; the arithmetic is the same.
 
 XLA aborts the process on a flag it does not know, so they are set only for the jaxlib versions
 they were measured on (``TESTED``), and never over a choice already in ``XLA_FLAGS``. They take

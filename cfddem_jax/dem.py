@@ -234,7 +234,7 @@ def allocate_neighbours(box: Box, position, extra_capacity: int = 0, capacity_mu
 
     The last list of the same settings and particle count is rebuilt for the new positions by its
     jitted update where its capacity suffices (members of an ensemble, the rows of a calibration):
-    jax-md's allocation runs eagerly, op by op, at ~0.5 s a list.
+    jax-md's allocation runs eagerly, op by op, which costs far more than the compiled update.
     """
     if position.shape[0] < 2:
         return None
@@ -311,8 +311,9 @@ def remap_history(old_idx, new_idx, history, n):
     if old_idx.shape[1] == 0:
         return jnp.zeros(new_idx.shape + (3,), history.dtype)
     match = (new_idx[:, :, None] == old_idx[:, None, :]) & (new_idx[:, :, None] < n)
-    # A partner sits in at most one old slot: gather from it (an einsum with the match matrix is
-    # the same sum, but 13.6 ms against ~1 ms at N = 20,216, K = 9 here).
+    # A partner sits in at most one old slot: gather from it. An einsum with the match matrix is
+    # the same sum, but it multiplies out the whole (N, K, K) matrix (docs/design.md, "Speed on
+    # the CPU").
     slot = jnp.argmax(match, axis=-1)
     moved = jnp.take_along_axis(history, slot[..., None], axis=1)
     return jnp.where(jnp.any(match, axis=-1)[..., None], moved, 0.0)
@@ -410,8 +411,8 @@ def wall_forces(box: Box, c: LawConstants, ps: ParticleState, v, omega, dt):
     A sphere is narrower than the box (validated), so it touches at most one of the two walls of
     an axis: the nearer one. All bounded axes go through the contact law at once, as (N, A)
     arrays, with one history slot per axis (a sphere crossing the middle is touching neither).
-    That is one pass over A <= 3 slots instead of one pass per face (six copies of every kernel:
-    3.0 ms -> 1.6 ms per substep for the 20,216 spheres of ``cfddem bench dem`` here).
+    That is one pass over A <= 3 slots instead of one pass per face, which would run six copies
+    of every kernel (docs/design.md, "Speed on the CPU").
     """
     axes = bounded_axes(box.periodic)
     if not axes:
@@ -436,8 +437,8 @@ def wall_forces(box: Box, c: LawConstants, ps: ParticleState, v, omega, dt):
 
 
 def wrap_positions(box: Box, x):
-    """Positions moved back into the box along the periodic axes (only those: a select over all
-    three axes cost 0.2 ms per substep at N = 20,216 in a closed box)."""
+    """Positions moved back into the box along the periodic axes (only those, so that a closed box
+    does no work here; a select over all three axes would pass over every position each substep)."""
     axes = [a for a in range(3) if box.periodic[a]]
     if not axes:
         return x
@@ -479,7 +480,8 @@ def _update_on_cpu(box: Box, nbrs, position, history):
 
     The same rule as jax-md's: rebuild when a particle has moved more than skin / 2 since the last
     build, and flag an overflow when a row needs more slots than the list has. jax-md's own
-    rebuild sorts every candidate of every row: 178-244 ms at N = 20,216 here, against 3-6 ms.
+    rebuild sorts every candidate of every row, which the kernel's counting-sort cell list does
+    not (docs/design.md, "Speed on the CPU", has both timings).
     """
     (partition,) = load("partition")
     idx = nbrs.idx.astype(jnp.int32)

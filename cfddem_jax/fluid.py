@@ -87,10 +87,10 @@ class Layout:
         return any("outlet" in k for k in self.kinds)
 
     def face_shape(self, d: int) -> Tuple[int, ...]:
-        s = list(self.shape)
+        shape = list(self.shape)
         if not self.periodic[d]:
-            s[d] += 1
-        return tuple(s)
+            shape[d] += 1
+        return tuple(shape)
 
 
 def viscous_time_step_limit(nu: float, spacing, eps_floor: float) -> float:
@@ -99,8 +99,8 @@ def viscous_time_step_limit(nu: float, spacing, eps_floor: float) -> float:
     Normal stresses carry 4/3 mu, and eps_edge/eps_face can reach 1/eps_floor,
     hence dt <= eps_floor / (2 * 4/3 * nu * sum 1/dx_i^2).
     """
-    inv = sum(1.0 / h**2 for h in spacing)
-    return eps_floor / (2.0 * (4.0 / 3.0) * nu * inv)
+    inverse_squares = sum(1.0 / h**2 for h in spacing)
+    return eps_floor / (2.0 * (4.0 / 3.0) * nu * inverse_squares)
 
 
 # ---------------------------------------------------------------------------
@@ -171,8 +171,7 @@ def _edge_pairs(a, j, lay: Layout, ghost):
     if lay.periodic[j]:
         return jnp.roll(a, 1, j), a
     lo_kind, hi_kind = lay.kinds[j]
-    g_lo, g_hi = ghost(lo_kind), ghost(hi_kind)
-    padded = _pad(a, j, g_lo, g_hi)
+    padded = _pad(a, j, ghost(lo_kind), ghost(hi_kind))
     return _lo(padded, j), _hi(padded, j)
 
 
@@ -200,27 +199,28 @@ def gradient(lay: Layout, phi, boundary_value, fixed_faces="zero"):
     condition) or copied from the neighbouring interior face
     (``fixed_faces="extrapolate"``, what particles next to a wall feel).
     """
-    out = []
+    faces = []
     for d in range(3):
-        h = lay.spacing[d]
-        inner = _diff_c2f(phi, d, lay.periodic[d]) / h
+        spacing = lay.spacing[d]
+        inner = _diff_c2f(phi, d, lay.periodic[d]) / spacing
         if lay.periodic[d]:
-            out.append(inner)
+            faces.append(inner)
             continue
-        n = phi.shape[d]
+        n_cells = phi.shape[d]
         sides = []
         for side, kind in enumerate(lay.kinds[d]):
             if kind == "outlet":
-                cell = _sl(phi, 0, 1, d) if side == 0 else _sl(phi, n - 1, n, d)
-                g = (cell - boundary_value) / (0.5 * h) if side == 0 else (boundary_value - cell) / (0.5 * h)
+                cell = _sl(phi, 0, 1, d) if side == 0 else _sl(phi, n_cells - 1, n_cells, d)
+                half = 0.5 * spacing
+                boundary = (cell - boundary_value) / half if side == 0 else (boundary_value - cell) / half
             elif fixed_faces == "extrapolate":
-                m = inner.shape[d]
-                g = _sl(inner, 0, 1, d) if side == 0 else _sl(inner, m - 1, m, d)
+                n_inner = inner.shape[d]
+                boundary = _sl(inner, 0, 1, d) if side == 0 else _sl(inner, n_inner - 1, n_inner, d)
             else:
-                g = jnp.zeros_like(_sl(phi, 0, 1, d))
-            sides.append(g)
-        out.append(jnp.concatenate([sides[0], inner, sides[1]], axis=d))
-    return tuple(out)
+                boundary = jnp.zeros_like(_sl(phi, 0, 1, d))
+            sides.append(boundary)
+        faces.append(jnp.concatenate([sides[0], inner, sides[1]], axis=d))
+    return tuple(faces)
 
 
 def face_voidage(lay: Layout, eps):
@@ -254,11 +254,11 @@ def drag_to_faces(lay: Layout, force, eps):
     faces of each axis: eps_f times the face average of the force per unit fluid volume, f / eps.
     ``eps``: the cell voidage of the pressure term (the step's eps^k). Boundary faces, as in
     :func:`cell_to_face`, carry the outermost cell's force."""
-    out = []
+    faces = []
     for d in range(3):
-        per = lay.periodic[d]
-        out.append(cell_to_face(eps, d, per) * cell_to_face(force[..., d] / eps, d, per))
-    return tuple(out)
+        periodic = lay.periodic[d]
+        faces.append(cell_to_face(eps, d, periodic) * cell_to_face(force[..., d] / eps, d, periodic))
+    return tuple(faces)
 
 
 def pressure_gradient_correction(lay: Layout, force, eps):
@@ -266,12 +266,12 @@ def pressure_gradient_correction(lay: Layout, force, eps):
     cell for the face forces of :func:`drag_to_faces` (cells + (3,), Pa/m): f / eps minus its
     cell-to-face-to-cell average. A particle of volume V gets the force -V times it, interpolated
     with the kernel that deposited ``force`` and gave ``eps``."""
-    out = []
+    components = []
     for d in range(3):
-        per = lay.periodic[d]
-        g = force[..., d] / eps
-        out.append(g - face_to_cell(cell_to_face(g, d, per), d, per))
-    return jnp.stack(out, axis=-1)
+        periodic = lay.periodic[d]
+        per_fluid_volume = force[..., d] / eps
+        components.append(per_fluid_volume - face_to_cell(cell_to_face(per_fluid_volume, d, periodic), d, periodic))
+    return jnp.stack(components, axis=-1)
 
 
 # ---------------------------------------------------------------------------
@@ -281,49 +281,49 @@ def pressure_gradient_correction(lay: Layout, force, eps):
 def momentum_tendency(lay: Layout, u, eps, eps_f, nu, scheme="upwind"):
     """-div(eps u u) + div(eps tau)/rho on the interior faces of each axis (m/s^2)."""
     div_u = divergence(lay, u)
-    out = []
+    tendencies = []
     for d in range(3):
-        per_d = lay.periodic[d]
-        h_d = lay.spacing[d]
-        U = u[d]
+        periodic_d = lay.periodic[d]
+        spacing_d = lay.spacing[d]
+        u_d = u[d]
         # flux of d-momentum through cell centres (direction d)
-        m_c = face_to_cell(eps_f[d] * U, d, per_d)
+        centre_flux = face_to_cell(eps_f[d] * u_d, d, periodic_d)
         if scheme == "central":
-            adv = face_to_cell(U, d, per_d)
+            advected = face_to_cell(u_d, d, periodic_d)
         else:
-            lower = U if per_d else _lo(U, d)
-            upper = jnp.roll(U, -1, d) if per_d else _hi(U, d)
-            adv = jnp.where(m_c > 0, lower, upper)
-        dudd = _diff_f2c(U, d, per_d) / h_d
-        flux = m_c * adv - eps * nu * (2.0 * dudd - (2.0 / 3.0) * div_u)
-        tend = -_diff_c2f(flux, d, per_d) / h_d
+            lower = u_d if periodic_d else _lo(u_d, d)
+            upper = jnp.roll(u_d, -1, d) if periodic_d else _hi(u_d, d)
+            advected = jnp.where(centre_flux > 0, lower, upper)
+        normal_strain = _diff_f2c(u_d, d, periodic_d) / spacing_d
+        flux = centre_flux * advected - eps * nu * (2.0 * normal_strain - (2.0 / 3.0) * div_u)
+        tendency = -_diff_c2f(flux, d, periodic_d) / spacing_d
 
-        U_in = interior_faces(U, d, lay)
-        e_d = _c2f_interior(eps, d, per_d)
+        u_inner = interior_faces(u_d, d, lay)
+        eps_inner = _c2f_interior(eps, d, periodic_d)
         for j in range(3):
             if j == d:
                 continue
-            per_j = lay.periodic[j]
-            h_j = lay.spacing[j]
-            mass = _c2f_interior(eps_f[j] * u[j], d, per_d)
-            left, right = _edge_pairs(U_in, j, lay, _tangential_ghost)
+            periodic_j = lay.periodic[j]
+            spacing_j = lay.spacing[j]
+            edge_flux = _c2f_interior(eps_f[j] * u[j], d, periodic_d)
+            left, right = _edge_pairs(u_inner, j, lay, _tangential_ghost)
             central = 0.5 * (left + right)
             if scheme == "central":
-                val = central
+                edge_value = central
             else:
-                val = jnp.where(mass > 0, left, right)
-                if not per_j:
+                edge_value = jnp.where(edge_flux > 0, left, right)
+                if not periodic_j:
                     # On a boundary edge the value is the boundary value itself.
-                    n_e = val.shape[j]
-                    edge = jnp.arange(n_e).reshape([-1 if a == j else 1 for a in range(3)])
-                    val = jnp.where((edge == 0) | (edge == n_e - 1), central, val)
-            e_l, e_r = _edge_pairs(e_d, j, lay, lambda kind: (lambda v: v))
-            e_edge = 0.5 * (e_l + e_r)
-            shear = (right - left) / h_j + _diff_c2f(u[j], d, per_d) / h_d
-            flux_j = mass * val - e_edge * nu * shear
-            tend = tend - _diff_f2c(flux_j, j, per_j) / h_j
-        out.append(tend)
-    return tuple(out)
+                    n_edges = edge_value.shape[j]
+                    edge = jnp.arange(n_edges).reshape([-1 if a == j else 1 for a in range(3)])
+                    edge_value = jnp.where((edge == 0) | (edge == n_edges - 1), central, edge_value)
+            eps_left, eps_right = _edge_pairs(eps_inner, j, lay, lambda kind: (lambda v: v))
+            eps_edge = 0.5 * (eps_left + eps_right)
+            shear = (right - left) / spacing_j + _diff_c2f(u[j], d, periodic_d) / spacing_d
+            flux_j = edge_flux * edge_value - eps_edge * nu * shear
+            tendency = tendency - _diff_f2c(flux_j, j, periodic_j) / spacing_j
+        tendencies.append(tendency)
+    return tuple(tendencies)
 
 
 # ---------------------------------------------------------------------------
@@ -331,27 +331,28 @@ def momentum_tendency(lay: Layout, u, eps, eps_f, nu, scheme="upwind"):
 
 
 def _poisson_operator(lay: Layout, eps_f):
-    def op(phi):
-        g = gradient(lay, phi, 0.0)
-        return divergence(lay, tuple(eps_f[d] * g[d] for d in range(3)))
+    def operator(phi):
+        grad_phi = gradient(lay, phi, 0.0)
+        return divergence(lay, tuple(eps_f[d] * grad_phi[d] for d in range(3)))
 
-    return op
+    return operator
 
 
 def face_conductances(lay: Layout, eps_f):
     """The projection's face conductances, eps_f / h^2 (1/m^2 per unit weight), on the faces of each
     axis: 0 on wall and inlet faces (no gradient there), doubled on outlet faces (half a cell from
     phi = 0). div(eps_f grad phi) = -L phi for the operator L of :mod:`cfddem_jax.multigrid`."""
-    out = []
+    conductances = []
     for d in range(3):
-        w = eps_f[d] / lay.spacing[d] ** 2
+        conductance = eps_f[d] / lay.spacing[d] ** 2
         if not lay.periodic[d]:
-            n = lay.shape[d]
-            idx = jnp.arange(n + 1).reshape([-1 if a == d else 1 for a in range(3)])
-            lo_s, hi_s = (2.0 if kind == "outlet" else 0.0 for kind in lay.kinds[d])
-            w = w * jnp.where(idx == 0, lo_s, jnp.where(idx == n, hi_s, 1.0)).astype(w.dtype)
-        out.append(w)
-    return tuple(out)
+            n_cells = lay.shape[d]
+            face = jnp.arange(n_cells + 1).reshape([-1 if a == d else 1 for a in range(3)])
+            lo_scale, hi_scale = (2.0 if kind == "outlet" else 0.0 for kind in lay.kinds[d])
+            scale = jnp.where(face == 0, lo_scale, jnp.where(face == n_cells, hi_scale, 1.0))
+            conductance = conductance * scale.astype(conductance.dtype)
+        conductances.append(conductance)
+    return tuple(conductances)
 
 
 # From this many cells "auto" picks the V-cycle: from there the time its solves save pays for its
@@ -402,11 +403,11 @@ def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter, preconditioner="auto")
     :func:`pressure_preconditioner` ``preconditioner`` says."""
     if not lay.has_outlet:
         rhs = rhs - jnp.mean(rhs)  # the all-Neumann problem is solvable for zero-mean rhs only
-    op = _poisson_operator(lay, eps_f)
+    operator = _poisson_operator(lay, eps_f)
     precondition = pressure_preconditioner(lay, eps_f, preconditioner)
 
     def positive(x):
-        return -op(x)
+        return -operator(x)
 
     def cg(matvec, b):
         # CG sums squares of the residual: in float32 a right-hand side below ~1e-15 (the
@@ -431,17 +432,17 @@ def _boundary_momentum(lay: Layout, d, inner, eps_f_new, inlet_velocity):
     user set), outlets copied."""
     if lay.periodic[d]:
         return inner
-    n_in = inner.shape[d]
-    vals = []
+    n_inner = inner.shape[d]
+    faces = []
     for side, kind in enumerate(lay.kinds[d]):
         if kind == "wall":
-            v = jnp.zeros_like(_sl(inner, 0, 1, d))
+            face = jnp.zeros_like(_sl(inner, 0, 1, d))
         elif kind == "inlet":
-            v = jnp.ones_like(_sl(inner, 0, 1, d)) * (inlet_velocity if side == 0 else -inlet_velocity)
+            face = jnp.ones_like(_sl(inner, 0, 1, d)) * (inlet_velocity if side == 0 else -inlet_velocity)
         else:  # outlet
-            v = _sl(inner, 0, 1, d) if side == 0 else _sl(inner, n_in - 1, n_in, d)
-        vals.append(v)
-    return _with_boundary_faces(inner, d, lay, vals[0], vals[1])
+            face = _sl(inner, 0, 1, d) if side == 0 else _sl(inner, n_inner - 1, n_inner, d)
+        faces.append(face)
+    return _with_boundary_faces(inner, d, lay, faces[0], faces[1])
 
 
 def advance(lay: Layout, state: FluidState, eps_new, force, dt, fp: FluidParams, dp: DomainParams, gravity,
@@ -464,22 +465,22 @@ def advance(lay: Layout, state: FluidState, eps_new, force, dt, fp: FluidParams,
     eps_f_new = face_voidage(lay, eps_new)
     # The pressure term's weight on the faces, before and after the step: eps (model A) or 1 (B).
     if formulation == "B":
-        w, w_new = (tuple(jnp.ones_like(e) for e in f) for f in (eps_f, eps_f_new))
+        weight, weight_new = (tuple(jnp.ones_like(e) for e in faces) for faces in (eps_f, eps_f_new))
     else:
-        w, w_new = eps_f, eps_f_new
-    tend = momentum_tendency(lay, state.u, state.eps, eps_f, nu, scheme)
+        weight, weight_new = eps_f, eps_f_new
+    tendency = momentum_tendency(lay, state.u, state.eps, eps_f, nu, scheme)
     grad_p = gradient(lay, state.p, dp.outlet_pressure)
-    q = []
+    predicted = []  # Q of the module's step 1, on every face
     for d in range(3):
-        w_in = interior_faces(w[d], d, lay)
+        weight_inner = interior_faces(weight[d], d, lay)
         inner = (interior_faces(eps_f[d] * state.u[d], d, lay)
-                 + dt * (tend[d] + w_in * (gravity[d] - interior_faces(grad_p[d], d, lay) / rho)
+                 + dt * (tendency[d] + weight_inner * (gravity[d] - interior_faces(grad_p[d], d, lay) / rho)
                          + interior_faces(force[d], d, lay) / rho))
-        q.append(_boundary_momentum(lay, d, inner, eps_f_new[d], dp.inlet_velocity))
-    rhs = (divergence(lay, q) + (eps_new - state.eps) / dt) / dt
-    phi = solve_pressure(lay, w_new, rhs, cg_tol, cg_maxiter, preconditioner)
-    g_phi = gradient(lay, phi, 0.0)
-    u_new = tuple((q[d] - dt * w_new[d] * g_phi[d]) / eps_f_new[d] for d in range(3))
+        predicted.append(_boundary_momentum(lay, d, inner, eps_f_new[d], dp.inlet_velocity))
+    rhs = (divergence(lay, predicted) + (eps_new - state.eps) / dt) / dt
+    phi = solve_pressure(lay, weight_new, rhs, cg_tol, cg_maxiter, preconditioner)
+    grad_phi = gradient(lay, phi, 0.0)
+    u_new = tuple((predicted[d] - dt * weight_new[d] * grad_phi[d]) / eps_f_new[d] for d in range(3))
     return FluidState(u=u_new, p=state.p + rho * phi, eps=eps_new), phi
 
 
@@ -500,6 +501,6 @@ def zero_faces(lay: Layout, dtype):
 
 def fluid_momentum(lay: Layout, state: FluidState, rho):
     """Total fluid momentum sum(rho eps u dV) per component (kg m/s)."""
-    dv = math.prod(lay.spacing)
+    cell_volume = math.prod(lay.spacing)
     eps_f = face_voidage(lay, state.eps)
-    return jnp.stack([jnp.sum(rho * eps_f[d] * state.u[d]) * dv for d in range(3)])
+    return jnp.stack([jnp.sum(rho * eps_f[d] * state.u[d]) * cell_volume for d in range(3)])

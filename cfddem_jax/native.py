@@ -21,9 +21,10 @@ The JAX version in dem.py stays the definition of the laws, and runs instead:
 How it is built: on first use, with the system C++ compiler (``$CXX``, else ``c++``) against the
 XLA FFI headers that ship with jaxlib, into ``$CFDDEM_CACHE`` (default ``~/.cache/cfddem-jax``; if
 that cannot be written, a private folder under the temporary directory, used only if it is this
-user's alone) under a name keyed by the sources, the compiler, its flags and the jaxlib version.
-It takes about 15 s once (2 cores); nothing happens at install. If it fails there is one
-warning, and the JAX version runs. ``CFDDEM_NATIVE_THREADS`` caps the contact kernel's threads
+user's alone) under a name keyed by the sources, the compiler, its flags and the jaxlib version,
+so it is built once per change of any of them (its time is in docs/user-guide.md). Nothing is
+built at install, so the package stays pure Python. If it fails there is one warning, and the
+JAX version runs. ``CFDDEM_NATIVE_THREADS`` caps the contact kernel's threads
 (default: the cores this process may use; XLA's pool size caps it too).
 """
 
@@ -248,7 +249,7 @@ def update_neighbours(position, reference, idx, history, reach: float, skin: flo
     or 1; occupancy the largest row count of the rebuilt list (0 without a rebuild; more than
     the list's slots: its rows were cut, an overflow). Empty slots hold N. The outputs
     share the inputs' buffers, so a substep without a rebuild copies none of the arrays (XLA's
-    conditional would copy the list and the histories: 0.6 ms per substep at N = 20,216 here).
+    conditional would copy the list and the histories every substep).
     The call has no derivative rule: ``dem._in_place_update`` gives it one (the history's
     cotangent back through the remap; the list and the positions carry none).
     """

@@ -140,13 +140,13 @@ class Static:
         return self.layout.spacing[2] * self.layout.shape[2]
 
     def stencil(self, position):
-        lay = self.layout
-        return exchange.stencil(position, lay.shape, lay.spacing, lay.periodic, self.kernel)
+        layout = self.layout
+        return exchange.stencil(position, layout.shape, layout.spacing, layout.periodic, self.kernel)
 
     def cell_vector(self, faces):
         """A face vector field averaged to cell centres, shape cells + (3,)."""
-        lay = self.layout
-        return jnp.stack([fluid.face_to_cell(faces[d], d, lay.periodic[d]) for d in range(3)], axis=-1)
+        periodic = self.layout.periodic
+        return jnp.stack([fluid.face_to_cell(faces[d], d, periodic[d]) for d in range(3)], axis=-1)
 
     def samples(self, fl: FluidState, st, outlet_pressure):
         """Fluid velocity, voidage and pressure gradient at the particles.
@@ -155,9 +155,9 @@ class Static:
         across a jump in eps) divided by the cell's eps: averaging u itself would give the first
         cells of a bed the mean of the clear-fluid and in-bed speeds.
         """
-        lay = self.layout
-        grad_p = fluid.gradient(lay, fl.p, outlet_pressure, fixed_faces="extrapolate")
-        eps_f = fluid.face_voidage(lay, fl.eps)
+        layout = self.layout
+        grad_p = fluid.gradient(layout, fl.p, outlet_pressure, fixed_faces="extrapolate")
+        eps_f = fluid.face_voidage(layout, fl.eps)
         u_cell = self.cell_vector(tuple(eps_f[d] * fl.u[d] for d in range(3))) / fl.eps[..., None]
         return (exchange.interpolate(st, u_cell), exchange.interpolate(st, fl.eps),
                 exchange.interpolate(st, self.cell_vector(grad_p)))
@@ -168,40 +168,43 @@ class Static:
         return eps, clamped.astype(jnp.int32)
 
     def drive(self, params: Params):
-        """The imposed mean pressure gradient dp/L along periodic z (Pa/m)."""
+        """The imposed mean pressure gradient along periodic z, ``pressure_difference`` over the box's
+        length (Pa/m)."""
         return params.domain.pressure_difference / self.length_z
 
     def drive_vector(self, params: Params, dtype):
-        """The imposed dp/L as a vector along z (Pa/m): the force per particle volume it drives with."""
+        """The imposed pressure gradient (:meth:`drive`) as a vector along z (Pa/m): the force per
+        particle volume it drives with."""
         return jnp.stack([0.0, 0.0, self.drive(params)]).astype(dtype)
 
     def particle_drag(self, params: Params, slip, eps, radius):
         """The drag coefficient beta (kg/s) the particles feel at ``slip`` u - v (m/s): the law's in
         model A; in model B the law's over eps, since there the drag carries the whole pressure
         gradient beyond buoyancy (in a steady uniform bed f / eps = f + V (-grad p) of model A)."""
-        fp = params.fluid
-        beta = params.drag.coefficient(slip, eps, radius, fp.rho, fp.mu)
+        fluid_params = params.fluid
+        beta = params.drag.coefficient(slip, eps, radius, fluid_params.rho, fluid_params.mu)
         return beta / eps if self.formulation == "B" else beta
 
     def fluid_gravity(self, params: Params):
-        """Body force per mass on the fluid: gravity plus the imposed dp/L / rho_f along z (m/s^2)."""
+        """Body force per mass on the fluid: gravity plus the imposed pressure gradient (:meth:`drive`)
+        over rho_f along z (m/s^2)."""
         return params.gravity + jnp.stack([0.0, 0.0, self.drive(params) / params.fluid.rho]).astype(
             params.gravity.dtype)
 
 
 def escaped(box: dem.Box, position):
     """Whether a centre of ``position`` (N, 3), m, lies outside a bounded side of ``box``."""
-    out = jnp.zeros((), bool)
+    outside = jnp.zeros((), bool)
     for axis, side in box.wall_axes_sides:
-        x = position[:, axis]
-        out = out | jnp.any((x < 0.0) if side == 0 else (x > box.size[axis]))
-    return out
+        coordinate = position[:, axis]
+        outside = outside | jnp.any((coordinate < 0.0) if side == 0 else (coordinate > box.size[axis]))
+    return outside
 
 
 def nonfinite(*arrays):
     bad = jnp.zeros((), bool)
-    for a in arrays:
-        bad = bad | ~jnp.all(jnp.isfinite(a))
+    for array in arrays:
+        bad = bad | ~jnp.all(jnp.isfinite(array))
     return bad
 
 
@@ -240,10 +243,9 @@ class Forcing:
 
 def forcing(s: Static, params: Params, fl: FluidState, st0, velocity, radius, kick=None) -> Forcing:
     """The fluid's :class:`Forcing` on particles of kernel ``st0`` (at x^k) moving at ``velocity``."""
-    fp, dp = params.fluid, params.domain
-    u_p, eps_p, grad_p = s.samples(fl, st0, dp.outlet_pressure)
+    u_p, eps_p, grad_p = s.samples(fl, st0, params.domain.outlet_pressure)
     if s.formulation == "B":  # buoyancy alone: the pressure acts on the fluid
-        force = -(fp.rho * sphere_volume(radius))[:, None] * params.gravity.astype(u_p.dtype)
+        force = -(params.fluid.rho * sphere_volume(radius))[:, None] * params.gravity.astype(u_p.dtype)
     else:
         force = sphere_volume(radius)[:, None] * (s.drive_vector(params, u_p.dtype) - grad_p)
     beta = s.particle_drag(params, u_p - velocity, eps_p, radius)
@@ -271,10 +273,10 @@ def particles_interval(s: Static, params: Params, ps: ParticleState, nbrs, fc: O
             return s.particle_drag(params, u_p - v, fc.eps, ps.radius)
 
     def body(carry, _):
-        p_state, nb, impulse = carry
-        p_state, nb, kick = dem.substep(s.box, params.contact, p_state, nb, s.dt_dem, constant,
-                                        drag_coefficient, u_p, s.implicit_drag)
-        return (p_state, nb, impulse + kick), None
+        particles, neighbours, impulse = carry
+        particles, neighbours, kick = dem.substep(s.box, params.contact, particles, neighbours, s.dt_dem,
+                                                  constant, drag_coefficient, u_p, s.implicit_drag)
+        return (particles, neighbours, impulse + kick), None
 
     init = (ps, nbrs, jnp.zeros_like(ps.velocity))
     (ps, nbrs, impulse), _ = lax.scan(body, init, None, length=s.substeps)
@@ -287,74 +289,77 @@ def fluid_interval(s: Static, params: Params, fl: FluidState, st0, st1, volume, 
     fluid state, the number of clamped cells and the impulse (N, 3) N s each particle receives
     from the pressure increment (the kick of the module's step 5; zero without ``pressure_kick`` and
     in model B)."""
-    lay, fp, dp = s.layout, params.fluid, params.domain
+    layout, fluid_params = s.layout, params.fluid
     eps_new, clamped = s.voidage(st1, volume)
-    f_cell = -exchange.deposit(st0, impulse, lay.shape) / (s.dt * s.cell_volume)
+    cell_force = -exchange.deposit(st0, impulse, layout.shape) / (s.dt * s.cell_volume)
     # In model B the pressure term is not weighted by eps, so the face force is the plain face
     # average (summed over the faces it is the cells' sum: momentum is exchanged exactly), and the
     # particles feel no pressure gradient, so they get no kick.
     model_b = s.formulation == "B"
-    force = fluid.drag_to_faces(lay, f_cell, jnp.ones_like(fl.eps) if model_b else fl.eps)
-    fl_new, phi = fluid.advance(lay, fl, eps_new, force, s.dt, fp, dp, s.fluid_gravity(params), s.advection,
-                                s.cg_tol, s.cg_maxiter, s.formulation, s.preconditioner)
+    face_force = fluid.drag_to_faces(layout, cell_force, jnp.ones_like(fl.eps) if model_b else fl.eps)
+    new_fluid, phi = fluid.advance(layout, fl, eps_new, face_force, s.dt, fluid_params, params.domain,
+                                   s.fluid_gravity(params), s.advection, s.cg_tol, s.cg_maxiter, s.formulation,
+                                   s.preconditioner)
     if model_b:
-        return fl_new, clamped, jnp.zeros_like(impulse)
-    g_phi = fluid.gradient(lay, phi, 0.0, fixed_faces="extrapolate")
-    kick = exchange.interpolate(st1, s.cell_vector(g_phi))
+        return new_fluid, clamped, jnp.zeros_like(impulse)
+    grad_phi = fluid.gradient(layout, phi, 0.0, fixed_faces="extrapolate")
+    kick = exchange.interpolate(st1, s.cell_vector(grad_phi))
     # drag_to_faces gives the fluid the pressure force of the gradient f / eps inside each
     # cell; the particles there feel it too, or the fluid would gain momentum they do not lose.
-    sub = exchange.interpolate(st0, fluid.pressure_gradient_correction(lay, f_cell, fl.eps))
-    kick = fp.rho * kick if s.pressure_kick else jnp.zeros_like(kick)
-    return fl_new, clamped, -s.dt * volume[:, None] * (kick + sub)
+    sub_cell = exchange.interpolate(st0, fluid.pressure_gradient_correction(layout, cell_force, fl.eps))
+    kick = fluid_params.rho * kick if s.pressure_kick else jnp.zeros_like(kick)
+    return new_fluid, clamped, -s.dt * volume[:, None] * (kick + sub_cell)
 
 
 def _step_fn(s: Static, state: State, params: Params) -> State:
-    lay = s.layout
-    fl, ps, nbrs = state.fluid, state.particles, state.neighbors
-    n = ps.position.shape[0]
-    dtype = fl.p.dtype
+    layout = s.layout
+    fluid_state, particles, nbrs = state.fluid, state.particles, state.neighbors
+    n_particles = particles.position.shape[0]
+    dtype = fluid_state.p.dtype
     params = cast_params(params, dtype)
-    fp, dp = params.fluid, params.domain
-    if n == 0:
-        zero = fluid.zero_faces(lay, dtype)
-        fl_new, _ = fluid.advance(lay, fl, fl.eps, zero, s.dt, fp, dp, s.fluid_gravity(params), s.advection,
-                                  s.cg_tol, s.cg_maxiter, s.formulation, s.preconditioner)
+    if n_particles == 0:
+        zero = fluid.zero_faces(layout, dtype)
+        new_fluid, _ = fluid.advance(layout, fluid_state, fluid_state.eps, zero, s.dt, params.fluid, params.domain,
+                                     s.fluid_gravity(params), s.advection, s.cg_tol, s.cg_maxiter, s.formulation,
+                                     s.preconditioner)
         clamped = jnp.zeros((), jnp.int32)
     else:
-        ps = with_mass(ps, params)
-        volume = sphere_volume(ps.radius)
-        st0 = s.stencil(ps.position)
-        fc = forcing(s, params, fl, st0, ps.velocity, ps.radius) if s.fluid_forces else None
+        particles = with_mass(particles, params)
+        volume = sphere_volume(particles.radius)
+        stencil_start = s.stencil(particles.position)
+        fluid_forcing = (forcing(s, params, fluid_state, stencil_start, particles.velocity, particles.radius)
+                         if s.fluid_forces else None)
         if s.fixed:
             # A fixed bed: no motion, the fluid feels the drag of particles at rest.
-            f_d = (jnp.zeros_like(ps.velocity) if fc is None else
-                   s.particle_drag(params, fc.u, fc.eps, ps.radius)[:, None] * fc.u)
-            impulse = s.dt * f_d
-            ps = dataclasses.replace(ps, drag=f_d, force=f_d)
+            drag_force = (jnp.zeros_like(particles.velocity) if fluid_forcing is None else
+                          s.particle_drag(params, fluid_forcing.u, fluid_forcing.eps, particles.radius)[:, None]
+                          * fluid_forcing.u)
+            impulse = s.dt * drag_force
+            particles = dataclasses.replace(particles, drag=drag_force, force=drag_force)
         else:
-            ps, nbrs, impulse = particles_interval(s, params, ps, nbrs, fc)
+            particles, nbrs, impulse = particles_interval(s, params, particles, nbrs, fluid_forcing)
         if s.two_way:
-            st1 = st0 if s.fixed else s.stencil(ps.position)
-            fl_new, clamped, kick = fluid_interval(s, params, fl, st0, st1, volume, impulse)
+            stencil_end = stencil_start if s.fixed else s.stencil(particles.position)
+            new_fluid, clamped, kick = fluid_interval(s, params, fluid_state, stencil_start, stencil_end, volume,
+                                                      impulse)
             if not s.fixed:
-                ps = dataclasses.replace(ps, velocity=ps.velocity + kick / ps.mass[:, None])
+                particles = dataclasses.replace(particles, velocity=particles.velocity + kick / particles.mass[:, None])
         else:
-            fl_new = fl  # at rest, eps = 1, hydrostatic: the uncoupled fluid never changes
+            new_fluid = fluid_state  # at rest, eps = 1, hydrostatic: the uncoupled fluid never changes
             clamped = jnp.zeros((), jnp.int32)
-    d = state.diagnostics
-    overflow = d.overflow
+    old = state.diagnostics
+    overflow = old.overflow
     if nbrs is not None:
         overflow = overflow | (jnp.asarray(nbrs.did_buffer_overflow) != 0)
-    diag = dataclasses.replace(
-        d, max_cfl=jnp.maximum(d.max_cfl, fluid.cfl_number(lay, fl_new.u, s.dt)),
-        eps_clamped=d.eps_clamped + clamped,
-        nonfinite=d.nonfinite | nonfinite(ps.position, ps.velocity, fl_new.p, *fl_new.u),
-        escaped=d.escaped | escaped(s.box, ps.position),
+    diagnostics = dataclasses.replace(
+        old, max_cfl=jnp.maximum(old.max_cfl, fluid.cfl_number(layout, new_fluid.u, s.dt)),
+        eps_clamped=old.eps_clamped + clamped,
+        nonfinite=old.nonfinite | nonfinite(particles.position, particles.velocity, new_fluid.p, *new_fluid.u),
+        escaped=old.escaped | escaped(s.box, particles.position),
         overflow=overflow)
     steps = state.steps + 1
-    return State(fluid=fl_new, particles=ps, neighbors=nbrs, time=(steps * s.dt).astype(dtype), steps=steps,
-                 diagnostics=diag)
-
+    return State(fluid=new_fluid, particles=particles, neighbors=nbrs, time=(steps * s.dt).astype(dtype),
+                 steps=steps, diagnostics=diagnostics)
 
 class Step:
     """``step(state, params) -> state``, jitted; built by :func:`cfddem_jax.make_step`.
@@ -406,78 +411,81 @@ def check(state: State, cfg=None) -> None:
     given, supplies ``fluid.cfl_max`` and the ``coupling.eps_floor`` settings instead. For a
     batched state (an ensemble) the message names the first member that failed.
     """
-    d = _host(state.diagnostics)
+    diagnostics = _host(state.diagnostics)
     times = np.atleast_1d(np.asarray(_host(state.time), float))
     steps = np.atleast_1d(np.asarray(_host(state.steps), float))
-    cfl_max = cfg.fluid.cfl_max if cfg is not None else d.cfl_max
-    floor = cfg.coupling.eps_floor if cfg is not None else d.eps_floor
-    on_floor = cfg.coupling.on_eps_floor if cfg is not None else d.on_eps_floor
-    batched = np.ndim(d.max_cfl) == 1
+    cfl_max = cfg.fluid.cfl_max if cfg is not None else diagnostics.cfl_max
+    floor = cfg.coupling.eps_floor if cfg is not None else diagnostics.eps_floor
+    on_floor = cfg.coupling.on_eps_floor if cfg is not None else diagnostics.on_eps_floor
+    batched = np.ndim(diagnostics.max_cfl) == 1
 
     def first(flags):
         flags = np.atleast_1d(np.asarray(flags))
         hit = np.flatnonzero(flags)
         if not hit.size:
             return None
-        m = int(hit[0])
-        who = f"member {m}: " if batched else ""
-        return m, who, times[m]
+        member = int(hit[0])
+        who = f"member {member}: " if batched else ""
+        return member, who, times[member]
 
-    if (hit := first(d.nonfinite)) is not None:
-        m, who, t = hit
-        where, at_floor = _where_nonfinite(_member(state, m) if batched else state, floor)
+    if (hit := first(diagnostics.nonfinite)) is not None:
+        member, who, t = hit
+        where, at_floor = _where_nonfinite(_member(state, member) if batched else state, floor)
         advice = ("the voidage there is at coupling.eps_floor: the particles crowd the cells (coarsen "
                   "domain.cells or use smaller particles)" if at_floor else
                   "reduce time.dt or raise coupling.substeps")
         raise SimulationError(f"{who}NaN detected by t = {t:.4g} s, first in {where}; {advice}")
-    if (hit := first(np.asarray(d.max_cfl) > cfl_max)) is not None:
-        m, who, t = hit
-        dt = t / max(steps[m], 1.0)
-        raise SimulationError(f"{who}CFL number {float(np.atleast_1d(d.max_cfl)[m]):.3g} exceeded fluid.cfl_max = "
-                              f"{cfl_max} by t = {t:.4g} s; reduce time.dt (now {dt:.4g} s)")
-    if (hit := first(d.escaped)) is not None:
-        m, who, t = hit
+    if (hit := first(np.asarray(diagnostics.max_cfl) > cfl_max)) is not None:
+        member, who, t = hit
+        dt = t / max(steps[member], 1.0)
+        cfl = float(np.atleast_1d(diagnostics.max_cfl)[member])
+        raise SimulationError(f"{who}CFL number {cfl:.3g} exceeded fluid.cfl_max = {cfl_max} by t = {t:.4g} s; "
+                              f"reduce time.dt (now {dt:.4g} s)")
+    if (hit := first(diagnostics.escaped)) is not None:
+        member, who, t = hit
         raise SimulationError(f"{who}a particle left the domain by t = {t:.4g} s (through a wall); "
                               f"reduce time.dt/coupling.substeps or stiffen contact.stiffness")
-    if (hit := first(d.overflow)) is not None:
-        m, who, t = hit
+    if (hit := first(diagnostics.overflow)) is not None:
+        member, who, t = hit
         raise SimulationError(f"{who}the neighbour list overflowed by t = {t:.4g} s, so contacts were dropped: "
                               f"a rollout under jax.jit/jax.grad cannot grow the list; start from "
                               f"cfddem_jax.init(cfg, capacity=K) with a larger K than "
                               f"{neighbour_slots(state)} slots")
-    if on_floor == "error" and (hit := first(np.asarray(d.eps_clamped) > 0)) is not None:
-        m, who, t = hit
-        raise SimulationError(f"{who}eps floor coupling.eps_floor = {floor} reached in "
-                              f"{int(np.atleast_1d(d.eps_clamped)[m])} cell-steps by t = {t:.4g} s; coarsen the grid "
-                              f"(domain.cells), use coupling.kernel=trilinear or lower coupling.eps_floor "
-                              f"(allowed (0, 1))")
+    if on_floor == "error" and (hit := first(np.asarray(diagnostics.eps_clamped) > 0)) is not None:
+        member, who, t = hit
+        clamped = int(np.atleast_1d(diagnostics.eps_clamped)[member])
+        raise SimulationError(f"{who}eps floor coupling.eps_floor = {floor} reached in {clamped} cell-steps by "
+                              f"t = {t:.4g} s; coarsen the grid (domain.cells), use coupling.kernel=trilinear or "
+                              f"lower coupling.eps_floor (allowed (0, 1))")
 
 
 def _where_nonfinite(state: State, eps_floor: float):
     """Which field went non-finite first (particles before the fluid), where, and the voidage there;
     and whether that voidage is at the floor (host side)."""
-    ps, fl = _host(state.particles), _host(state.fluid)
-    eps = np.asarray(fl.eps)
+    particles, fluid_state = _host(state.particles), _host(state.fluid)
+    eps = np.asarray(fluid_state.eps)
     # Velocities first: a NaN force or velocity reaches the position one substep later.
     for name in ("force", "velocity", "omega", "position"):
-        bad = np.flatnonzero((~np.isfinite(np.asarray(getattr(ps, name)))).any(axis=-1))
+        bad = np.flatnonzero((~np.isfinite(np.asarray(getattr(particles, name)))).any(axis=-1))
         if bad.size:
-            i = int(bad[0])
-            x = np.asarray(ps.position)[i]
-            if np.all(np.isfinite(x)) and eps.size:
+            particle = int(bad[0])
+            centre = np.asarray(particles.position)[particle]
+            if np.all(np.isfinite(centre)) and eps.size:
                 # The particle's cell (positions are in [0, size] of a box starting at the origin).
-                cell = tuple(int(c) for c in np.clip(np.floor(x / np.asarray(state.diagnostics.spacing)), 0, np.asarray(eps.shape) - 1))
-                e = float(eps[cell])
-                return (f"particle {i}'s {name} ({int(bad.size)} particles in all), in cell {cell} of voidage "
-                        f"{e:.3g}"), e <= eps_floor * (1 + 1e-6)
-            return f"particle {i}'s {name} ({int(bad.size)} particles in all)", False
-    for name, field in (("pressure", fl.p), *((f"velocity u_{'xyz'[d]}", fl.u[d]) for d in range(3)),
-                        ("voidage", fl.eps)):
+                cell_index = np.floor(centre / np.asarray(state.diagnostics.spacing))
+                cell = tuple(int(c) for c in np.clip(cell_index, 0, np.asarray(eps.shape) - 1))
+                voidage = float(eps[cell])
+                return (f"particle {particle}'s {name} ({int(bad.size)} particles in all), in cell {cell} of voidage "
+                        f"{voidage:.3g}"), voidage <= eps_floor * (1 + 1e-6)
+            return f"particle {particle}'s {name} ({int(bad.size)} particles in all)", False
+    fields = (("pressure", fluid_state.p), *((f"velocity u_{'xyz'[d]}", fluid_state.u[d]) for d in range(3)),
+              ("voidage", fluid_state.eps))
+    for name, field in fields:
         bad = np.argwhere(~np.isfinite(np.asarray(field)))  # (cells, 3) indices
         if bad.size:
             cell = tuple(int(c) for c in np.minimum(bad[0], np.asarray(eps.shape) - 1))
-            e = float(eps[cell])
-            return f"the fluid {name} at cell {cell} (voidage {e:.3g} there)", e <= eps_floor * (1 + 1e-6)
+            voidage = float(eps[cell])
+            return f"the fluid {name} at cell {cell} (voidage {voidage:.3g} there)", voidage <= eps_floor * (1 + 1e-6)
     return "the particles or the fluid", False
 
 
@@ -490,8 +498,8 @@ def neighbour_slots(state: State) -> int:
 # rollouts
 
 
-def _member(tree, m):
-    return jax.tree_util.tree_map(lambda x: x[m], tree)
+def _member(tree, member):
+    return jax.tree_util.tree_map(lambda x: x[member], tree)
 
 
 def _stack(trees):
@@ -501,45 +509,47 @@ def _stack(trees):
 def stack_states(pairs):
     """``[(state, params), ...]`` of one static part as one batched ``(state, params)``: a leading
     member axis, the neighbour lists padded to one capacity (``common_capacity``)."""
-    states = common_capacity([s for s, _ in pairs])
-    return _stack(states), _stack([p for _, p in pairs])
+    states = common_capacity([state for state, _ in pairs])
+    return _stack(states), _stack([params for _, params in pairs])
 
 
 def common_capacity(states):
     """The states with neighbour lists of one capacity (the largest; empty slots padded), so that
     they stack into one batched state."""
-    lists = [s.neighbors for s in states]
+    lists = [state.neighbors for state in states]
     if lists[0] is None:
         return list(states)
-    k = max(dem.neighbour_capacity(nb) for nb in lists)
-    cells = max((nb.cell_list_capacity or 0) for nb in lists) or None
-    out = []
-    for s in states:
-        nb, ps = s.neighbors, s.particles
-        pad = k - nb.idx.shape[1]
-        n = nb.idx.shape[0]
-        idx = jnp.concatenate([nb.idx, jnp.full((n, pad), n, nb.idx.dtype)], axis=1)
-        hist = jnp.concatenate([ps.history, jnp.zeros((n, pad, 3), ps.history.dtype)], axis=1)
-        nb = dataclasses.replace(nb, idx=idx, max_occupancy=k, cell_list_capacity=cells)
-        out.append(dataclasses.replace(s, neighbors=nb, particles=dataclasses.replace(ps, history=hist)))
-    return out
+    capacity = max(dem.neighbour_capacity(nbrs) for nbrs in lists)
+    cell_capacity = max((nbrs.cell_list_capacity or 0) for nbrs in lists) or None
+    padded = []
+    for state in states:
+        nbrs, particles = state.neighbors, state.particles
+        pad = capacity - nbrs.idx.shape[1]
+        n_particles = nbrs.idx.shape[0]
+        idx = jnp.concatenate([nbrs.idx, jnp.full((n_particles, pad), n_particles, nbrs.idx.dtype)], axis=1)
+        history = jnp.concatenate([particles.history, jnp.zeros((n_particles, pad, 3), particles.history.dtype)],
+                                  axis=1)
+        nbrs = dataclasses.replace(nbrs, idx=idx, max_occupancy=capacity, cell_list_capacity=cell_capacity)
+        padded.append(dataclasses.replace(state, neighbors=nbrs,
+                                          particles=dataclasses.replace(particles, history=history)))
+    return padded
 
 
 def _grow_neighbours(state: State) -> State:
     """Reallocate the neighbour list with more room (outside jit), histories carried over."""
     if members(state):
-        grown = [_grow_neighbours(_member(state, m)) for m in range(members(state))]
+        grown = [_grow_neighbours(_member(state, member)) for member in range(members(state))]
         return _put_members(_stack(common_capacity(grown)))
-    ps, nbrs = grow_neighbours(state.particles, state.neighbors)
-    return dataclasses.replace(state, neighbors=nbrs, particles=ps)
+    particles, nbrs = grow_neighbours(state.particles, state.neighbors)
+    return dataclasses.replace(state, neighbors=nbrs, particles=particles)
 
 
 def grow_neighbours(ps: ParticleState, nbrs):
     """``(ps, nbrs)`` with a reallocated, larger neighbour list (outside jit), histories carried over."""
     # Room for the old capacity (at least 8 slots) on top of what the current packing needs.
-    new = dem.reallocate_neighbours(nbrs, ps.position, extra_capacity=max(8, dem.neighbour_capacity(nbrs)))
-    history = dem.remap_history(nbrs.idx, new.idx, ps.history, ps.position.shape[0])
-    return dataclasses.replace(ps, history=history), new
+    grown = dem.reallocate_neighbours(nbrs, ps.position, extra_capacity=max(8, dem.neighbour_capacity(nbrs)))
+    history = dem.remap_history(nbrs.idx, grown.idx, ps.history, ps.position.shape[0])
+    return dataclasses.replace(ps, history=history), grown
 
 
 def _chunk_key(step):
@@ -553,10 +563,10 @@ def _pure(step):
 def chunk_fn(step, n_steps: int, checkpoint_steps: bool = False):
     """Pure function advancing ``n_steps`` fluid steps of ``step`` (a scan); ``checkpoint_steps``: each
     step under ``jax.checkpoint`` (reverse mode then keeps step states, not DEM residuals)."""
-    one = jax.checkpoint(_pure(step)) if checkpoint_steps else _pure(step)
+    one_step = jax.checkpoint(_pure(step)) if checkpoint_steps else _pure(step)
 
     def run(state, params):
-        return lax.scan(lambda s, _: (one(s, params), None), state, None, length=n_steps)[0]
+        return lax.scan(lambda carry, _: (one_step(carry, params), None), state, None, length=n_steps)[0]
 
     return run
 
@@ -567,8 +577,8 @@ def member_mesh(n_members: int):
     import math
 
     devices = jax.devices()
-    d = math.gcd(n_members, len(devices))
-    return jax.sharding.Mesh(np.array(devices[:d]), ("members",))
+    n_devices = math.gcd(n_members, len(devices))
+    return jax.sharding.Mesh(np.array(devices[:n_devices]), ("members",))
 
 
 def _put_members(tree):
@@ -590,11 +600,11 @@ def over_members(fn):
 
     On the CPU the members run one after another (``lax.map``): under ``vmap`` the step's
     conditionals (the neighbour-list rebuild, the history remap) become selects that run both
-    branches for every member, which made the calibration's batched loss 2.2x slower here.
-    Elsewhere (GPUs) ``vmap``, which runs the members side by side (not measured: no GPU here).
+    branches for every member, which is slower there (docs/design.md, "Static part and traced
+    part"). Elsewhere (GPUs) ``vmap``, which runs the members side by side.
     """
     if jax.default_backend() == "cpu":
-        return lambda state, params: lax.map(lambda sp: fn(*sp), (state, params))
+        return lambda state, params: lax.map(lambda member: fn(*member), (state, params))
     return jax.vmap(fn)
 
 
@@ -634,9 +644,9 @@ def _traced(*trees) -> bool:
 def _traced_rollout(step, state, params, n_chunks, save_every, checkpoint_steps):
     chunk = jax.checkpoint(chunk_fn(step, save_every, checkpoint_steps))
 
-    def outer(s, _):
-        s = chunk(s, params)
-        return s, frame_of(s)
+    def outer(carry, _):
+        carry = chunk(carry, params)
+        return carry, frame_of(carry)
 
     return lax.scan(outer, state, None, length=n_chunks)
 
@@ -659,7 +669,7 @@ def rollout(step: Callable, state: State, params: Params, n_steps: int, save_eve
     reverse-mode memory grows with the number of chunks plus one chunk's
     steps. With ``checkpoint_steps`` each fluid step inside a chunk is checkpointed too, so the
     memory is about (chunks + ``save_every``) states plus one fluid step's DEM residuals, for one
-    more forward pass (docs/performance.md: 1.4 GiB for 24,750 spheres x 10,080 substeps). Called on
+    more forward pass (docs/performance.md has the peak measured on a large column). Called on
     concrete arrays it runs jitted chunks from Python (compiled once per step and chunk length:
     new params reuse them), reallocating the neighbour list on overflow and raising
     :class:`SimulationError` when a runtime check fails; ``callback(state)`` is then called after
@@ -671,8 +681,8 @@ def rollout(step: Callable, state: State, params: Params, n_steps: int, save_eve
     n_chunks = n_steps // save_every
     if _traced(state, params):
         if members(state):
-            return over_members(lambda s, p: _traced_rollout(step, s, p, n_chunks, save_every, checkpoint_steps))(
-                state, params)
+            return over_members(lambda member_state, member_params: _traced_rollout(
+                step, member_state, member_params, n_chunks, save_every, checkpoint_steps))(state, params)
         return _traced_rollout(step, state, params, n_chunks, save_every, checkpoint_steps)
     if members(state):
         state, params = _put_members((state, params))

@@ -17,8 +17,9 @@ configuration's own properties (``velocity_ratio`` is recomputed).
 
 Sides: periodic by default. Between walls the quick column is six diameters wide and every cell
 touches a wall: the fixed bed packs looser and the side walls carry about half of its weight by
-friction, and the fluidized bed moves as a plug that sticks and slips (its drop measured 6% above
-its weight at 2 U_mf, swinging by 3.5%). ``fluidized_bed.sides = wall`` gives the walled column,
+friction, and the fluidized bed moves as a plug that sticks and slips, its pressure drop swinging
+about a value above its weight (the runs are in docs/user-guide.md, "The fluidized bed").
+``fluidized_bed.sides = wall`` gives the walled column,
 for wider ones (``fluidized_bed.size = full``).
 
 Units: SI throughout (m, s, kg, Pa).
