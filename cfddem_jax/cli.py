@@ -33,7 +33,8 @@ def _parser():
                      help="built-in case (default: small-cloud) or a case file FILE.toml (cfddem show CASE)")
     run.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config value, e.g. --set fluid.mu=0.01 (repeatable)")
-    run.add_argument("--out", default=None, help="output file (default: cfddem-out.h5)")
+    run.add_argument("--out", default=None, help="output file (default: output.path, cfddem-out.h5; without "
+                     "--out a name that is taken becomes the next free one, cfddem-out-2.h5 ...)")
     run.add_argument("--t-end", type=float, default=None, help="end time in seconds")
     run.add_argument("--restart", default=None, metavar="FILE.h5",
                      help="continue the run stored in FILE.h5 from its last frame (the file grows)")
@@ -198,8 +199,14 @@ def _prepare(args):
             raise ConfigError("particles.count", 0, "must be >= 1 for cfddem run (its output holds particles); "
                               "a fluid-only run goes from a script: cfddem_jax.rollout")
         if os.path.exists(cfg.output.path) and not args.force:
-            raise OutputError(f"output file {cfg.output.path} already exists; pass --force to replace it "
-                              f"or --out to write elsewhere")
+            if args.out:
+                raise OutputError(f"output file {cfg.output.path} already exists; pass --force to replace it "
+                                  f"or --out to write elsewhere")
+            # Without --out a repeated command must not stop at its own earlier result: the next free name.
+            taken, cfg = cfg.output.path, with_updates(cfg, {"output.path": _free_name(cfg.output.path)})
+            if not args.quiet:
+                print(f"cfddem: {taken} exists (kept); writing {cfg.output.path} (--out FILE names the output, "
+                      f"--force replaces it)", file=sys.stderr)
         check_output(cfg.output.path, force=True, option="--out" if args.out else "output.path")
         if (args.dem or args.dem_process or args.dem_connect) and cfg.coupling.scheme == "monolithic":
             cfg = with_updates(cfg, {"coupling.scheme": "serial"})
@@ -234,6 +241,15 @@ def _prepare(args):
     writer = Writer(args.restart, cfg, state, append=True)
     writer.update_config(cfg)
     return cfg, state, params, writer, remaining, None
+
+
+def _free_name(path: str) -> str:
+    """``RUN-2.h5``, ``RUN-3.h5``, ...: the first beside ``path`` that does not exist."""
+    root, ext = os.path.splitext(path)
+    k = 2
+    while os.path.exists(f"{root}-{k}{ext}"):
+        k += 1
+    return f"{root}-{k}{ext}"
 
 
 def _partitioned(args, cfg):

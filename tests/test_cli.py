@@ -120,3 +120,18 @@ def test_info_and_bad_paths(tmp_path, capsys):
     junk.write_text("not hdf5")
     code, _, err = run_cli(["info", str(junk)], capsys)
     assert code == 2 and "not a readable HDF5 file" in err and err.count("\n") == 1
+
+
+def test_the_main_command_repeated_writes_the_next_free_name(tmp_path, capsys, monkeypatch):
+    # README's `cfddem run`, twice: the second run keeps the first's result and says where it writes.
+    monkeypatch.chdir(tmp_path)
+    short = ["run", "single-sphere", "--t-end", "0.02"]
+    assert cli.main(short + ["--quiet"]) == 0
+    first = output.read("cfddem-out.h5")["time"].shape[0]
+    capsys.readouterr()
+    assert cli.main(short) == 0
+    out, err = capsys.readouterr()
+    assert "cfddem-out.h5 exists (kept); writing cfddem-out-2.h5" in err
+    assert "to cfddem-out-2.h5" in out
+    assert output.read("cfddem-out.h5")["time"].shape[0] == first and os.path.exists("cfddem-out-2.xdmf")
+    assert cli.main(short + ["--quiet"]) == 0 and os.path.exists("cfddem-out-3.h5")
