@@ -172,10 +172,17 @@ def _draw(ax, data, k, color, background, limits=None):
     particles = EllipseCollection(diam, diam, np.zeros_like(diam), units="xy", offsets=pos[order][:, [0, 2]],
                                   offset_transform=ax.transData, cmap="viridis", edgecolors="black",
                                   linewidths=0.3)
-    particles.set_array(values[order])
-    particles.set_clim(plo, phi)
     ax.add_collection(particles)
-    _colorbar(ax.figure, particles, ax, _COLOR_LABEL[color])
+    radii = np.asarray(data["radius"], np.float64)
+    if color == "radius" and radii.size and np.ptp(radii) == 0.0:
+        # Equal spheres: a colour bar would span a made-up range around the one radius.
+        particles.set_facecolor("tab:orange")
+        what = "one sphere" if radii.size == 1 else f"{radii.size} equal spheres"
+        ax.set_title(f"{what}, r = {1e3 * radii[0]:.4g} mm", fontsize="small", loc="right")
+    else:
+        particles.set_array(values[order])
+        particles.set_clim(plo, phi)
+        _colorbar(ax.figure, particles, ax, _COLOR_LABEL[color])
 
     ax.set_xlim(0.0, lx)
     ax.set_ylim(0.0, lz)

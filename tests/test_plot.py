@@ -65,7 +65,9 @@ def test_title_labels_extent_and_colorbars(result):
     assert image.get_extent() == pytest.approx([0.0, 0.08, 0.0, 0.32])
     np.testing.assert_allclose(image.get_array(), data["fluid/eps"][-1].mean(axis=1).T)  # (nz, nx)
     labels = {a.get_ylabel() for a in fig.axes if a is not ax}
-    assert labels == {"particle radius (mm)", "voidage eps (-), mean over y"}
+    # One radius: no colour bar spanning a made-up range around it, the radius said in words.
+    assert labels == {"voidage eps (-), mean over y"}
+    assert ax.get_title(loc="right") == f"one sphere, r = {1e3 * RADIUS:.4g} mm"
 
 
 def test_particle_drawn_at_its_place_with_its_radius(result):
@@ -76,7 +78,7 @@ def test_particle_drawn_at_its_place_with_its_radius(result):
     x, _, z = data["particles/position"][-1, 0]
     np.testing.assert_allclose(particles.get_offsets(), [[x, z]])
     rgba = _rgba(fig)
-    face = particles.to_rgba(particles.get_array())[0]
+    face = particles.get_facecolor()[0]
     for dx, dz in [(0, 0), (0.7, 0), (-0.7, 0), (0, 0.7), (0, -0.7)]:
         np.testing.assert_allclose(_pixel(rgba, ax, x + dx * RADIUS, z + dz * RADIUS), face, atol=0.02)
     for dx, dz in [(1.5, 0), (-1.5, 0), (0, -1.5)]:
@@ -167,3 +169,14 @@ def test_import_does_not_load_matplotlib():
     out = subprocess.run([sys.executable, "-c", "import json; " + code], capture_output=True, text=True,
                          check=True).stdout
     assert json.loads(out) is False
+
+
+def test_spheres_of_several_radii_get_a_radius_colour_bar(tmp_path):
+    path = tmp_path / "cloud.h5"
+    assert cli.main(["run", "small-cloud", "--out", str(path), "--quiet", "--t-end", "0.02",
+                     "--set", "particles.count=20"]) == 0
+    fig = plot.side_view(path)
+    ax = _main_axes(fig)
+    (particles,) = ax.collections
+    np.testing.assert_allclose(np.sort(particles.get_array()), np.sort(1e3 * output.read(str(path))["radius"]))
+    assert {a.get_ylabel() for a in fig.axes if a is not ax} == {"particle radius (mm)", "voidage eps (-), mean over y"}
