@@ -3,14 +3,23 @@
 Everything that changes array shapes or control flow (grid, boundary types,
 particle count, substeps, contact model, drag law) becomes the hashable
 ``Static`` part that :func:`cfddem_jax.make_step` compiles; every physical
-constant (``PHYSICAL`` below lists them with their ranges) becomes the traced
-``Params`` pytree made by :func:`cfddem_jax.init` (see :mod:`cfddem_jax.simulation`).
+constant (the keys declared with :func:`constant`, ``PHYSICAL`` lists them with
+their ranges) becomes the traced ``Params`` pytree made by :func:`cfddem_jax.init`
+(see :mod:`cfddem_jax.simulation`).
 
 All quantities are SI: metres, seconds, kilograms, pascals.
 
 Dotted keys (``fluid.mu``, ``drag.a`` ...) address the fields below; the
 command line's ``--set KEY=VALUE`` goes through :func:`with_updates`, and
 :func:`validate` raises :class:`ConfigError` whose message starts with the key.
+
+Each field is declared once, with :func:`key` or :func:`constant`: type (the
+annotation), default, unit, range or choices and a one-line doc. ``SCHEMA``,
+read from those declarations, is the one table behind :func:`validate`'s
+per-key checks, ``PHYSICAL`` (the traced constants' ranges: ``with_params`` and
+the calibration's bounds), the case file's comments and docs/config-reference.md
+(:mod:`cfddem_jax.casefile`). Checks that involve several keys (time-step
+limits, particles inside the box) are written out in :func:`validate`.
 """
 
 from __future__ import annotations
@@ -18,6 +27,8 @@ from __future__ import annotations
 import ast
 import dataclasses
 import math
+import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Tuple
 
@@ -31,15 +42,17 @@ from .drag import sphere_volume
 FACE_KINDS = ("periodic", "wall", "inlet", "outlet")
 FACE_NAMES = ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi")
 DRAG_COUPLINGS = ("explicit", "semi_implicit")
-DRAG_LAWS = ("di_felice", "stokes", "schiller_naumann", "gidaspow", "beetstra", "koch_hill", "rong")
+DRAG_LAWS = tuple(drag.LAWS)
 SLIP_CONVENTIONS = ("superficial", "interstitial")
-CONTACT_MODELS = ("linear", "hertz")
+CONTACT_MODELS = tuple(dem.LAWS)
 KERNELS = ("trilinear", "centroid")
 SCHEMES = ("monolithic", "serial", "parallel")
 FORMULATIONS = ("A", "B")
 ADVECTION_SCHEMES = ("upwind", "central")
 PRECONDITIONERS = ("auto", "multigrid", "jacobi")
 PRECISIONS = ("float32", "float64")
+PACKINGS = ("random", "rsa", "bcc", "relaxed")
+ON_EPS_FLOOR = ("warn", "error")
 BCC_MAX_SOLID_FRACTION = 0.68  # sqrt(3) pi / 8 = 0.6802 when neighbours touch
 RELAXED_MAX_SOLID_FRACTION = 0.6  # below random close packing (~0.64), where relaxation reaches zero overlap
 
@@ -54,29 +67,204 @@ class ConfigError(ValueError):
         super().__init__(f"{key} = {value!r}: {allowed}")
 
 
+# ---------------------------------------------------------------------------
+# the schema: what a key is declared with
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _is_integer(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _num(x: float) -> str:
+    """A bound as people write it: 1e12, -1000, 0.01."""
+    mantissa, _, exponent = f"{x:g}".partition("e")
+    return f"{mantissa}e{int(exponent)}" if exponent else mantissa
+
+
+@dataclass(frozen=True)
+class Range:
+    """The allowed values of a number: ``lo`` to ``hi``, each end included unless ``lo_open`` /
+    ``hi_open``; ``unit`` for the message (:func:`schema` sets it from the key's)."""
+
+    lo: float
+    hi: float
+    lo_open: bool = False
+    hi_open: bool = False
+    unit: str = ""
+
+    def contains(self, value, integer: bool = False) -> bool:
+        if not (_is_integer(value) if integer else _is_number(value)):
+            return False
+        return (value > self.lo if self.lo_open else value >= self.lo) and \
+            (value < self.hi if self.hi_open else value <= self.hi)
+
+    def rule(self, integer: bool = False) -> str:
+        """What a value outside the range is told (the part of the ConfigError after the colon)."""
+        unbounded = self.hi == math.inf
+        if integer:
+            bound = f"{'>' if self.lo_open else '>='} {_num(self.lo)}" if unbounded else f"in {self.text()}"
+            return f"must be an integer {bound}"
+        if self.lo == 0.0 and self.lo_open and unbounded:
+            return f"must be a finite number > 0{(' ' + self.unit) if self.unit else ''}"
+        return f"must be in {'(' if self.lo_open else '['}{self.lo}, {self.hi}{')' if self.hi_open else ']'}"
+
+    def text(self) -> str:
+        """The range as the case file's comments and the reference write it: ``> 0``, ``[0, 100]``."""
+        if self.hi == math.inf:
+            return f"{'>' if self.lo_open else '>='} {_num(self.lo)}"
+        return f"{'(' if self.lo_open else '['}{_num(self.lo)}, {_num(self.hi)}{')' if self.hi_open else ']'}"
+
+    def check(self, key, value, integer: bool = False):
+        if not self.contains(value, integer):
+            raise ConfigError(key, value, self.rule(integer))
+
+
+_POSITIVE = Range(0.0, math.inf, lo_open=True)
+
+
+def _kind(tp):
+    """``(optional, base, element, length)`` of an annotation: ``Optional[Tuple[float, float]]`` is
+    ``(True, tuple, float, 2)``, ``Tuple[float, ...]`` ``(False, tuple, float, None)``."""
+    args = typing.get_args(tp)
+    optional = typing.get_origin(tp) is typing.Union and type(None) in args
+    if optional:
+        tp = next(a for a in args if a is not type(None))
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        return (optional, tuple, args[0], None) if len(args) == 2 and args[1] is Ellipsis else \
+            (optional, tuple, args[0], len(args))
+    return optional, tp, None, None
+
+
+@dataclass(frozen=True)
+class Key:
+    """One configuration key as its field declares it (:func:`key`): ``unit``, the ``range`` of a
+    number (of each component of a tuple) or the ``choices`` of a text, a one-line ``doc``, and
+    whether it is ``traced`` (a physical constant of the Params pytree). ``note`` says what the
+    type and range cannot, checked by hand in :func:`validate` (limits that involve other keys);
+    ``form`` replaces the generated description of a nested value. :func:`schema` adds the dotted
+    ``name``, the ``type`` (the field's annotation) and the ``default``."""
+
+    unit: str = "-"
+    range: Optional[Range] = None
+    choices: Optional[Tuple[str, ...]] = None
+    doc: str = ""
+    note: str = ""
+    form: str = ""
+    traced: bool = False
+    name: str = ""
+    type: Any = None
+    default: Any = None
+
+    @property
+    def scalar(self) -> bool:
+        return _kind(self.type)[1] is not tuple
+
+    @property
+    def allowed(self) -> str:
+        """The allowed values as text: the case file's comment and the reference's column."""
+        _, base, element, length = _kind(self.type)
+        rng = self.range.text() if self.range else ""
+        if self.form:
+            text = self.form
+        elif self.choices:
+            text = " | ".join(self.choices)
+        elif base is bool:
+            text = "true | false"
+        elif base is str:
+            text = "text"
+        elif base is int:
+            text = f"integer {rng}".strip()
+        elif base is tuple:
+            noun = "integers" if element is int else "numbers"
+            text = (f"{length} {noun}" if length else noun) + ((" in " if rng[0] in "[(" else " ") + rng if rng else "")
+        else:
+            text = rng or "a number"
+        return f"{text}; {self.note}" if self.note else text
+
+    def check(self, value) -> None:
+        """Raise :class:`ConfigError` if ``value`` is not of this key's type, range and choices."""
+        optional, base, element, length = _kind(self.type)
+        if value is None and optional:
+            return
+        if base is tuple:
+            if typing.get_origin(element) is tuple:
+                return  # points, checked against the domain by validate
+            if not isinstance(value, tuple) or (length is not None and len(value) != length):
+                raise ConfigError(self.name, value, f"must be a tuple of {length or 'any number of'} numbers")
+            if element is int and not all(_is_integer(v) for v in value):
+                raise ConfigError(self.name, value, f"must be {length} integers")
+            for v in value:
+                self._check_one(v, element, value, "each ")
+        else:
+            self._check_one(value, base, value)
+
+    def _check_one(self, v, base, shown, each=""):
+        if base is bool:
+            if not isinstance(v, bool):
+                raise ConfigError(self.name, shown, "must be true or false")
+        elif self.choices is not None:
+            if v not in self.choices:
+                raise ConfigError(self.name, shown, "must be one of " + ", ".join(self.choices))
+        elif base is str:
+            if not isinstance(v, str):
+                raise ConfigError(self.name, shown, "must be text")
+        elif self.range is not None:
+            if not self.range.contains(v, base is int):
+                raise ConfigError(self.name, shown, each + self.range.rule(base is int))
+        elif not (_is_integer(v) if base is int else _is_number(v)):
+            raise ConfigError(self.name, shown, each + ("must be an integer" if base is int else "must be a number"))
+
+
+def key(default=dataclasses.MISSING, *, doc: str, unit: str = "-", range: Optional[Range] = None,
+        choices: Optional[Tuple[str, ...]] = None, note: str = "", form: str = "", traced: bool = False):
+    """A configuration field with its default and its :class:`Key` (unit, range or choices, doc)."""
+    return field(default=default, metadata={"key": Key(unit=unit, range=range, choices=choices, doc=doc, note=note,
+                                                       form=form, traced=traced)})
+
+
+def constant(default, *, doc: str, unit: str = "-", range: Optional[Range] = None, note: str = ""):
+    """A physical constant: a :func:`key` that is traced (``Params``), differentiable and range-checked
+    by ``with_params`` and the calibration's bounds too."""
+    return key(default, doc=doc, unit=unit, range=range, note=note, traced=True)
+
+
+# ---------------------------------------------------------------------------
+# the configuration
+
+_FACE = dict(choices=FACE_KINDS)
+
+
 @dataclass(frozen=True)
 class DomainConfig:
     """Box [0, size] on a uniform grid; one boundary kind per face.
 
     A face is ``periodic`` (both faces of the axis), ``wall`` (no-slip, also a
     DEM plane wall), ``inlet`` (fluid enters normal to the face at
-    ``inlet_velocity``, m/s; a DEM wall) or ``outlet`` (pressure
-    ``outlet_pressure`` in Pa, zero-gradient velocity; a DEM wall).
-    ``pressure_difference`` (Pa) imposes a mean pressure drop over the box's length along a
-    periodic z axis, driving flow towards +z (a body force dp/L on fluid and particles).
+    ``inlet_velocity``; a DEM wall) or ``outlet`` (pressure ``outlet_pressure``,
+    zero-gradient velocity; a DEM wall). ``pressure_difference`` drives flow
+    towards +z along a periodic z axis: a body force dp/L on fluid and particles.
     """
 
-    size: Tuple[float, float, float] = (0.4, 0.4, 0.8)
-    cells: Tuple[int, int, int] = (8, 8, 16)
-    x_lo: str = "wall"
-    x_hi: str = "wall"
-    y_lo: str = "wall"
-    y_hi: str = "wall"
-    z_lo: str = "wall"
-    z_hi: str = "wall"
-    inlet_velocity: float = 0.0
-    outlet_pressure: float = 0.0
-    pressure_difference: float = 0.0
+    size: Tuple[float, float, float] = key((0.4, 0.4, 0.8), unit="m", range=_POSITIVE, doc="side lengths of the box")
+    cells: Tuple[int, int, int] = key((8, 8, 16), range=Range(2, math.inf), doc="grid cells along x, y, z",
+                                      note="each cell at least a particle diameter wide")
+    x_lo: str = key("wall", **_FACE, doc="boundary at x = 0")
+    x_hi: str = key("wall", **_FACE, doc="boundary at x = size[0]")
+    y_lo: str = key("wall", **_FACE, doc="boundary at y = 0")
+    y_hi: str = key("wall", **_FACE, doc="boundary at y = size[1]")
+    z_lo: str = key("wall", **_FACE, doc="boundary at z = 0")
+    z_hi: str = key("wall", **_FACE, doc="boundary at z = size[2]")
+    inlet_velocity: float = constant(0.0, unit="m/s", range=Range(-1e3, 1e3),
+                                     doc="fluid velocity into the box, normal to the inlet faces")
+    outlet_pressure: float = constant(0.0, unit="Pa", range=Range(-1e12, 1e12), doc="pressure on the outlet faces")
+    pressure_difference: float = constant(0.0, unit="Pa", range=Range(-1e12, 1e12),
+                                          doc="mean pressure drop over the box's length along z",
+                                          note="needs periodic z faces")
 
     def face(self, axis: int, side: int) -> str:
         return getattr(self, FACE_NAMES[2 * axis + side])
@@ -97,76 +285,91 @@ class DomainConfig:
 
 @dataclass(frozen=True)
 class FluidConfig:
-    """Newtonian fluid: density rho (kg/m^3), dynamic viscosity mu (Pa s). The pressure CG's
-    preconditioner: ``auto`` is the multigrid V-cycle on grids of 4,096 cells or more and Jacobi
-    below (docs/performance.md, "The pressure preconditioner")."""
+    """Newtonian fluid. The pressure CG's preconditioner ``auto`` is the multigrid V-cycle on grids
+    of 4,096 cells or more and Jacobi below (docs/performance.md, "The pressure preconditioner")."""
 
-    rho: float = 1000.0
-    mu: float = 1.0e-3
-    advection: str = "upwind"
-    cfl_max: float = 0.5
-    cg_tol: float = 1.0e-6
-    cg_maxiter: int = 400
-    preconditioner: str = "auto"
+    rho: float = constant(1000.0, unit="kg/m^3", range=_POSITIVE, doc="fluid density")
+    mu: float = constant(1.0e-3, unit="Pa s", range=_POSITIVE, doc="dynamic viscosity")
+    advection: str = key("upwind", choices=ADVECTION_SCHEMES, doc="discretisation of the advective term")
+    cfl_max: float = key(0.5, range=Range(0.0, 1.0, lo_open=True), doc="largest CFL number a run may reach")
+    cg_tol: float = key(1.0e-6, range=Range(0.0, 1e-2, lo_open=True),
+                        doc="relative residual at which the pressure CG stops")
+    cg_maxiter: int = key(400, range=Range(1, math.inf), doc="most iterations of the pressure CG")
+    preconditioner: str = key("auto", choices=PRECONDITIONERS, doc="preconditioner of the pressure CG")
 
 
 @dataclass(frozen=True)
 class ParticlesConfig:
     """Spheres: either ``count`` put on random sites of a jittered cubic lattice (spacing
-    2.02 r_max) in ``region``, without overlap,
-    or explicit ``positions`` (and optionally ``velocities``/``radii``).
+    2.02 r_max) in ``region``, without overlap, or explicit ``positions`` (and optionally
+    ``velocities``/``radii``).
 
-    ``radius`` (m) gives equal spheres; ``radius_range`` (m, m) a uniform
-    distribution of radii instead. ``rho`` is the solid density (kg/m^3).
+    ``radius`` gives equal spheres; ``radius_range`` a uniform distribution of radii instead.
     ``packing = "rsa"`` places them by random sequential addition, largest first (denser
     than the lattice sites, up to a solid fraction of about 0.35 for wide size ranges).
     ``packing = "bcc"`` instead fills ``region`` with a body-centred cubic lattice of equal
-    spheres at ``solid_fraction`` (at most 0.68; ``count`` is then ignored), its first site at
-    the region's lower corner. ``packing = "relaxed"`` fills ``region`` at ``solid_fraction``
-    (at most 0.6) with a random packing of equal spheres: uniform random centres whose overlaps
-    are then relaxed away (see :mod:`cfddem_jax.packing`). ``fixed`` holds every particle in
-    place (a fixed bed): no DEM motion, the fluid still feels their drag.
+    spheres at ``solid_fraction`` (``count`` is then ignored), its first site at the region's
+    lower corner. ``packing = "relaxed"`` fills ``region`` at ``solid_fraction`` with a random
+    packing of equal spheres: uniform random centres whose overlaps are then relaxed away (see
+    :mod:`cfddem_jax.packing`). ``fixed`` holds every particle in place (a fixed bed): no DEM
+    motion, the fluid still feels their drag.
     """
 
-    count: int = 200
-    radius: float = 0.006
-    radius_range: Optional[Tuple[float, float]] = None
-    rho: float = 2500.0
-    region: Optional[Tuple[Tuple[float, float, float], Tuple[float, float, float]]] = None
-    positions: Optional[Tuple[Tuple[float, float, float], ...]] = None
-    velocities: Optional[Tuple[Tuple[float, float, float], ...]] = None
-    radii: Optional[Tuple[float, ...]] = None
-    seed: int = 0
-    packing: str = "random"
-    solid_fraction: float = 0.5
-    fixed: bool = False
+    count: int = key(200, range=Range(0, math.inf), doc="number of spheres", note="random and rsa packings")
+    radius: float = key(0.006, unit="m", range=_POSITIVE, doc="radius of equal spheres",
+                        note="diameter < the smallest box side")
+    radius_range: Optional[Tuple[float, float]] = key(None, unit="m", range=_POSITIVE,
+                                                      doc="(r_min, r_max) of uniformly distributed radii",
+                                                      note="r_min <= r_max; leave out for equal spheres")
+    rho: float = constant(2500.0, unit="kg/m^3", range=_POSITIVE, doc="solid density")
+    region: Optional[Tuple[Tuple[float, float, float], Tuple[float, float, float]]] = key(
+        None, unit="m", doc="box the spheres are placed in",
+        form="[[x, y, z], [x, y, z]], lower and upper corner inside the box", note="leave out: the whole box")
+    positions: Optional[Tuple[Tuple[float, float, float], ...]] = key(
+        None, unit="m", doc="centres of explicitly placed spheres", form="[[x, y, z], ...] inside the box",
+        note="leave out to place particles.count")
+    velocities: Optional[Tuple[Tuple[float, float, float], ...]] = key(
+        None, unit="m/s", doc="initial velocities of explicitly placed spheres", form="[[vx, vy, vz], ...]",
+        note="one per position")
+    radii: Optional[Tuple[float, ...]] = key(None, unit="m", range=_POSITIVE,
+                                             doc="radii of explicitly placed spheres", note="one per position")
+    seed: int = key(0, doc="seed of the random placement")
+    packing: str = key("random", choices=PACKINGS, doc="how count spheres are placed in region")
+    solid_fraction: float = key(0.5, doc="solid fraction of the bcc and relaxed packings",
+                                form=f"(0, {_num(BCC_MAX_SOLID_FRACTION)}] for bcc, "
+                                     f"(0, {_num(RELAXED_MAX_SOLID_FRACTION)}] for relaxed")
+    fixed: bool = key(False, doc="hold every particle in place (a fixed bed)")
 
 
 @dataclass(frozen=True)
 class ContactConfig:
     """Soft-sphere contacts.
 
-    ``linear``: normal spring ``stiffness`` k_n (N/m), tangential spring
-    ``tangential_ratio`` * k_n. ``hertz``: Hertz–Mindlin from
-    ``youngs_modulus`` E (Pa) and ``poisson`` nu. Both: viscous damping from the
-    coefficient of ``restitution`` e, Coulomb ``friction`` coefficient. The DEM
-    step must satisfy dt_dem <= t_c / ``dt_factor`` (t_c the contact time; for
-    Hertz evaluated at ``impact_velocity`` m/s). ``skin`` (m) is added to the
-    neighbour-list cutoff 2 r_max; the list is rebuilt when a particle has
-    moved skin/2.
+    ``linear``: normal spring ``stiffness`` k_n, tangential spring ``tangential_ratio`` * k_n.
+    ``hertz``: Hertz–Mindlin from ``youngs_modulus`` E and ``poisson`` nu. Both: viscous
+    damping from the coefficient of ``restitution`` e, Coulomb ``friction`` coefficient. The DEM
+    step must satisfy dt_dem <= t_c / ``dt_factor`` (t_c the contact time; for Hertz evaluated at
+    ``impact_velocity``). ``skin`` is added to the neighbour-list cutoff 2 r_max; the list is
+    rebuilt when a particle has moved skin/2.
     """
 
-    model: str = "linear"
-    stiffness: float = 1.0e4
-    tangential_ratio: float = 2.0 / 7.0
-    youngs_modulus: float = 5.0e6
-    poisson: float = 0.45
-    restitution: float = 0.5
-    friction: float = 0.5
-    wall_friction: float = 0.5
-    dt_factor: float = 20.0
-    impact_velocity: float = 1.0
-    skin: Optional[float] = None
+    model: str = key("linear", choices=CONTACT_MODELS, doc="contact law (formulas in cfddem_jax.dem)")
+    stiffness: float = constant(1.0e4, unit="N/m", range=_POSITIVE, doc="normal spring k_n", note="linear model")
+    tangential_ratio: float = constant(2.0 / 7.0, range=Range(0.0, 1.0), doc="tangential spring over k_n",
+                                       note="linear model")
+    youngs_modulus: float = constant(5.0e6, unit="Pa", range=_POSITIVE, doc="Young's modulus E", note="hertz model")
+    poisson: float = constant(0.45, range=Range(-1.0, 0.5, lo_open=True, hi_open=True), doc="Poisson's ratio nu",
+                              note="hertz model")
+    restitution: float = constant(0.5, range=Range(0.0, 1.0, lo_open=True),
+                                  doc="coefficient of restitution e (sets the damping)")
+    friction: float = constant(0.5, range=Range(0.0, 10.0), doc="Coulomb friction between particles")
+    wall_friction: float = constant(0.5, range=Range(0.0, 10.0), doc="Coulomb friction between particles and walls")
+    dt_factor: float = key(20.0, range=Range(1.0, 1e6), doc="contact time over the largest DEM step",
+                           note="DEM step <= contact time / dt_factor")
+    impact_velocity: float = key(1.0, unit="m/s", range=_POSITIVE,
+                                 doc="impact speed at which the Hertz contact time is evaluated")
+    skin: Optional[float] = key(None, unit="m", range=_POSITIVE, doc="neighbour-list skin",
+                                note="leave out for r_min / 2")
 
 
 @dataclass(frozen=True)
@@ -178,8 +381,8 @@ class DragConfig:
     the default) or ``interstitial`` (the reference paper: U = u - v).
 
     Each law reads its own constants only, named after it; phi = 1 - eps,
-    Re = eps rho |u - v| d / mu, published values as defaults (formulas and
-    references in :mod:`cfddem_jax.drag`). Beetstra et al. (2007):
+    Re = eps rho |u - v| d / mu, the published values (the law's defaults in
+    :mod:`cfddem_jax.drag`, with formulas and references) as defaults. Beetstra et al. (2007):
     F / (3 pi mu d eps |u - v|) = beetstra_a phi / eps^2
     + eps^2 (1 + beetstra_b sqrt(phi)) + beetstra_c Re / (24 eps^2) (...).
     Koch & Hill (2001): F0 = koch_hill_a phi / eps^3 for phi >= 0.4,
@@ -189,26 +392,34 @@ class DragConfig:
     C_D = (rong_e + rong_f / sqrt(Re))^2.
     """
 
-    law: str = "di_felice"
-    slip: str = "superficial"
-    a: float = 3.7
-    b: float = 0.65
-    c: float = 1.5
-    d: float = 0.63
-    e: float = 4.8
-    beetstra_a: float = 10.0
-    beetstra_b: float = 1.5
-    beetstra_c: float = 0.413
-    koch_hill_a: float = 10.0
-    koch_hill_b: float = 0.0673
-    koch_hill_c: float = 0.212
-    koch_hill_d: float = 0.0232
-    rong_a: float = 2.65
-    rong_b: float = 5.3
-    rong_c: float = 3.5
-    rong_d: float = 1.5
-    rong_e: float = 0.63
-    rong_f: float = 4.8
+    law: str = key("di_felice", choices=DRAG_LAWS, doc="drag law (formulas in cfddem_jax.drag)")
+    slip: str = key(drag.DiFelice.slip, choices=SLIP_CONVENTIONS, doc="Di Felice's slip convention")
+    a: float = constant(drag.DiFelice.a, range=_POSITIVE, doc="Di Felice's exponent chi at Re -> 0")
+    # b >= 0: the dip of Di Felice's exponent (docs/calibration.md says why it is not let go negative).
+    b: float = constant(drag.DiFelice.b, range=Range(0.0, 100.0), doc="depth of the dip of Di Felice's exponent")
+    c: float = constant(drag.DiFelice.c, range=Range(-10.0, 10.0), doc="log10 Re at the centre of Di Felice's dip")
+    d: float = constant(drag.DiFelice.d, range=_POSITIVE, doc="Di Felice's C_D at Re -> inf is d^2")
+    e: float = constant(drag.DiFelice.e, range=_POSITIVE, doc="Di Felice's C_D viscous term e / sqrt(Re)")
+    beetstra_a: float = constant(drag.Beetstra.beetstra_a, range=_POSITIVE,
+                                 doc="Beetstra's dense Stokes term beetstra_a phi / eps^2")
+    beetstra_b: float = constant(drag.Beetstra.beetstra_b, range=Range(0.0, 100.0),
+                                 doc="Beetstra's dilute term eps^2 (1 + beetstra_b sqrt(phi))")
+    beetstra_c: float = constant(drag.Beetstra.beetstra_c, range=Range(0.0, 100.0),
+                                 doc="Beetstra's inertial term's coefficient")
+    koch_hill_a: float = constant(drag.KochHill.koch_hill_a, range=_POSITIVE,
+                                  doc="Koch & Hill's dense F0 = koch_hill_a phi / eps^3")
+    koch_hill_b: float = constant(drag.KochHill.koch_hill_b, range=Range(0.0, 100.0),
+                                  doc="Koch & Hill's F3, constant term")
+    koch_hill_c: float = constant(drag.KochHill.koch_hill_c, range=Range(0.0, 100.0),
+                                  doc="Koch & Hill's F3, term in phi")
+    koch_hill_d: float = constant(drag.KochHill.koch_hill_d, range=Range(0.0, 100.0),
+                                  doc="Koch & Hill's F3, term in 1 / eps^5")
+    rong_a: float = constant(drag.Rong.rong_a, range=_POSITIVE, doc="Rong's exponent chi at Re -> 0 over 1 + eps")
+    rong_b: float = constant(drag.Rong.rong_b, range=Range(0.0, 100.0), doc="Rong's dip depth, constant term")
+    rong_c: float = constant(drag.Rong.rong_c, range=Range(0.0, 100.0), doc="Rong's dip depth, term in eps")
+    rong_d: float = constant(drag.Rong.rong_d, range=Range(-10.0, 10.0), doc="log10 Re at the centre of Rong's dip")
+    rong_e: float = constant(drag.Rong.rong_e, range=_POSITIVE, doc="Rong's C_D at Re -> inf is rong_e^2")
+    rong_f: float = constant(drag.Rong.rong_f, range=_POSITIVE, doc="Rong's C_D viscous term rong_f / sqrt(Re)")
 
 
 @dataclass(frozen=True)
@@ -247,37 +458,39 @@ class CouplingConfig:
     interval before).
     """
 
-    two_way: bool = True
-    fluid_forces: bool = True
-    substeps: int = 50
-    kernel: str = "trilinear"
-    eps_floor: float = 0.3
-    on_eps_floor: str = "warn"
-    drag: str = "explicit"
-    pressure_kick: bool = True
-    scheme: str = "monolithic"
-    formulation: str = "A"
+    two_way: bool = key(True, doc="particles act on the fluid (voidage and reaction force)")
+    fluid_forces: bool = key(True, doc="fluid forces on the particles; false: a pure DEM run")
+    substeps: int = key(50, range=Range(1, math.inf), doc="DEM steps per fluid step",
+                        note="within the contact-time and drag limits")
+    kernel: str = key("trilinear", choices=KERNELS, doc="particle-to-grid kernel")
+    eps_floor: float = key(0.3, range=Range(0.0, 1.0, lo_open=True, hi_open=True), doc="lower clamp of the voidage")
+    on_eps_floor: str = key("warn", choices=ON_EPS_FLOOR, doc="what reaching the voidage floor is")
+    drag: str = key("explicit", choices=DRAG_COUPLINGS, doc="time integration of the drag in the DEM step")
+    pressure_kick: bool = key(True, doc="give the particles the pressure increment's force after the fluid step")
+    scheme: str = key("monolithic", choices=SCHEMES, doc="one jitted step, or fluid and DEM partitioned")
+    formulation: str = key("A", choices=FORMULATIONS, doc="split of the pressure force between fluid and particles")
 
 
 @dataclass(frozen=True)
 class TimeConfig:
-    """Fluid time step ``dt`` (s) and end time ``t_end`` (s)."""
+    """The fluid time step and the end time; the DEM step is ``dt / coupling.substeps``."""
 
-    dt: float = 2.0e-3
-    t_end: float = 1.0
+    dt: float = key(2.0e-3, unit="s", range=_POSITIVE, doc="fluid time step",
+                    note="within the viscous and inlet-CFL limits")
+    t_end: float = key(1.0, unit="s", range=_POSITIVE, doc="end time")
 
 
 @dataclass(frozen=True)
 class OutputConfig:
-    """HDF5 output ``path`` and the interval between frames ``interval`` (s)."""
+    """The HDF5 output file and how often a frame is written to it."""
 
-    path: str = "cfddem-out.h5"
-    interval: float = 0.05
+    path: str = key("cfddem-out.h5", doc="HDF5 output file", form="file path (.h5)")
+    interval: float = key(0.05, unit="s", range=_POSITIVE, doc="time between frames")
 
 
 @dataclass(frozen=True)
 class Config:
-    name: str = "custom"
+    name: str = key("custom", doc="name of the run", form="text (a built-in case's name selects its summary)")
     domain: DomainConfig = field(default_factory=DomainConfig)
     fluid: FluidConfig = field(default_factory=FluidConfig)
     particles: ParticlesConfig = field(default_factory=ParticlesConfig)
@@ -286,8 +499,9 @@ class Config:
     coupling: CouplingConfig = field(default_factory=CouplingConfig)
     time: TimeConfig = field(default_factory=TimeConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
-    gravity: Tuple[float, float, float] = (0.0, 0.0, -GRAVITY)
-    precision: str = "float32"
+    gravity: Tuple[float, float, float] = constant((0.0, 0.0, -GRAVITY), unit="m/s^2", range=Range(-1e3, 1e3),
+                                                   doc="gravitational acceleration")
+    precision: str = key("float32", choices=PRECISIONS, doc="floating-point precision of the run")
 
     # -- derived, host-side -------------------------------------------------
     @property
@@ -301,6 +515,68 @@ class Config:
     @property
     def save_every(self) -> int:
         return max(1, int(round(self.output.interval / self.time.dt)))
+
+
+# ---------------------------------------------------------------------------
+# the schema, read from the declarations above
+
+
+def schema(cls=Config, prefix: str = "") -> Dict[str, Key]:
+    """Every dotted key of ``cls`` (sections recursed into) with its :class:`Key`, in field order."""
+    out = {}
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            out.update(schema(tp, f"{prefix}{f.name}."))
+            continue
+        if "key" not in f.metadata:
+            raise TypeError(f"{cls.__name__}.{f.name} is declared without config.key(...) (unit, range, doc)")
+        k = f.metadata["key"]
+        rng = dataclasses.replace(k.range, unit="" if k.unit == "-" else k.unit) if k.range else None
+        out[prefix + f.name] = dataclasses.replace(k, name=prefix + f.name, type=tp, default=f.default, range=rng)
+    return out
+
+
+# The one table every per-key check and text reads (a test may swap an entry: all of them follow).
+SCHEMA: Dict[str, Key] = schema()
+
+
+class _Physical(Mapping):
+    """``{key: Range}`` of the traced constants, read from ``SCHEMA`` on each use; ``gravity``, a
+    triple whose components each have the range, maps to None."""
+
+    def _table(self):
+        return {k: (s.range if s.scalar else None) for k, s in SCHEMA.items() if s.traced}
+
+    def __getitem__(self, key):
+        return self._table()[key]
+
+    def __iter__(self):
+        return iter(self._table())
+
+    def __len__(self):
+        return len(self._table())
+
+
+# The range of every physical constant (the traced params): ``validate``, ``with_params`` and the
+# calibration's bounds.
+PHYSICAL: Mapping = _Physical()
+
+
+def check_physical(key: str, value) -> None:
+    """Raise :class:`ConfigError` if the physical constant ``key`` is outside its range."""
+    if key not in PHYSICAL:
+        raise ConfigError(key, value, "not a physical constant; those are " + ", ".join(PHYSICAL))
+    SCHEMA[key].check(value)
+
+
+def physical_range(key: str) -> Range:
+    """The range of the scalar physical constant ``key`` (a ConfigError naming the scalar keys otherwise)."""
+    if PHYSICAL.get(key) is None:
+        raise ConfigError(key, None, "not a scalar physical constant; those are " +
+                          ", ".join(k for k, v in PHYSICAL.items() if v is not None))
+    return PHYSICAL[key]
 
 
 # ---------------------------------------------------------------------------
@@ -400,118 +676,6 @@ def with_updates(cfg: Config, updates) -> Config:
 # validation
 
 
-def _positive(key, value, unit=""):
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
-        raise ConfigError(key, value, f"must be a finite number > 0{(' ' + unit) if unit else ''}")
-
-
-def _in_range(key, value, lo, hi, lo_open=False, hi_open=False):
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if ok:
-        ok = (value > lo if lo_open else value >= lo) and (value < hi if hi_open else value <= hi)
-    if not ok:
-        lb = "(" if lo_open else "["
-        rb = ")" if hi_open else "]"
-        raise ConfigError(key, value, f"must be in {lb}{lo}, {hi}{rb}")
-
-
-def _choice(key, value, allowed):
-    if value not in allowed:
-        raise ConfigError(key, value, "must be one of " + ", ".join(allowed))
-
-
-def _triple(key, value, kind=float):
-    if not (isinstance(value, tuple) and len(value) == 3):
-        raise ConfigError(key, value, "must be a tuple of 3 numbers")
-    for v in value:
-        if kind is int and (not isinstance(v, int) or isinstance(v, bool)):
-            raise ConfigError(key, value, "must be 3 integers")
-
-
-def _gravity(key, value):
-    _triple(key, value)
-    for g in value:
-        _in_range(key, g, -1e3, 1e3)
-
-
-@dataclass(frozen=True)
-class Range:
-    """The allowed values of one physical constant: ``lo`` to ``hi``, each end included unless
-    ``lo_open`` / ``hi_open``; ``unit`` for the message. One table (``PHYSICAL``) serves ``validate``,
-    ``with_params`` and the calibration's bounds."""
-
-    lo: float
-    hi: float
-    lo_open: bool = False
-    hi_open: bool = False
-    unit: str = ""
-
-    def check(self, key, value):
-        if self.lo == 0.0 and self.lo_open and self.hi == math.inf:
-            _positive(key, value, self.unit)
-        else:
-            _in_range(key, value, self.lo, self.hi, self.lo_open, self.hi_open)
-
-
-def _above_zero(unit=""):
-    return Range(0.0, math.inf, lo_open=True, unit=unit)
-
-
-# The range of every physical constant (the traced params), one entry per key; gravity, three
-# components each in [-1000, 1000] m/s^2, has its own rule (``_gravity``).
-PHYSICAL: Dict[str, Range] = {
-    "domain.inlet_velocity": Range(-1e3, 1e3, unit="m/s"),
-    "domain.outlet_pressure": Range(-1e12, 1e12, unit="Pa"),
-    "domain.pressure_difference": Range(-1e12, 1e12, unit="Pa"),
-    "fluid.rho": _above_zero("kg/m^3"),
-    "fluid.mu": _above_zero("Pa s"),
-    "particles.rho": _above_zero("kg/m^3"),
-    "contact.stiffness": _above_zero("N/m"),
-    "contact.tangential_ratio": Range(0.0, 1.0),
-    "contact.youngs_modulus": _above_zero("Pa"),
-    "contact.poisson": Range(-1.0, 0.5, lo_open=True, hi_open=True),
-    "contact.restitution": Range(0.0, 1.0, lo_open=True),
-    "contact.friction": Range(0.0, 10.0),
-    "contact.wall_friction": Range(0.0, 10.0),
-    "drag.a": _above_zero(),
-    # b >= 0: the dip of Di Felice's exponent (docs/calibration.md says why it is not let go negative).
-    "drag.b": Range(0.0, 100.0),
-    "drag.c": Range(-10.0, 10.0),
-    "drag.d": _above_zero(),
-    "drag.e": _above_zero(),
-    "drag.beetstra_a": _above_zero(),
-    "drag.beetstra_b": Range(0.0, 100.0),
-    "drag.beetstra_c": Range(0.0, 100.0),
-    "drag.koch_hill_a": _above_zero(),
-    "drag.koch_hill_b": Range(0.0, 100.0),
-    "drag.koch_hill_c": Range(0.0, 100.0),
-    "drag.koch_hill_d": Range(0.0, 100.0),
-    "drag.rong_a": _above_zero(),
-    "drag.rong_b": Range(0.0, 100.0),
-    "drag.rong_c": Range(0.0, 100.0),
-    "drag.rong_d": Range(-10.0, 10.0),
-    "drag.rong_e": _above_zero(),
-    "drag.rong_f": _above_zero(),
-    "gravity": None,
-}
-
-
-def check_physical(key: str, value) -> None:
-    """Raise :class:`ConfigError` if the physical constant ``key`` is outside its range."""
-    if key == "gravity":
-        _gravity(key, value)
-    else:
-        PHYSICAL[key].check(key, value)
-
-
-def physical_range(key: str) -> Range:
-    """The range of the scalar physical constant ``key`` (a ConfigError naming the scalar keys otherwise)."""
-    if PHYSICAL.get(key) is None:
-        raise ConfigError(key, None, "not a scalar physical constant; those are " +
-                          ", ".join(k for k, v in PHYSICAL.items() if v is not None))
-    return PHYSICAL[key]
-
-
 def particle_radii_bounds(cfg: Config) -> Tuple[float, float]:
     p = cfg.particles
     if p.radii is not None:
@@ -563,17 +727,14 @@ def particle_count(cfg: Config) -> int:
 
 
 def validate(cfg: Config) -> Config:
-    """Check every field once; raise :class:`ConfigError` naming the first bad key."""
+    """Check every field once; raise :class:`ConfigError` naming the first bad key.
+
+    First each key against its declaration in ``SCHEMA`` (type, range, choices), then the rules
+    that involve several keys."""
+    for name, k in SCHEMA.items():
+        k.check(get(cfg, name))
+
     d = cfg.domain
-    _triple("domain.size", d.size)
-    for s in d.size:
-        _positive("domain.size", s, "m")
-    _triple("domain.cells", d.cells, int)
-    for n in d.cells:
-        if n < 2:
-            raise ConfigError("domain.cells", d.cells, "each must be an integer >= 2")
-    for name in FACE_NAMES:
-        _choice(f"domain.{name}", getattr(d, name), FACE_KINDS)
     for axis in range(3):
         lo, hi = d.face(axis, 0), d.face(axis, 1)
         if (lo == "periodic") != (hi == "periodic"):
@@ -583,35 +744,14 @@ def validate(cfg: Config) -> Config:
     if "inlet" in kinds and "outlet" not in kinds:
         raise ConfigError("domain.inlet_velocity", d.inlet_velocity,
                           "an inlet needs an outlet face somewhere to let the fluid out")
-    for key in PHYSICAL:
-        check_physical(key, get(cfg, key))
     if d.pressure_difference != 0.0 and not d.periodic[2]:
         raise ConfigError("domain.pressure_difference", d.pressure_difference,
                           "needs periodic z faces (domain.z_lo = domain.z_hi = periodic); use an inlet and an "
                           "outlet otherwise")
 
-    f = cfg.fluid
-    _choice("fluid.advection", f.advection, ADVECTION_SCHEMES)
-    _in_range("fluid.cfl_max", f.cfl_max, 0.0, 1.0, lo_open=True)
-    _in_range("fluid.cg_tol", f.cg_tol, 0.0, 1e-2, lo_open=True)
-    if not isinstance(f.cg_maxiter, int) or f.cg_maxiter < 1:
-        raise ConfigError("fluid.cg_maxiter", f.cg_maxiter, "must be an integer >= 1")
-    _choice("fluid.preconditioner", f.preconditioner, PRECONDITIONERS)
-
     p = cfg.particles
-    if not isinstance(p.count, int) or isinstance(p.count, bool) or p.count < 0:
-        raise ConfigError("particles.count", p.count, "must be an integer >= 0")
-    if p.radius_range is not None:
-        if not (isinstance(p.radius_range, tuple) and len(p.radius_range) == 2):
-            raise ConfigError("particles.radius_range", p.radius_range, "must be (r_min, r_max) in m")
-        _positive("particles.radius_range", p.radius_range[0], "m")
-        if p.radius_range[1] < p.radius_range[0]:
-            raise ConfigError("particles.radius_range", p.radius_range, "r_max must be >= r_min")
-    else:
-        _positive("particles.radius", p.radius, "m")
-    if p.radii is not None:
-        for r in p.radii:
-            _positive("particles.radii", r, "m")
+    if p.radius_range is not None and p.radius_range[1] < p.radius_range[0]:
+        raise ConfigError("particles.radius_range", p.radius_range, "r_max must be >= r_min")
     r_min, r_max = particle_radii_bounds(cfg)
     if 2 * r_max >= min(d.size):
         raise ConfigError("particles.radius", r_max, f"diameter must be < the smallest box side {min(d.size)} m")
@@ -626,13 +766,10 @@ def validate(cfg: Config) -> Config:
                 if not (0.0 <= x[axis] <= d.size[axis]):
                     raise ConfigError("particles.positions", f"particle {i} at {tuple(x)}",
                                       f"must lie inside the domain [0, {d.size[axis]}] along axis {'xyz'[axis]}")
-    _choice("particles.packing", p.packing, ("random", "rsa", "bcc", "relaxed"))
     if p.packing == "bcc":
-        _in_range("particles.solid_fraction", p.solid_fraction, 0.0, BCC_MAX_SOLID_FRACTION, lo_open=True)
+        Range(0.0, BCC_MAX_SOLID_FRACTION, lo_open=True).check("particles.solid_fraction", p.solid_fraction)
     if p.packing == "relaxed":
-        _in_range("particles.solid_fraction", p.solid_fraction, 0.0, RELAXED_MAX_SOLID_FRACTION, lo_open=True)
-    if not isinstance(p.fixed, bool):
-        raise ConfigError("particles.fixed", p.fixed, "must be true or false")
+        Range(0.0, RELAXED_MAX_SOLID_FRACTION, lo_open=True).check("particles.solid_fraction", p.solid_fraction)
     if p.region is not None:
         lo, hi = p.region
         for axis in range(3):
@@ -640,44 +777,14 @@ def validate(cfg: Config) -> Config:
                 raise ConfigError("particles.region", p.region,
                                   f"must satisfy 0 <= lo < hi <= {d.size[axis]} along axis {'xyz'[axis]}")
 
-    c = cfg.contact
-    _choice("contact.model", c.model, CONTACT_MODELS)
-    _in_range("contact.dt_factor", c.dt_factor, 1.0, 1e6)
-    _positive("contact.impact_velocity", c.impact_velocity, "m/s")
-    if c.skin is not None:
-        _positive("contact.skin", c.skin, "m")
-
-    g = cfg.drag
-    _choice("drag.law", g.law, DRAG_LAWS)
-    _choice("drag.slip", g.slip, SLIP_CONVENTIONS)
-
     k = cfg.coupling
-    if not isinstance(k.two_way, bool):
-        raise ConfigError("coupling.two_way", k.two_way, "must be true or false")
-    if not isinstance(k.fluid_forces, bool):
-        raise ConfigError("coupling.fluid_forces", k.fluid_forces, "must be true or false")
-    if not isinstance(k.substeps, int) or isinstance(k.substeps, bool) or k.substeps < 1:
-        raise ConfigError("coupling.substeps", k.substeps, "must be an integer >= 1")
-    _choice("coupling.kernel", k.kernel, KERNELS)
-    _in_range("coupling.eps_floor", k.eps_floor, 0.0, 1.0, lo_open=True, hi_open=True)
-    _choice("coupling.on_eps_floor", k.on_eps_floor, ("warn", "error"))
-    _choice("coupling.drag", k.drag, DRAG_COUPLINGS)
-    if not isinstance(k.pressure_kick, bool):
-        raise ConfigError("coupling.pressure_kick", k.pressure_kick, "must be true or false")
-    _choice("coupling.scheme", k.scheme, SCHEMES)
-    _choice("coupling.formulation", k.formulation, FORMULATIONS)
     if k.scheme != "monolithic" and not (k.two_way and k.fluid_forces and not cfg.particles.fixed):
         raise ConfigError("coupling.scheme", k.scheme, "a partitioned run (coupling.scheme serial or parallel, "
                           "which --dem implies) couples moving particles both ways: needs coupling.two_way = true, "
                           "coupling.fluid_forces = true and particles.fixed = false (or scheme = monolithic)")
 
-    t = cfg.time
-    _positive("time.dt", t.dt, "s")
-    _positive("time.t_end", t.t_end, "s")
-    _positive("output.interval", cfg.output.interval, "s")
-    if not isinstance(cfg.output.path, str) or not cfg.output.path:
+    if not cfg.output.path:
         raise ConfigError("output.path", cfg.output.path, "must be a file path")
-    _choice("precision", cfg.precision, PRECISIONS)
 
     _check_cells(cfg)
     _check_time_steps(cfg)
@@ -764,15 +871,19 @@ def from_dict(data: dict) -> Config:
 # the configured laws (their constants as arrays: the traced part starts here)
 
 
+def _law(cls, cfg: Config, section: str, dtype):
+    """``cls`` from the ``section.*`` keys its fields name: the traced ones as arrays of ``dtype``, the
+    static ones (Di Felice's slip convention) as they are."""
+    values = getattr(cfg, section)
+    return cls(**{f.name: jnp.asarray(getattr(values, f.name), dtype) if SCHEMA[f"{section}.{f.name}"].traced
+                  else getattr(values, f.name) for f in dataclasses.fields(cls)})
+
+
 def drag_law(cfg: Config, dtype=jnp.float32):
     """The configured drag law with its constants (``drag.law``, ``drag.slip``, ``drag.a`` ...)."""
-    cls = drag.LAWS[cfg.drag.law]
-    names = [f.name for f in dataclasses.fields(cls) if f.name != "slip"]
-    values = {n: jnp.asarray(getattr(cfg.drag, n), dtype) for n in names}
-    return cls(**values, slip=cfg.drag.slip) if cls is drag.DiFelice else cls(**values)
+    return _law(drag.LAWS[cfg.drag.law], cfg, "drag", dtype)
 
 
 def contact_law(cfg: Config, dtype=jnp.float32):
     """The configured contact law with its constants (``contact.model``, ``contact.stiffness`` ...)."""
-    cls = dem.LAWS[cfg.contact.model]
-    return cls(**{f.name: jnp.asarray(getattr(cfg.contact, f.name), dtype) for f in dataclasses.fields(cls)})
+    return _law(dem.LAWS[cfg.contact.model], cfg, "contact", dtype)

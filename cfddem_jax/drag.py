@@ -9,11 +9,13 @@ which the semi-implicit coupling treats implicitly and the explicit step's stabi
 All of them are safe at zero slip: value and gradient are finite (the "double where" form of
 ``_safe``).
 
-A new law is a new class here with its constants as fields, an entry in ``LAWS``, and its keys in
-the configuration (``DragConfig``, ``config.PHYSICAL``, ``casefile.KEYS``). Non-traced choices (Di Felice's slip convention) are
-static metadata of the law, so changing them recompiles, changing a constant does not. A field's
-name is its configuration key under ``drag.`` (``drag.a``, ``drag.beetstra_a``), so the laws that
-share the ``[drag]`` section name their constants after themselves.
+A new law is a new class here, registered under its ``drag.law`` name by ``@register("name")``,
+with its constants as fields (the published values as defaults), and each constant declared once
+in the configuration (``config.DragConfig``: unit, range, doc; the rest is generated from that).
+Non-traced choices (Di Felice's slip convention) are static metadata of the law, so changing them
+recompiles, changing a constant does not. A field's name is its configuration key under
+``drag.`` (``drag.a``, ``drag.beetstra_a``), so the laws that share the ``[drag]`` section name
+their constants after themselves.
 
 The force is the drag alone: the pressure-gradient force -V grad p is applied separately (the
 "model A" split of the fluid equations), so correlations published for the whole fluid force on
@@ -41,6 +43,18 @@ def sphere_volume(radius):
 def reynolds(speed, radius, rho, mu):
     """Particle Reynolds number Re_p = 2 rho r |U| / mu."""
     return 2.0 * rho * radius * speed / mu
+
+
+# The configuration's drag.law names; each law's fields are the drag.* keys it takes.
+LAWS: Dict[str, type] = {}
+
+
+def register(name: str):
+    """Class decorator: the law is ``drag.law = name`` (its entry in ``LAWS``)."""
+    def add(cls):
+        LAWS[name] = cls
+        return cls
+    return add
 
 
 class Law:
@@ -75,20 +89,22 @@ def _superficial_stokes(eps, radius, mu):
     return 6.0 * math.pi * mu * radius * eps
 
 
+@register("di_felice")
 @pytree_dataclass(meta=("slip",))
 class DiFelice(Law):
     """Di Felice (1994): F = 1/2 rho C_D pi r^2 |U| U eps^-chi, C_D = (d + e/sqrt(Re))^2,
     chi = a - b exp(-(c - log10 Re)^2 / 2), Re = 2 rho r |U| / mu.
 
     ``slip``: ``superficial`` (U = eps (u - v) in force and Re, Di Felice's original and
-    CFDEMcoupling's form) or ``interstitial`` (U = u - v, the reference paper's form).
+    CFDEMcoupling's form) or ``interstitial`` (U = u - v, the reference paper's form). Defaults:
+    Di Felice's published 3.7, 0.65, 1.5 and Dallavalle's 0.63, 4.8.
     """
 
-    a: jax.Array
-    b: jax.Array
-    c: jax.Array
-    d: jax.Array
-    e: jax.Array
+    a: jax.Array = 3.7
+    b: jax.Array = 0.65
+    c: jax.Array = 1.5
+    d: jax.Array = 0.63
+    e: jax.Array = 4.8
     slip: str = "superficial"
 
     def chi(self, re):
@@ -103,6 +119,7 @@ class DiFelice(Law):
         return coeff * eps if superficial else coeff  # F = coeff U, U = eps (u - v) when superficial
 
 
+@register("stokes")
 @pytree_dataclass
 class Stokes(Law):
     """Stokes drag F = 6 pi mu r (u - v) (no voidage correction, no constants)."""
@@ -118,6 +135,7 @@ def _schiller_naumann_cd_speed(speed, radius, rho, mu):
     return jnp.where(re < 1000.0, low, 0.44 * speed)
 
 
+@register("schiller_naumann")
 @pytree_dataclass
 class SchillerNaumann(Law):
     """Schiller–Naumann single-sphere drag, F = 1/2 rho C_D pi r^2 |U| U (no voidage correction)."""
@@ -127,6 +145,7 @@ class SchillerNaumann(Law):
         return 0.5 * rho * math.pi * radius**2 * _schiller_naumann_cd_speed(speed, radius, rho, mu)
 
 
+@register("gidaspow")
 @pytree_dataclass
 class Gidaspow(Law):
     """Gidaspow (1994): Ergun for eps < 0.8, Wen–Yu above; F = V_p beta (u - v) / (1 - eps).
@@ -147,6 +166,7 @@ class Gidaspow(Law):
         return sphere_volume(radius) * beta
 
 
+@register("beetstra")
 @pytree_dataclass
 class Beetstra(Law):
     """Beetstra, van der Hoef & Kuipers (2007), AIChE J. 53:489, monodisperse form, fitted to
@@ -186,6 +206,7 @@ class Beetstra(Law):
         return _superficial_stokes(eps, radius, mu) * self.normalised(re, eps)
 
 
+@register("koch_hill")
 @pytree_dataclass
 class KochHill(Law):
     """Koch & Hill (2001), Annu. Rev. Fluid Mech. 33:619, from the lattice-Boltzmann arrays of Hill,
@@ -226,6 +247,7 @@ class KochHill(Law):
         return _superficial_stokes(eps, radius, mu) * eps * self.normalised(re, eps)
 
 
+@register("rong")
 @pytree_dataclass
 class Rong(Law):
     """Rong, Dong & Yu (2013), Chem. Eng. Sci. 99:44: Di Felice's form (superficial slip) with an
@@ -255,11 +277,6 @@ class Rong(Law):
         re = reynolds(speed, radius, rho, mu)
         coeff = _voidage_function_coefficient(speed, eps, self.chi(re, eps), self.rong_e, self.rong_f, radius, rho, mu)
         return coeff * eps  # F = coeff U, U = eps (u - v)
-
-
-# The configuration's drag.law names; each law's fields are the drag.* keys it takes.
-LAWS: Dict[str, type] = {"di_felice": DiFelice, "stokes": Stokes, "schiller_naumann": SchillerNaumann,
-                         "gidaspow": Gidaspow, "beetstra": Beetstra, "koch_hill": KochHill, "rong": Rong}
 
 
 def constants(name: str) -> Tuple[str, ...]:

@@ -8,8 +8,11 @@ import cfddem_jax as cd
 from cfddem_jax import casefile, cli, config
 
 
-def test_every_key_has_a_unit_and_a_range():
-    assert set(casefile.KEYS) == set(config.keys())
+def test_every_key_has_a_comment_with_its_unit_and_allowed_values():
+    for key in config.keys():
+        k = config.SCHEMA[key]
+        assert casefile.comment(key).startswith(k.doc) and casefile.comment(key).endswith(": " + k.allowed), key
+        assert (f"[{k.unit}]" in casefile.comment(key)) == (k.unit != "-"), key
 
 
 def test_the_configuration_names_the_laws_the_physics_has():
