@@ -12,8 +12,9 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import re
+from typing import Optional
 
-from . import config
+from . import cases, config
 from .config import Config, ConfigError, keys, with_updates
 
 
@@ -35,27 +36,62 @@ def comment(key: str) -> str:
     return f"{k.doc}{f' [{k.unit}]' if k.unit != '-' else ''}: {k.allowed}"
 
 
-def _line(name: str, key: str, value) -> str:
+def _line(name: str, key: str, value, unused: str = "") -> str:
     if value is None:
         return f"# {name} =  # {comment(key)} (not set)"
+    if unused:
+        return f"# {name} = {_toml_value(value)}  # {comment(key)} (not used: {unused})"
     return f"{name} = {_toml_value(value)}  # {comment(key)}"
 
 
-def to_toml(cfg: Config) -> str:
-    """``cfg`` as a case file: every key, with its unit and allowed values as comments; keys that
-    are not set (None) are commented out."""
+def _unused(cfg: Config, key: str) -> str:
+    """Why ``key`` has no effect in ``cfg`` ('' where it has): written commented out, so that the
+    file does not seem to set what it does not."""
+    p = cfg.particles
+    if key == "particles.radius" and p.radius_range is not None and p.positions is None:
+        return "particles.radius_range is set"
+    if key == "particles.count" and p.positions is None and p.packing in ("bcc", "relaxed"):
+        return f"the {p.packing} packing fills particles.region at particles.solid_fraction"
+    return ""
+
+
+def to_toml(cfg: Config, case: Optional[str] = None, case_parameters: Optional[dict] = None,
+            overrides=frozenset()) -> str:
+    """``cfg`` as a case file: every key, with its doc, unit and allowed values as comments; keys
+    that are not set (None) or have no effect are commented out.
+
+    With ``case`` (a built-in case with parameters of its own, ``case_parameters`` their values),
+    the file holds those in the case's section and every other key commented out: reading it
+    builds the case from its parameters, as ``--set NAMESPACE.KEY`` does (the box, the stiffness
+    and dt follow them), and a key uncommented overrides what the case builds; the keys in
+    ``overrides`` (those ``cfddem show --set`` gave) are written uncommented.
+    """
+    namespace = cases.namespace(case) if case is not None else ""
     out = [f"# cfddem case file ({cfg.name}): cfddem run FILE.toml [--set KEY=VALUE ...]", "# SI units.", ""]
+    if namespace:
+        values = {**cases.parameters(case), **(case_parameters or {})}
+        out += [f"# {case} is built from its own parameters, [{namespace}] below; the other sections show what",
+                "# it builds from them, commented out: uncomment a key to override what the case builds.", "",
+                f'name = "{cfg.name}"', "", f"[{namespace}]"]
+        out += [f"# {k} =  # case parameter (not set: follows from the others)" if v is None else
+                f"{k} = {_toml_value(v)}  # case parameter" for k, v in values.items()]
     sections = []
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
         if dataclasses.is_dataclass(value):
             sections.append(f.name)
-        else:
+        elif not namespace:
             out.append(_line(f.name, f.name, value))
+        elif f.name != "name":
+            line = _line(f.name, f.name, value)
+            out.append(line if f.name in overrides or line.startswith("#") else "# " + line)
     for sec in sections:
         out += ["", f"[{sec}]"]
         section = getattr(cfg, sec)
-        out += [_line(g.name, f"{sec}.{g.name}", getattr(section, g.name)) for g in dataclasses.fields(section)]
+        for g in dataclasses.fields(section):
+            key, value = f"{sec}.{g.name}", getattr(section, g.name)
+            line = _line(g.name, key, value, _unused(cfg, key))
+            out.append(line if not namespace or line.startswith("#") or key in overrides else "# " + line)
     return "\n".join(out) + "\n"
 
 
@@ -109,9 +145,24 @@ def read_toml(path) -> Config:
         raise CaseFileError(path, "not a text file (a TOML case file was expected)") from None
     except tomllib.TOMLDecodeError as err:
         raise CaseFileError(path, f"not valid TOML: {err}") from None
+    if not data:
+        raise CaseFileError(path, "no keys in it (cfddem show CASE > FILE writes a complete case file)")
     known = set(keys())
     updates = {}
+    base, case = Config(), None
     for name, value in data.items():
+        if isinstance(value, dict) and cases.cases_of_namespace(name):
+            if case is not None:
+                raise CaseFileError(path, f"[{name}] and [{cases.namespace(case)}]: the parameters of two cases")
+            candidates = cases.cases_of_namespace(name)
+            named = data.get("name")
+            case = named if named in candidates else candidates[0] if len(candidates) == 1 else None
+            if case is None:
+                raise ConfigError(f"{path}, line {_line_of(text, '', 'name')}: name", named,
+                                  f"[{name}] holds the parameters of {' or '.join(candidates)}: name one of them")
+            params, _ = cases.split_parameters(case, [(f"{name}.{k}", _tuples(v)) for k, v in value.items()])
+            base = cases.get(case, params)
+            continue
         if isinstance(value, dict):
             for sub, v in value.items():
                 key = f"{name}.{sub}"
@@ -125,7 +176,14 @@ def read_toml(path) -> Config:
             updates[name] = _tuples(value)
         else:
             raise ConfigError(f"{path}, line {_line_of(text, '', name)}: {name}", value, "unknown key")
-    return with_updates(Config(), updates)
+    if "particles.radius" in updates and "particles.radius_range" in updates:
+        raise ConfigError(f"{path}, line {_line_of(text, 'particles', 'radius')}: particles.radius",
+                          updates["particles.radius"], "not used while particles.radius_range is set (spheres of "
+                          "several radii): keep one of the two")
+    if case is not None and updates.get("name", cases.get(case).name) != cases.get(case).name:
+        raise ConfigError(f"{path}, line {_line_of(text, '', 'name')}: name", updates["name"],
+                          f"the file builds {case} from its [{cases.namespace(case)}] section: name it {case!r}")
+    return with_updates(base, updates)
 
 
 def reference_markdown() -> str:

@@ -159,7 +159,8 @@ def cmd_show(args) -> int:
         cfg = with_updates(cases.get(args.case, params), updates)
     except (ConfigError, _UsageError, KeyError) as err:
         return _fail(str(err).strip("'\""))
-    sys.stdout.write(to_toml(cfg))
+    built = args.case if cases.parameters(args.case) else None
+    sys.stdout.write(to_toml(cfg, built, params, overrides={k for k, _ in updates}))
     return 0
 
 

@@ -53,6 +53,8 @@ PRECONDITIONERS = ("auto", "multigrid", "jacobi")
 PRECISIONS = ("float32", "float64")
 PACKINGS = ("random", "rsa", "bcc", "relaxed")
 ON_EPS_FLOOR = ("warn", "error")
+MAX_STEPS = 1e9  # fluid steps of one run: beyond, a t_end is a typo (1e9 steps of a tiny case take weeks)
+MAX_OVERLAP = 0.05  # of the smaller diameter, between given positions
 BCC_MAX_SOLID_FRACTION = 0.68  # sqrt(3) pi / 8 = 0.6802 when neighbours touch
 RELAXED_MAX_SOLID_FRACTION = 0.6  # below random close packing (~0.64), where relaxation reaches zero overlap
 
@@ -95,6 +97,7 @@ class Range:
     lo_open: bool = False
     hi_open: bool = False
     unit: str = ""
+    guard: bool = False  # hi is no physical limit, only far past any real value (a typo's guard)
 
     def contains(self, value, integer: bool = False) -> bool:
         if not (_is_integer(value) if integer else _is_number(value)):
@@ -108,8 +111,9 @@ class Range:
         if integer:
             bound = f"{'>' if self.lo_open else '>='} {_num(self.lo)}" if unbounded else f"in {self.text()}"
             return f"must be an integer {bound}"
-        if self.lo == 0.0 and self.lo_open and unbounded:
-            return f"must be a finite number > 0{(' ' + self.unit) if self.unit else ''}"
+        if self.lo == 0.0 and self.lo_open and (unbounded or self.guard):
+            top = f" (at most {_num(self.hi)})" if self.guard else ""
+            return f"must be a finite number > 0{(' ' + self.unit) if self.unit else ''}{top}"
         return f"must be in {'(' if self.lo_open else '['}{self.lo}, {self.hi}{')' if self.hi_open else ']'}"
 
     def text(self) -> str:
@@ -288,8 +292,12 @@ class FluidConfig:
     """Newtonian fluid. The pressure CG's preconditioner ``auto`` is the multigrid V-cycle on grids
     of 4,096 cells or more and Jacobi below (docs/performance.md, "The pressure preconditioner")."""
 
-    rho: float = constant(1000.0, unit="kg/m^3", range=_POSITIVE, doc="fluid density")
-    mu: float = constant(1.0e-3, unit="Pa s", range=_POSITIVE, doc="dynamic viscosity")
+    # Upper ends far beyond any fluid (mercury 13,546 kg/m^3, bitumen ~1e5 Pa s): a value past them
+    # is a typo, and the time-step limits computed from it would underflow to 0 s.
+    rho: float = constant(1000.0, unit="kg/m^3", range=Range(0.0, 1e5, lo_open=True, guard=True),
+                          doc="fluid density")
+    mu: float = constant(1.0e-3, unit="Pa s", range=Range(0.0, 1e8, lo_open=True, guard=True),
+                         doc="dynamic viscosity")
     advection: str = key("upwind", choices=ADVECTION_SCHEMES, doc="discretisation of the advective term")
     cfl_max: float = key(0.5, range=Range(0.0, 1.0, lo_open=True), doc="largest CFL number a run may reach")
     cg_tol: float = key(1.0e-6, range=Range(0.0, 1e-2, lo_open=True),
@@ -321,7 +329,8 @@ class ParticlesConfig:
     radius_range: Optional[Tuple[float, float]] = key(None, unit="m", range=_POSITIVE,
                                                       doc="(r_min, r_max) of uniformly distributed radii",
                                                       note="r_min <= r_max; leave out for equal spheres")
-    rho: float = constant(2500.0, unit="kg/m^3", range=_POSITIVE, doc="solid density")
+    rho: float = constant(2500.0, unit="kg/m^3", range=Range(0.0, 1e5, lo_open=True, guard=True),
+                          doc="solid density (osmium, the densest element: 22,590)")
     region: Optional[Tuple[Tuple[float, float, float], Tuple[float, float, float]]] = key(
         None, unit="m", doc="box the spheres are placed in",
         form="[[x, y, z], [x, y, z]], lower and upper corner inside the box", note="leave out: the whole box")
@@ -636,6 +645,11 @@ def parse_value(key: str, text: str, current: Any):
     return value
 
 
+def _packing_after(cfg: Config, items) -> str:
+    given = dict(items).get("particles.packing")
+    return str(given).strip().strip("'\"") if given is not None else cfg.particles.packing
+
+
 def with_updates(cfg: Config, updates) -> Config:
     """Apply ``{"fluid.mu": "0.1", ...}`` (strings are parsed) and validate.
 
@@ -663,6 +677,11 @@ def with_updates(cfg: Config, updates) -> Config:
                 and "particles.positions" not in dict(items):
             raise ConfigError(key, raw, "this configuration places its particles explicitly "
                               "(particles.positions); set those instead")
+        if sec == "particles" and name == "count" and "particles.positions" not in dict(items) and \
+                _packing_after(cfg, items) in ("bcc", "relaxed"):
+            raise ConfigError(key, raw, f"not used by the {_packing_after(cfg, items)} packing, which fills "
+                              f"particles.region at particles.solid_fraction: set those (or particles.packing = "
+                              f"random)")
         if sec == "particles" and name == "radius" and cfg.particles.radius_range is not None:
             # An explicit radius means equal spheres.
             sub = dataclasses.replace(sub, radius_range=None)
@@ -766,6 +785,12 @@ def validate(cfg: Config) -> Config:
                 if not (0.0 <= x[axis] <= d.size[axis]):
                     raise ConfigError("particles.positions", f"particle {i} at {tuple(x)}",
                                       f"must lie inside the domain [0, {d.size[axis]}] along axis {'xyz'[axis]}")
+    if p.packing in ("bcc", "relaxed") and p.positions is None and p.radius_range is not None:
+        raise ConfigError("particles.radius_range", p.radius_range,
+                          f"the {p.packing} packing is of equal spheres of particles.radius: leave radius_range "
+                          f"out, or use particles.packing = random or rsa")
+    if p.positions is not None:
+        _check_overlaps(cfg)
     if p.packing == "bcc":
         Range(0.0, BCC_MAX_SOLID_FRACTION, lo_open=True).check("particles.solid_fraction", p.solid_fraction)
     if p.packing == "relaxed":
@@ -786,9 +811,58 @@ def validate(cfg: Config) -> Config:
     if not cfg.output.path:
         raise ConfigError("output.path", cfg.output.path, "must be a file path")
 
+    steps = cfg.time.t_end / cfg.time.dt
+    if steps > MAX_STEPS:
+        raise ConfigError("time.t_end", cfg.time.t_end, f"must be at most {MAX_STEPS:.0e} fluid steps of time.dt = "
+                          f"{cfg.time.dt:g} s, i.e. <= {MAX_STEPS * cfg.time.dt:.6g} s (this is {steps:.3g} steps)")
     _check_cells(cfg)
     _check_time_steps(cfg)
     return cfg
+
+
+def _check_overlaps(cfg: Config) -> None:
+    """Given positions that overlap by more than ``MAX_OVERLAP`` of the smaller diameter would be
+    thrown apart by their contact force (or, coincident, feel none): a typo or a wrong unit.
+    Pairs are looked for in the 27 cells around each sphere's (cells of the largest diameter), so
+    a column of 20,000 spheres is checked in well under a second."""
+    p = cfg.particles
+    x = np.asarray(p.positions, float).reshape(-1, 3)
+    n = len(x)
+    if n < 2:
+        return
+    r = np.asarray(p.radii, float) if p.radii is not None else np.full(n, p.radius)
+    size = np.asarray(cfg.domain.size, float)
+    periodic = np.asarray(cfg.domain.periodic)
+    h = 2.0 * float(r.max())
+    cells = np.maximum(np.floor(size / h).astype(int), 1)
+    c = np.clip(np.floor(x / h).astype(int), 0, cells - 1)
+    flat = (c[:, 0] * cells[1] + c[:, 1]) * cells[2] + c[:, 2]
+    order = np.argsort(flat, kind="stable")
+    sorted_cells = flat[order]
+    worst, pair = 0.0, None
+    for offset in np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3):
+        nc = c + offset
+        nc = np.where(periodic, nc % cells, nc)
+        inside = np.all((nc >= 0) & (nc < cells), axis=1)
+        key = (nc[:, 0] * cells[1] + nc[:, 1]) * cells[2] + nc[:, 2]
+        lo = np.searchsorted(sorted_cells, key, "left")
+        count = np.where(inside, np.searchsorted(sorted_cells, key, "right") - lo, 0)
+        i = np.repeat(np.arange(n), count)
+        j = order[np.repeat(lo - np.cumsum(count) + count, count) + np.arange(count.sum())]
+        keep = j > i
+        i, j = i[keep], j[keep]
+        d = x[i] - x[j]
+        d = np.where(periodic, d - size * np.round(d / size), d)
+        share = (r[i] + r[j] - np.sqrt(np.sum(d * d, axis=1))) / (2.0 * np.minimum(r[i], r[j]))
+        if share.size and share.max() > worst:
+            k = int(np.argmax(share))
+            worst, pair = float(share[k]), (int(i[k]), int(j[k]))
+    if worst > MAX_OVERLAP:
+        a, b = pair
+        where = f"particles {a} and {b} at {tuple(float(v) for v in x[a])}, {tuple(float(v) for v in x[b])}"
+        how = "coincide" if np.allclose(x[a], x[b]) else f"overlap by {worst:.0%} of the smaller diameter"
+        raise ConfigError("particles.positions", where, f"{how}; at most {MAX_OVERLAP:.0%} is accepted (a "
+                          f"settled packing's contacts overlap by about 1%)")
 
 
 def _check_cells(cfg: Config) -> None:

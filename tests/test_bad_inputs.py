@@ -354,3 +354,69 @@ def test_restart_on_a_full_disk_leaves_the_file_as_it_was(tmp_path, capsys, monk
     assert code == 2 and one_line(err) and "cannot continue" in err and "No space left on device" in err
     assert list(output.read(str(out))["time"]) == list(before)
     assert sorted(os.listdir(tmp_path)) == ["r.h5", "r.xdmf"]
+
+
+@pytest.mark.parametrize("second,words", [
+    ((0.04, 0.04, 0.30), "coincide"),
+    ((0.04, 0.04, 0.30016), "overlap by 92% of the smaller diameter"),  # r = 1 mm: 0.16 mm apart
+])
+def test_given_positions_that_coincide_or_overlap_are_refused(second, words):
+    with pytest.raises(cd.ConfigError, match=rf"^particles.positions = 'particles 0 and 1 at .*': {words}; at most 5%"):
+        cd.with_updates(cd.cases.get("single-sphere"), {"particles.positions": ((0.04, 0.04, 0.30), second)})
+    # touching, and 0.5 % into each other (a settled packing's contacts), are accepted
+    for gap in (0.00201, 0.00199):
+        cd.with_updates(cd.cases.get("single-sphere"), {"particles.positions": ((0.04, 0.04, 0.30),
+                                                                                 (0.04, 0.04, 0.30 + gap))})
+
+
+def test_case_file_keys_that_would_be_ignored_are_refused(tmp_path):
+    from cfddem_jax import casefile
+
+    both = tmp_path / "both.toml"
+    both.write_text("[particles]\nradius = 0.002\nradius_range = [0.005, 0.01]\n")
+    with pytest.raises(cd.ConfigError, match=r"line 2: particles.radius = 0.002: not used while particles.radius_range"):
+        casefile.read_toml(both)
+    empty = tmp_path / "empty.toml"
+    empty.write_text("# nothing yet\n")
+    with pytest.raises(cd.ConfigError, match=r"empty.toml: no keys in it \(cfddem show CASE > FILE"):
+        casefile.read_toml(empty)
+    bed = cd.cases.get("packed-bed")  # a relaxed packing: its count follows from region and solid fraction
+    with pytest.raises(cd.ConfigError, match=r"^particles.count = 5: not used by the relaxed packing"):
+        cd.with_updates(bed, {"particles.count": 5})
+    with pytest.raises(cd.ConfigError, match=r"^particles.radius_range = .*: the relaxed packing is of equal spheres"):
+        cd.with_updates(bed, {"particles.radius_range": (0.001, 0.0012)})
+
+
+def test_an_end_time_of_more_than_a_billion_steps_is_refused_before_any_file(tmp_path, capsys):
+    out = tmp_path / "a.h5"
+    code, err = _cfddem(["run", "single-sphere", "--t-end", "1e308", "--out", str(out), "--quiet"], capsys)
+    assert code == 2 and one_line(err) and "time.t_end = 1e+308: must be at most 1e+09 fluid steps" in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("key,value,words", [
+    ("fluid.mu", "1e308", "fluid.mu = 1e+308: must be a finite number > 0 Pa s (at most 1e8)"),
+    ("particles.rho", "1e308", "particles.rho = 1e+308: must be a finite number > 0 kg/m^3 (at most 100000)"),
+    ("fluid.rho", "1e300", "fluid.rho = 1e+300: must be a finite number > 0 kg/m^3 (at most 100000)"),
+])
+def test_an_absurd_property_names_its_own_key(key, value, words, tmp_path, capsys):
+    code, err = _cfddem(["run", "single-sphere", "--set", f"{key}={value}", "--out", str(tmp_path / "x.h5"),
+                         "--quiet"], capsys)
+    assert code == 2 and one_line(err) and words in err, err
+
+
+def test_show_writes_a_cases_own_parameters_and_they_rescale_the_case(tmp_path, capsys):
+    from cfddem_jax import casefile
+
+    assert cli.main(["show", "fluidized-bed", "--set", "time.t_end=0.5"]) == 0
+    text = capsys.readouterr().out
+    assert "\n[fluidized_bed]\n" in text and "\ndiameter = 0.002  # case parameter" in text
+    assert "\n# count = " in text and "\ncount = " not in text  # the packing sets the count, not this key
+    assert "\nt_end = 0.5" in text  # what --set gave stays set
+    path = tmp_path / "bed.toml"
+    path.write_text(text.replace("diameter = 0.002", "diameter = 0.003"))
+    cfg = casefile.read_toml(path)
+    bigger = cd.cases.get("fluidized-bed", {"diameter": 0.003})
+    assert cfg.particles.radius == 0.0015 and cfg.time.t_end == 0.5
+    assert (cfg.domain.size, cfg.contact.stiffness, cfg.time.dt) == (bigger.domain.size, bigger.contact.stiffness,
+                                                                    bigger.time.dt)

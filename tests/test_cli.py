@@ -80,7 +80,7 @@ def test_bad_value_from_the_shell_has_no_traceback(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "cfddem_jax.cli", "run", "--set", "fluid.mu=-1",
                            "--out", str(tmp_path / "x.h5")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines() == ["cfddem: error: fluid.mu = -1.0: must be a finite number > 0 Pa s"]
+    assert proc.stderr.strip().splitlines() == ["cfddem: error: fluid.mu = -1.0: must be a finite number > 0 Pa s (at most 1e8)"]
 
 
 def test_killed_run_leaves_a_readable_file(tmp_path):

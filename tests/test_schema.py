@@ -114,7 +114,7 @@ def test_changing_one_range_changes_the_check_the_comment_and_the_reference(monk
 
 def test_the_error_keeps_naming_the_key_and_the_range():
     for updates, message in [
-        ({"fluid.mu": "-1"}, "fluid.mu = -1.0: must be a finite number > 0 Pa s"),
+        ({"fluid.mu": "-1"}, "fluid.mu = -1.0: must be a finite number > 0 Pa s (at most 1e8)"),
         ({"contact.poisson": "0.5"}, "contact.poisson = 0.5: must be in (-1.0, 0.5)"),
         ({"coupling.substeps": "0"}, "coupling.substeps = 0: must be an integer >= 1"),
         ({"domain.cells": "(1, 8, 16)"}, "domain.cells = (1, 8, 16): each must be an integer >= 2"),

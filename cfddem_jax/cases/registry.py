@@ -44,6 +44,20 @@ def describe(name: str) -> str:
     return _case(name).description
 
 
+def cases_of_namespace(namespace: str):
+    """The names of the cases whose own parameters are ``NAMESPACE.KEY`` (two cases may share one)."""
+    return [c.name for c in _CASES.values() if c.namespace and c.namespace == namespace]
+
+
+def parameters(name: str) -> Dict[str, object]:
+    """The case's own parameters with their defaults (``{}`` for a case without any)."""
+    return dict(_case(name).parameters)
+
+
+def namespace(name: str) -> str:
+    return _case(name).namespace
+
+
 def _case(name: str) -> Case:
     if name not in _CASES:
         raise ConfigError("case", name, "unknown case; built-in cases: " + ", ".join(_CASES))
