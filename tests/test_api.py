@@ -5,6 +5,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
+from test_single_sphere import analytic_terminal_velocity
 
 import cfddem_jax as cd
 
@@ -17,9 +19,11 @@ def test_readme_research_script():
     assert final.position.shape == (1, 3)
     assert saved.position.shape == (10, 1, 3)
     np.testing.assert_allclose(np.asarray(saved.time), np.arange(1, 11) * 50 * cfg.time.dt, rtol=1e-5)
-    # Falling, and at terminal speed after 2.5 s (within 3% of the case's analytic value).
+    # At terminal speed after 2.5 s: the force balance of Dallavalle's C_D (1948), solved without the
+    # package, is met to 3.6e-5 (measured).
     summary = cd.cases.summarize(cfg, final, saved)
-    assert abs(summary["relative_error"]) < 0.03
+    assert summary["terminal_velocity"] == pytest.approx(analytic_terminal_velocity(0.001, 2500.0, 1000.0, 0.0185),
+                                                         rel=2e-4)
 
 
 def test_step_is_pure_and_params_are_traced():
@@ -33,8 +37,11 @@ def test_step_is_pure_and_params_are_traced():
     jax.block_until_ready(b)
     assert step._jitted._cache_size() == 1
     assert float(b.particles.velocity[0, 2]) != float(a.particles.velocity[0, 2])
-    # The input state was not modified.
-    assert float(state.time) == 0.0
+    # The input state stays usable (its buffers are not donated) and the step is a function of it:
+    # the same input gives the same step again.
+    again = step(state, params)
+    np.testing.assert_array_equal(np.asarray(again.particles.velocity), np.asarray(a.particles.velocity))
+    assert float(again.time) == float(a.time) > 0.0
 
 
 def test_uncoupled_run_keeps_the_fluid_at_rest():

@@ -244,21 +244,29 @@ def _dallavalle_terminal_velocity(r, rho_p, rho_f, mu, g=9.81):
     return v
 
 
+# The sphere's own solid fraction in its cells (6.5e-5 of one cell, spread over several) enters
+# Beetstra's and Koch & Hill's drag through their sqrt(phi) terms and slows it: measured 0.40% and 0.58%
+# below the clear-fluid balance (their balance at that voidage is 0.5-1.1% and 0.8-1.5% below it);
+# Rong's eps^-chi barely moves (4.9e-5, float32). Tolerances 5-6 times those.
+SINGLE_SPHERE_TOLERANCE = {"beetstra": 0.02, "koch_hill": 0.03, "rong": 3e-4}
+
+
 @pytest.mark.parametrize("name", LAWS)
 def test_single_sphere_settles_at_the_laws_terminal_velocity(name):
     # The built-in single-sphere case (float32, Re ~ 1) with the law set like any other key: the
-    # sphere reaches the law's own terminal velocity (its force balance at eps = 1) within 3%, the
-    # tolerance of tests/test_single_sphere.py; for Rong that is Dallavalle's drag.
+    # sphere reaches the law's own terminal velocity (its force balance at eps = 1); for Rong that is
+    # Dallavalle's drag, solved here without the package.
     cfg = cd.with_updates(cd.cases.get("single-sphere"), {"fluid.mu": 0.073, "time.t_end": 0.3, "drag.law": name})
     state, params = cd.init(cfg)
     final, frames = cd.rollout(cd.make_step(cfg), state, params, n_steps=cfg.n_steps, save_every=cfg.n_steps)
     summary = cd.cases.summarize(cfg, final, frames)
     expected = simulation.terminal_velocity(cfg)
-    assert summary["terminal_velocity"] == pytest.approx(expected, rel=0.03)
+    assert summary["terminal_velocity"] == pytest.approx(expected, rel=SINGLE_SPHERE_TOLERANCE[name])
+    # drag.law = name is the law with its default constants (the same balance, to round-off).
     assert expected == pytest.approx(exchange.settling_velocity(LAWS[name](), 1e-3, 2500.0, 1000.0, 0.073, 9.81),
-                                     rel=1e-6)
+                                     rel=1e-12)
     if name == "rong":
-        assert expected == pytest.approx(_dallavalle_terminal_velocity(1e-3, 2500.0, 1000.0, 0.073), rel=1e-4)
+        assert expected == pytest.approx(_dallavalle_terminal_velocity(1e-3, 2500.0, 1000.0, 0.073), rel=1e-12)
 
 
 # ---------------------------------------------------------------------------

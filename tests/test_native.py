@@ -16,22 +16,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from util import particles_only, run
+from util import particles_only, require, run
 
 import cfddem_jax as cd
 from cfddem_jax import config, dem, native, simulation, step
 from cfddem_jax.step import chunk_fn
 
 HAVE_COMPILER = bool(os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++"))
+COMPILER = ("a C++ compiler (c++, g++ or $CXX)", "install g++; without one the JAX version runs, which "
+            "test_fallback_* covers")
 
 
 def test_kernel_builds_where_there_is_a_compiler():
-    if not HAVE_COMPILER:
-        pytest.skip("no C++ compiler on this machine: the JAX version runs (test_fallback_* covers it)")
+    require(HAVE_COMPILER, *COMPILER)
     assert native.enabled()
 
 
-needs_kernel = pytest.mark.skipif(not (HAVE_COMPILER and native.enabled()), reason="compiled kernel not available")
+@pytest.fixture
+def kernel():
+    require(HAVE_COMPILER, *COMPILER)
+    require(native.enabled(), "the compiled contact kernel", "it did not build: the RuntimeWarning says why")
+
+
+needs_kernel = pytest.mark.usefixtures("kernel")
 
 
 def _pile(model, periodic=False, precision="float64"):

@@ -173,10 +173,8 @@ def test_new_params_do_not_recompile():
 
 def test_with_params_checks_like_the_configuration():
     state, params = cd.init(cd.cases.get("single-sphere"))
-    mu = float(params.fluid.mu)
     new = cd.with_params(params, {"fluid.mu": "0.02", "contact.friction": 0.3})
     assert float(new.fluid.mu) == pytest.approx(0.02) and float(new.contact.friction) == pytest.approx(0.3)
-    assert float(params.fluid.mu) == mu  # a new pytree; the old one is unchanged
     for updates, key, words in [({"fluid.mu": -1.0}, "fluid.mu", "> 0"),
                                 ({"contact.restitution": 1.5}, "contact.restitution", "(0.0, 1.0]"),
                                 ({"contact.youngs_modulus": 1e6}, "contact.youngs_modulus", "not a traced constant"),

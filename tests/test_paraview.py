@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from util import require
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -17,10 +18,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 def display():
     """An Xvfb display for ParaView's X OpenGL window, started here and waited for (-displayfd
     prints its number once it accepts connections; xvfb-run's own wait raced pvbatch)."""
-    if not (shutil.which("pvbatch") and shutil.which("Xvfb")):
-        if os.environ.get("CI"):
-            pytest.fail("pvbatch or Xvfb missing: .ci/run installs paraview and xvfb")
-        pytest.skip("ParaView (pvbatch) and Xvfb are not installed here; .ci/run installs them")
+    require(bool(shutil.which("pvbatch") and shutil.which("Xvfb")), "ParaView (pvbatch) or Xvfb",
+            "apt-get install paraview python3-paraview xvfb xauth, as .ci/run does")
     server = subprocess.Popen(["Xvfb", "-displayfd", "1", "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     number = server.stdout.readline().strip()

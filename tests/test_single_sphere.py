@@ -20,10 +20,15 @@ def analytic_terminal_velocity(r, rho_p, rho_f, mu, g=9.81):
     return v
 
 
-@pytest.mark.parametrize("mu,t_end,re_target", [(0.073, 0.3, 1.0), (0.0185, 0.3, 10.0), (0.00357, 0.6, 100.0)])
-def test_terminal_velocity_within_three_percent(mu, t_end, re_target):
-    # Default precision (float32). Tolerance 3% (the validation report's); the fluid stays at rest because the
-    # sphere's force is spread evenly over the box's cross-section (dx = 40 r).
+# Reynolds number tolerances: mu is rounded to three figures, so each run's Re sits off its round target
+# by a fixed amount (measured 9.8e-4, 4.6e-3 and 3.2e-4 of it).
+@pytest.mark.parametrize("mu,t_end,re_target,re_tol", [(0.073, 0.3, 1.0, 5e-3), (0.0185, 0.3, 10.0, 2e-2),
+                                                       (0.00357, 0.6, 100.0, 2e-3)])
+def test_terminal_velocity_meets_dallavalles_force_balance(mu, t_end, re_target, re_tol):
+    # Default precision (float32). The reference is the force balance of Dallavalle's C_D (1948), solved
+    # above without the package: the run meets it to 3.8e-5, 3.7e-5 and 3.6e-5 at Re = 1, 10, 100
+    # (measured), pinned at 2e-4, well inside the 5e-4 of the validation report's rows. The fluid stays
+    # at rest because the sphere's force is spread evenly over the box's cross-section (dx = 40 r).
     cfg = cd.with_updates(cd.cases.get("single-sphere"), {"fluid.mu": mu, "time.t_end": t_end})
     assert cfg.precision == "float32"
     state, params = cd.init(cfg)
@@ -31,9 +36,10 @@ def test_terminal_velocity_within_three_percent(mu, t_end, re_target):
     final, frames = cd.rollout(cd.make_step(cfg), state, params, n_steps=n, save_every=n)
     summary = cd.cases.summarize(cfg, final, frames)
     expected = analytic_terminal_velocity(0.001, 2500.0, 1000.0, mu)
-    assert summary["terminal_velocity"] == pytest.approx(expected, rel=0.03)
-    assert summary["analytic_terminal_velocity"] == pytest.approx(expected, rel=1e-6)
-    assert summary["reynolds"] == pytest.approx(re_target, rel=0.3)
+    assert summary["terminal_velocity"] == pytest.approx(expected, rel=2e-4)
+    # The package's host solve of the same balance, in float64: measured within 3e-13.
+    assert summary["analytic_terminal_velocity"] == pytest.approx(expected, rel=1e-12)
+    assert summary["reynolds"] == pytest.approx(re_target, rel=re_tol)
     assert not summary["reached_floor"]
     assert final.position.dtype == np.float32
 
@@ -46,9 +52,10 @@ def test_hindered_settling_case_reports_its_keys():
     state, params = cd.init(cfg)
     final, frames = cd.rollout(cd.make_step(cfg), state, params, n_steps=cfg.n_steps, save_every=cfg.save_every)
     s = cd.cases.summarize(cfg, final, frames)
+    # The host solves of u_t0 and its Re against the balance above: measured within 2e-13.
     u0 = analytic_terminal_velocity(0.03, 2500.0, 1000.0, 1.0)
-    assert s["terminal_velocity_single"] == pytest.approx(u0, rel=1e-6)
-    assert s["reynolds"] == pytest.approx(2 * 1000.0 * 0.03 * u0 / 1.0, rel=1e-6)
+    assert s["terminal_velocity_single"] == pytest.approx(u0, rel=1e-12)
+    assert s["reynolds"] == pytest.approx(2 * 1000.0 * 0.03 * u0 / 1.0, rel=1e-12)
     assert s["measurement_frames"] >= 3
     assert 0.5 < s["voidage"] < 1.0
     assert 0.0 < s["settling_velocity"] < u0

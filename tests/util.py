@@ -1,7 +1,21 @@
 """Small helpers shared by the tests (configs are built with the public API)."""
 
+import os
+
+import pytest
+
 import cfddem_jax as cd
 from cfddem_jax.config import Config, CouplingConfig, DomainConfig, TimeConfig
+
+
+def require(available: bool, what: str, install: str):
+    """Skip where ``what`` is missing, but fail under CI (CI=true): .ci/run installs it, so a CI run
+    that skipped would pass without having run the tests that need it."""
+    if available:
+        return
+    if os.environ.get("CI") == "true":
+        pytest.fail(f"{what} missing, and CI=true: {install}")
+    pytest.skip(f"{what} not available here ({install})")
 
 
 def particles_only(positions, velocities=None, radius=0.01, size=(1.0, 1.0, 1.0), gravity=(0.0, 0.0, -9.81),

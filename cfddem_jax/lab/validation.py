@@ -418,6 +418,17 @@ def hindered_settling(quick: bool, log=None) -> Section:
         _progress(log, f"hindered-settling N={count} ({k + 1}/{len(counts)}): {time.time() - t0:.1f} s")
         s["count"] = count
         runs.append(s)
+    # One sphere of the suspension's material, alone in the single-sphere case's box scaled to its
+    # radius (cells of 40 r, where the fluid stays at rest): the simulated u_t0, against the host's.
+    r = base.particles.radius
+    scale = r / cases.get("single-sphere").particles.radius
+    alone = with_updates(cases.get("single-sphere"), {
+        "particles.radius": r, "particles.rho": base.particles.rho, "fluid.rho": base.fluid.rho,
+        "fluid.mu": base.fluid.mu, "domain.size": (0.08 * scale, 0.08 * scale, 0.32 * scale),
+        "particles.positions": ((0.04 * scale, 0.04 * scale, 0.30 * scale),), "time.t_end": 3.0})
+    t0 = time.time()
+    _, _, single = run_case(alone)
+    _progress(log, f"hindered-settling one sphere alone: {time.time() - t0:.1f} s")
     ok = [s for s in runs if s["measurement_frames"] >= 3]
     u0 = runs[0]["terminal_velocity_single"]
     eps = [s["voidage"] for s in ok]
@@ -428,8 +439,8 @@ def hindered_settling(quick: bool, log=None) -> Section:
     re = runs[0]["reynolds"]
     n_ga = garside_al_dibouni_n(re)
     rows = [
-        rel_row(f"u_t0 (one sphere), Re = {re:.3g}", u0, _analytic_single(cfg), 1e-6,
-                "analytic, Di Felice C_D (independent solve)"),
+        rel_row(f"u_t0 (one sphere alone, simulated), Re = {re:.3g}", single["terminal_velocity"],
+                _analytic_single(cfg), 5e-4, "analytic, Di Felice C_D (independent solve)"),
         abs_row(f"n from {len(ok)} runs (R^2 = {r2:.4f})", n_sim, n_fb, 0.1, "force balance of the model"),
         range_row("n inside Richardson-Zaki's band", n_sim, *RICHARDSON_ZAKI_BAND, "Richardson & Zaki (1954)",
                   VALIDATION),
@@ -449,7 +460,9 @@ def hindered_settling(quick: bool, log=None) -> Section:
         f"with mu = 1 Pa s, rho_f = 1000: u_t0 = {u0:.4f} m/s, Re = {re:.3g}. The particle count sets the "
         "voidage; each run's settling velocity is the mean particle speed in the uniform zone between the "
         "forming bed and the top front, once the acceleration is over, and its voidage the fluid's eps "
-        "averaged over the same zone (cases.hindered_settling_measurement).",
+        "averaged over the same zone (cases.hindered_settling_measurement). The u_t0 row is one sphere of "
+        "the same material simulated alone (the single-sphere case's box scaled to r, cells of 40 r) against "
+        "the host's solve of the same drag law.",
         "The model's prediction of n. In a closed vessel the volume flux is zero, so the fluid rises at "
         "(1 - eps) u / eps while the particles fall at u: the slip is u / eps. The mixture's weight is "
         "carried by the pressure gradient, dp/dz = -(eps rho_f + (1 - eps) rho_p) g, so a particle feels "
