@@ -89,8 +89,9 @@ def _build_folder() -> Path:
     return folder
 
 
-def build() -> Path:
-    """Compile the kernel if it is not in the cache; returns the shared library's path.
+def build(sources=SOURCES, stem: str = "contact", ffi: bool = True) -> Path:
+    """Compile ``sources`` (the kernels by default) if they are not in the cache; returns the
+    shared library's path (``ffi``: against jaxlib's XLA FFI headers).
 
     The cache is ``cache_root()``; where that cannot be written, the private folder of
     ``_build_folder``. A library already in ``cache_root()`` is used even if the folder is
@@ -102,10 +103,11 @@ def build() -> Path:
     if not cxx:
         raise RuntimeError("no C++ compiler found (set CXX)")
     key = hashlib.sha256()
-    for part in (*(path.read_bytes() for path in sorted(FOLDER.iterdir()) if path.suffix in (".cc", ".h")),
+    headers = [path for path in sorted(FOLDER.iterdir()) if path.suffix == ".h"] if ffi else []
+    for part in (*(path.read_bytes() for path in [*headers, *(FOLDER / source for source in sources)]),
                  cxx.encode(), " ".join(FLAGS).encode(), metadata.version("jaxlib").encode()):
         key.update(part)
-    name = f"contact-{key.hexdigest()[:16]}.so"
+    name = f"{stem}-{key.hexdigest()[:16]}.so"
     if (cache_root() / name).exists():
         return cache_root() / name
     folder = _build_folder()
@@ -115,7 +117,8 @@ def build() -> Path:
     # Compile beside the target and rename: concurrent processes never see half a file.
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
     os.close(fd)
-    cmd = [cxx, *FLAGS, f"-I{jax.ffi.include_dir()}", *(str(FOLDER / source) for source in SOURCES), "-o", tmp]
+    include = [f"-I{jax.ffi.include_dir()}"] if ffi else []
+    cmd = [cxx, *FLAGS, *include, *(str(FOLDER / source) for source in sources), "-o", tmp]
     try:
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         if res.returncode != 0:
@@ -142,6 +145,19 @@ def enabled() -> bool:
                       RuntimeWarning, stacklevel=2)
         return False
     return True
+
+
+@functools.lru_cache(maxsize=1)
+def exit_note():
+    """``(arm(log_path), disarm())`` of ``_native/exit_note.cc``: armed, a process that a library
+    ends from C (LIGGGHTS' exit on an input error) says so on stderr, with the last ERROR line of
+    ``log_path``. None where it cannot be built (no compiler): the process then ends silently."""
+    try:
+        lib = ctypes.cdll.LoadLibrary(str(build(("exit_note.cc",), stem="exit-note", ffi=False)))
+    except (OSError, RuntimeError, subprocess.SubprocessError):
+        return None
+    lib.cfddem_exit_note_arm.argtypes = [ctypes.c_char_p]
+    return (lambda log: lib.cfddem_exit_note_arm(os.fsencode(log))), lib.cfddem_exit_note_disarm
 
 
 def threads() -> int:

@@ -1,15 +1,18 @@
 """Partitioned coupling with LIGGGHTS 3.8 as the DEM (through its C library).
 
-The reference is the monolithic run of the same case: a different DEM code (its integrator,
-its contact implementation and its drag beta (u - v) with beta frozen over an interval) gives
-the same physics within 1% (a single sphere's terminal velocity), 3% (hindered settling) and 5%
-(the small cloud's mean velocity over time). Skipped, with what to install, where LIGGGHTS is
-missing; CI installs it (.ci/run).
+The reference is the monolithic run of the same case (for the single sphere, the force balance that
+run meets to 4e-5): a different DEM code (its integrator, its contact implementation and its drag
+beta (u - v) with beta frozen over an interval) gives the same physics, measured within 3.8e-5 (a
+single sphere's terminal velocity), 1.8e-4 (hindered settling) and 2.0e-3 (the small cloud's mean
+velocity over time); the tolerances are 5 or 6 times those.
+Skipped, with what to install, where LIGGGHTS is missing, except under CI=true, where that fails:
+.ci/run installs it.
 """
 
 import numpy as np
 import pytest
-from util import monolithic, partitioned
+from test_single_sphere import analytic_terminal_velocity
+from util import monolithic, partitioned, require
 
 import cfddem_jax as cd
 from cfddem_jax import cases, partitioned as pt
@@ -26,42 +29,50 @@ def liggghts_available():
         return False
 
 
-pytestmark = pytest.mark.skipif(not liggghts_available(),
-                                reason="LIGGGHTS not installed (apt-get install liggghts libliggghts3)")
+HAVE_LIGGGHTS = liggghts_available()
+
+
+@pytest.fixture(autouse=True)
+def needs_liggghts():
+    require(HAVE_LIGGGHTS, "LIGGGHTS' library (ctypes 'liggghts')",
+            "apt-get install liggghts libliggghts3, as .ci/run does")
 
 
 @pytest.mark.parametrize("re", [1.0, 10.0, 100.0])
-def test_liggghts_single_sphere_terminal_velocity_within_1_percent(re):
+def test_liggghts_single_sphere_terminal_velocity(re):
+    # Against Dallavalle's force balance, which the monolithic run of these cases meets to 4e-5
+    # (tests/test_single_sphere.py, and the validation's single-sphere rows, whose Re = 10 run is this one).
     base = cases.get("single-sphere")
-    cfg = cd.with_updates(base, {"fluid.mu": mu_for_reynolds(base, re), "time.t_end": 0.3 if re < 100 else 0.6})
-    mono, frames = monolithic(cfg, save_every=cfg.save_every)
-    ref = cases.summarize(cfg, mono, frames)
+    mu = mu_for_reynolds(base, re)
+    cfg = cd.with_updates(base, {"fluid.mu": mu, "time.t_end": 0.3 if re < 100 else 0.6})
+    expected = analytic_terminal_velocity(0.001, 2500.0, 1000.0, mu)
     for scheme in ("serial", "parallel"):
         final, frames = partitioned(cfg, pt.InProcess(pt.dem_factory("liggghts")), scheme, save_every=cfg.save_every)
         got = cases.summarize(cfg, final, frames)
-        assert got["terminal_velocity"] == pytest.approx(ref["terminal_velocity"], rel=0.01), scheme
-    assert ref["reynolds"] == pytest.approx(re, rel=0.3)
+        assert got["terminal_velocity"] == pytest.approx(expected, rel=2e-4), scheme  # measured 2.2e-5 to 3.8e-5
+        assert got["reynolds"] == pytest.approx(re, rel=2e-4), scheme
 
 
 @pytest.mark.parametrize("count", [1500, 6000])  # a dilute and a dense suspension
-def test_liggghts_hindered_settling_within_3_percent(count):
+def test_liggghts_hindered_settling(count):
     cfg = cd.with_updates(cases.get("hindered-settling"), {"particles.count": count})
     mono, frames = monolithic(cfg, save_every=cfg.save_every)
     ref = cases.hindered_settling_measurement(cfg, frames)
     final, frames = partitioned(cfg, pt.InProcess(pt.dem_factory("liggghts")), save_every=cfg.save_every)
     got = cases.hindered_settling_measurement(cfg, frames)
     assert ref["measurement_frames"] >= 3
-    assert got["settling_velocity"] == pytest.approx(ref["settling_velocity"], rel=0.03)
-    assert got["voidage"] == pytest.approx(ref["voidage"], rel=0.01)
+    # Measured 1.8e-4 apart in speed (both counts), 6e-6 and 4.6e-5 in voidage.
+    assert got["settling_velocity"] == pytest.approx(ref["settling_velocity"], rel=1e-3)
+    assert got["voidage"] == pytest.approx(ref["voidage"], rel=3e-4)
 
 
-def test_liggghts_small_cloud_mean_velocity_within_5_percent():
+def test_liggghts_small_cloud_mean_velocity():
     cfg = cases.get("small-cloud")
     mono, frames_m = monolithic(cfg, save_every=cfg.save_every)
     final, frames_p = partitioned(cfg, pt.InProcess(pt.dem_factory("liggghts")), save_every=cfg.save_every)
     vm, vp = (np.asarray(f.velocity)[:, :, 2].mean(axis=1) for f in (frames_m, frames_p))
     assert vm[-1] < -0.1  # falling, well past the start
-    np.testing.assert_allclose(vp, vm, rtol=0.05)
+    np.testing.assert_allclose(vp, vm, rtol=0.01)  # measured 2.0e-3 at most, in the first frames
     assert final.position.shape == (150, 3)
 
 
@@ -121,9 +132,9 @@ def test_liggghts_error_in_a_child_process_is_reported_with_its_line(tmp_path):
 
 
 def test_liggghts_error_in_process_leaves_its_log_beside_the_output(tmp_path):
-    """In this process LIGGGHTS' exit ends the run (no message of ours can follow it): the run says
-    where LIGGGHTS logs, and the log beside the output holds LIGGGHTS' ERROR line. A normal run's
-    process exits cleanly (status 0, no crash at exit)."""
+    """In this process LIGGGHTS' exit ends the run: the run says where LIGGGHTS logs, the log beside
+    the output holds LIGGGHTS' ERROR line, and the exit note (even under --quiet) repeats it on
+    stderr. A normal run's process exits cleanly (status 0, no crash at exit)."""
     import subprocess
     import sys
 
@@ -136,6 +147,13 @@ def test_liggghts_error_in_process_leaves_its_log_beside_the_output(tmp_path):
     log = f"{out}.liggghts.log"
     assert f"logs to {log}" in p.stderr and "Traceback" not in p.stderr
     assert 'ERROR: Invalid fix style: "nonexistent/style"' in open(log, errors="replace").read()
+    quiet = subprocess.run([sys.executable, "-m", "cfddem_jax.cli", "run", "single-sphere", "--dem",
+                            f"liggghts:{path}", "--out", str(tmp_path / "q.h5"), "--quiet"], capture_output=True,
+                           text=True, timeout=300)
+    (line,) = quiet.stderr.strip().splitlines()  # one line, ours
+    assert quiet.returncode != 0
+    assert line.startswith('cfddem: LIGGGHTS ended the process on an error: ERROR: Invalid fix style: '
+                           '"nonexistent/style"') and line.endswith(f"(its log: {tmp_path / 'q.h5'}.liggghts.log)")
     good = subprocess.run([sys.executable, "-m", "cfddem_jax.cli", "run", "single-sphere", "--dem", "liggghts",
                            "--t-end", "0.02", "--out", str(tmp_path / "ok.h5"), "--quiet"], capture_output=True,
                           text=True, timeout=300)

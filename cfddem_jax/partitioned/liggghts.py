@@ -37,6 +37,7 @@ import tempfile
 
 import numpy as np
 
+from .. import native
 from ..simulation import initial_particles, neighbour_settings
 from .dem_side import check_interval
 from .messages import PartitionError
@@ -159,6 +160,17 @@ def _units_of(path) -> str:
     return "SI" if style == "si" else f"LIGGGHTS units {style or 'none given'}"
 
 
+def last_error(log) -> str:
+    """``": ERROR ..."``, the last error line of the DEM's log file (LIGGGHTS writes one before it
+    exits), or ``""``."""
+    try:
+        with open(log, errors="replace") as f:  # LIGGGHTS' log may hold bytes of no encoding
+            lines = [line.strip() for line in f if line.startswith("ERROR")]
+    except (OSError, TypeError):
+        return ""
+    return f": {lines[-1]}" if lines else ""
+
+
 class LiggghtsDem:
     """LIGGGHTS driven through ``libliggghts`` for the validated configuration ``cfg``, from the
     input :func:`input_commands` writes for it or from ``input_file``."""
@@ -221,7 +233,16 @@ class LiggghtsDem:
         self._library_call(self.lib.lammps_file, path)
 
     def _library_call(self, fn, text):
-        fn(self.handle, text.encode())  # LIGGGHTS ends the process on an error: its log says why
+        # LIGGGHTS ends the whole process on an input error (exit(1) from C, past Python's handlers):
+        # the armed exit note says so on stderr with its log's last ERROR line, even under --quiet.
+        note = native.exit_note()
+        if note is not None:
+            note[0](self.log)
+        try:
+            fn(self.handle, text.encode())
+        finally:
+            if note is not None:
+                note[1]()
 
     def _global(self, name, ctype):
         ptr = self.lib.lammps_extract_global(self.handle, name.encode())

@@ -31,6 +31,7 @@ from typing import Callable, Optional
 
 from ..config import from_dict, validate
 from . import messages
+from .liggghts import last_error
 from .messages import PartitionError
 
 STARTUP = 300.0  # s: the least a link waits for the hello and the first interval (imports, compilation)
@@ -209,7 +210,7 @@ class ZmqLink:
                 return messages.decode(self._sock.recv_multipart())
             if self.process is not None and self.process.poll() is not None:
                 raise PartitionError(f"the {self.side} exited (code {self.process.returncode}) during {what}"
-                                     + _last_error(self.log))
+                                     + last_error(self.log))
             if time.monotonic() > deadline:
                 raise PartitionError(f"the {self.side} did not answer {what} within {timeout:g} s")
 
@@ -271,17 +272,6 @@ def _nothing_listens(address: str, wait: float) -> str:
         if not problem or time.monotonic() > deadline:
             return problem
         time.sleep(0.2)
-
-
-def _last_error(log) -> str:
-    """``": ERROR ..."``, the last error line of the DEM's log file (LIGGGHTS writes one before it
-    exits), or ``""``."""
-    try:
-        with open(log, errors="replace") as f:  # LIGGGHTS' log may hold bytes of no encoding
-            lines = [line.strip() for line in f if line.startswith("ERROR")]
-    except (OSError, TypeError):
-        return ""
-    return f": {lines[-1]}" if lines else ""
 
 
 def _zmq():
