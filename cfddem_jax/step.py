@@ -675,9 +675,14 @@ def rollout(step: Callable, state: State, params: Params, n_steps: int, save_eve
     :class:`SimulationError` when a runtime check fails; ``callback(state)`` is then called after
     every chunk (progress bars, output).
     """
-    save_every = int(save_every or n_steps)
-    if n_steps < 1 or save_every < 1 or n_steps % save_every:
+    save_every = n_steps if save_every is None else save_every  # 0 is a bad value, not "one frame"
+    if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
+        raise ValueError(f"n_steps = {n_steps!r}: must be an integer >= 1")
+    if isinstance(save_every, bool) or not isinstance(save_every, (int, np.integer)) or save_every < 1:
+        raise ValueError(f"save_every = {save_every!r}: must be an integer >= 1 (or None: one frame at the end)")
+    if n_steps % save_every:
         raise ValueError(f"n_steps = {n_steps} must be a positive multiple of save_every = {save_every}")
+    n_steps, save_every = int(n_steps), int(save_every)
     n_chunks = n_steps // save_every
     if _traced(state, params):
         if members(state):

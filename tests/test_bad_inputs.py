@@ -420,3 +420,16 @@ def test_show_writes_a_cases_own_parameters_and_they_rescale_the_case(tmp_path, 
     assert cfg.particles.radius == 0.0015 and cfg.time.t_end == 0.5
     assert (cfg.domain.size, cfg.contact.stiffness, cfg.time.dt) == (bigger.domain.size, bigger.contact.stiffness,
                                                                     bigger.time.dt)
+
+
+@pytest.mark.parametrize("kwargs,words", [
+    (dict(n_steps=4, save_every=0), "save_every = 0: must be an integer >= 1"),
+    (dict(n_steps=0), "n_steps = 0: must be an integer >= 1"),
+    (dict(n_steps=4.0), "n_steps = 4.0: must be an integer"),
+    (dict(n_steps=4, save_every=3), "positive multiple of save_every = 3"),
+])
+def test_rollout_refuses_step_counts_it_cannot_honour(kwargs, words):
+    cfg = cd.cases.get("single-sphere")
+    state, params = cd.init(cfg)
+    with pytest.raises(ValueError, match=words):
+        cd.rollout(cd.make_step(cfg), state, params, **kwargs)
