@@ -368,7 +368,8 @@ def cmd_run(args) -> int:
         print(json.dumps(_jsonable(summary)))
     else:
         for key, value in summary.items():
-            print(f"  {key}: {value}")
+            u = cases.unit(key) if key in cases.SUMMARY_UNITS else ""
+            print(f"  {key}: {value}{' ' + u if u else ''}")
     return 0
 
 

@@ -135,3 +135,16 @@ def test_the_main_command_repeated_writes_the_next_free_name(tmp_path, capsys, m
     assert "to cfddem-out-2.h5" in out
     assert output.read("cfddem-out.h5")["time"].shape[0] == first and os.path.exists("cfddem-out-2.xdmf")
     assert cli.main(short + ["--quiet"]) == 0 and os.path.exists("cfddem-out-3.h5")
+
+
+def test_the_printed_summary_says_its_units(tmp_path, capsys):
+    from cfddem_jax import cases
+
+    assert cli.main(["run", "small-cloud", "--set", "particles.count=20", "--t-end", "0.02", "--out",
+                     str(tmp_path / "c.h5"), "--quiet"]) == 0
+    lines = [line.strip() for line in capsys.readouterr().out.splitlines() if line.startswith("  ")]
+    printed = dict(line.split(": ", 1) for line in lines)
+    assert set(printed) <= set(cases.SUMMARY_UNITS) and "cloud_mean_velocity" in printed
+    assert printed["time"].endswith(" s") and printed["cloud_drop"].endswith(" m")
+    assert printed["final_fall_velocity"].endswith(" m/s") and printed["wall_time_s"].endswith(" s")
+    assert not printed["particles"].endswith(("s", "m"))  # a count has none

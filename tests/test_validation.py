@@ -357,3 +357,11 @@ def test_validate_refuses_to_overwrite_and_unknown_sections(tmp_path, capsys):
     assert (tmp_path / "report.md").read_text() == "keep me"
     assert cli.main(["validate", "--only", "sphere", "--out", str(tmp_path / "x")]) == 2
     assert "single-sphere" in capsys.readouterr().err
+
+
+def test_every_summary_key_of_the_sweeps_has_a_unit(quick):
+    from cfddem_jax import cases
+
+    keys = {k for section in quick[2].values() for run in section.get("runs") or [] for k in run}
+    assert len(keys) > 40
+    assert sorted(keys - set(cases.SUMMARY_UNITS)) == []

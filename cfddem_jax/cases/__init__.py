@@ -7,9 +7,9 @@ and the saved frames. :mod:`.registry` holds the registry; :mod:`.builtin` and
 
 from . import builtin, fluidized_bed  # noqa: F401  (importing them registers their cases)
 from .builtin import hindered_settling_measurement, packed_solid_fraction
-from .registry import (DEFAULT, Case, cases_of_namespace, common_summary, describe, get, names, namespace, parameters,
-                       register, split_parameters, summarize)
+from .registry import (DEFAULT, SUMMARY_UNITS, Case, cases_of_namespace, common_summary, describe, get, names,
+                       namespace, parameters, register, split_parameters, summarize, unit)
 
 __all__ = ["DEFAULT", "Case", "cases_of_namespace", "common_summary", "describe", "get", "names", "namespace", "parameters",
-           "register", "split_parameters", "summarize",
+           "register", "split_parameters", "summarize", "unit", "SUMMARY_UNITS",
            "hindered_settling_measurement", "packed_solid_fraction"]

@@ -31,6 +31,39 @@ _CASES: Dict[str, Case] = {}
 DEFAULT = "small-cloud"
 
 
+# The unit of every summary key a case or the command reports ("-": a number without one, "": text).
+SUMMARY_UNITS = {
+    "case": "", "particles": "-", "time": "s", "fluid_steps": "-", "dem_substeps_per_fluid_step": "-",
+    "final_fall_velocity": "m/s", "final_velocity_x": "m/s", "max_fluid_speed": "m/s", "eps_min": "-",
+    "eps_floor_hits": "cell-steps", "max_cfl": "-",
+    "cloud_centre_height": "m", "cloud_drop": "m", "cloud_mean_velocity": "m/s", "class_mean_velocity": "m/s",
+    "class_count": "-", "class_spread": "-", "measured_over": "s",
+    "terminal_velocity": "m/s", "reynolds": "-", "analytic_terminal_velocity": "m/s", "relative_error": "-",
+    "reached_floor": "-",
+    "settling_velocity": "m/s", "voidage": "-", "measurement_frames": "-", "measurement_window": "s",
+    "terminal_velocity_single": "m/s", "force_balance_settling_velocity": "m/s", "count": "-",
+    "pressure_drop": "Pa", "bed_length": "m", "superficial_velocity": "m/s", "ergun_pressure_drop": "Pa",
+    "kozeny_carman_pressure_drop": "Pa", "ratio_to_ergun": "-", "particles_in_bed": "-", "packing": "",
+    "solid_fraction": "-", "ergun_layered_pressure_drop": "Pa", "entry_length": "m", "exit_length": "m",
+    "velocity_ratio": "-", "pressure_drop_std": "Pa", "bed_weight_pressure": "Pa", "pressure_drop_ratio": "-",
+    "bed_height": "m", "interior_pressure_gradient": "Pa/m", "interior_voidage": "-",
+    "ergun_interior_pressure_gradient": "Pa/m", "interior_weight_gradient": "Pa/m", "interior_cells": "-",
+    "wen_yu_minimum_fluidization_velocity": "m/s", "ergun_minimum_fluidization_velocity": "m/s",
+    "terminal_reynolds": "-", "richardson_zaki_n": "-", "richardson_zaki_voidage": "-",
+    "force_balance_voidage": "-", "diameter": "m", "particle_density": "kg/m^3", "fluid_density": "kg/m^3",
+    "viscosity": "Pa s", "freeboard_clear": "-", "inlet_wall_load_fraction": "-", "max_overlap": "-",
+    # what cfddem run adds
+    "wall_time_s": "s", "scheme": "", "dem": "", "fluid_s": "s", "dem_wait_s": "s", "exchange_s": "s",
+    "output": "", "frames": "-",
+}
+
+
+def unit(key: str) -> str:
+    """The unit of summary key ``key`` ('' for a number without one or text)."""
+    u = SUMMARY_UNITS[key]
+    return "" if u == "-" else u
+
+
 def register(case: Case) -> Case:
     _CASES[case.name] = case
     return case
