@@ -26,10 +26,14 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import math
+import re
 from dataclasses import dataclass
 from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from . import drag, fitting
@@ -40,8 +44,8 @@ from .config import (RELAXED_MAX_SOLID_FRACTION, Config, ConfigError, ContactCon
 from .correlations import GRAVITY
 from .drag import sphere_volume
 from .exchange import drag_along_slip, settling_velocity
-from .fitting import Evaluation, Observations, repeated
-from .fitting import METHODS, FitResult  # noqa: F401  (the calibration's public names)
+from .fitting import (METHODS, Evaluation, FitResult, Observations,  # noqa: F401  (the calibration's public names)
+                      repeated)
 from .fluid import face_voidage
 from .packing import periodic_cube
 from .paths import write_text
@@ -219,8 +223,6 @@ def _check_row(path, line, v, min_voidage):
 def write_csv(path, rows: Sequence[DataRow], comments: Iterable[str] = ()) -> None:
     """Write rows in the format ``read_csv`` reads (all columns), atomically (no file left half-written
     or a temporary one behind)."""
-    import io
-
     buffer = io.StringIO()
     for c in comments:
         buffer.write(f"# {c}\n")
@@ -381,9 +383,6 @@ def speed_series(lay, radius, frames, box_volume=1.0):
     Per frame u = -(v_p - j): v_p the volume-weighted mean particle velocity, j the total
     volume flux per area (fluid: mean of eps u over the z faces; particles: sum V v / V_box).
     """
-    import jax
-    import jax.numpy as jnp
-
     volume = sphere_volume(radius)
     v_p = jnp.sum(volume * frames.velocity[:, :, 2], axis=1) / jnp.sum(volume)
     fluid_flux = jax.vmap(lambda eps, uz: jnp.mean(face_voidage(lay, eps)[2] * uz))(frames.eps, frames.u[2])
@@ -471,8 +470,6 @@ def check_constants(law: str, fit: Sequence[str] = (), init: Optional[Dict[str, 
 def make_law(law: str, values: Dict[str, float], dtype=None):
     """The drag law ``law`` at constants ``values`` (arrays of ``dtype`` if given; Di Felice with
     superficial slip, the rows' convention)."""
-    import jax.numpy as jnp
-
     return drag.LAWS[law](**{k: values[k] if dtype is None else jnp.asarray(values[k], dtype)
                              for k in drag.constants(law)})
 
@@ -559,9 +556,6 @@ def series(prob: Problem, law, starts: int = 1, callback=None):
     and the final (batched) state, with the drag ``law`` (its leaves scalars, or one value per
     member: (starts * members,)). ``starts`` copies of the rows run side by side (a multi-start
     fit). Traced under jit/grad; ``callback(state)`` after every saved chunk when ``law`` is concrete."""
-    import jax
-    import jax.numpy as jnp
-
     n = starts * prob.members
     batched_law = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,)), law)
     state = tile_members(prob.state, starts)
@@ -583,8 +577,6 @@ def simulate(prob: Problem, law, callback=None):
 
 def _member_law(prob: Problem, x):
     """The law with one set of constants per member: ``x`` (members, fitted) the fitted constants."""
-    import jax.numpy as jnp
-
     n = x.shape[0]
     values = {k: jnp.full((n,), v, prob.dtype) for k, v in prob.fixed.items()}
     for j, name in enumerate(prob.fit):
@@ -602,9 +594,6 @@ def jacobian_function(prob: Problem, starts: int = 1) -> Callable:
     constants, is row by row each member's gradient. Built once per problem and ``starts``: a
     second call (another fit of the same problem) reuses the traced program.
     """
-    import jax
-    import jax.numpy as jnp
-
     built = prob.__dict__.setdefault("_jacobians", {})
     if starts in built:
         return built[starts]
@@ -629,9 +618,6 @@ def value_function(prob: Problem, starts: int = 1) -> Callable:
     """Jitted ``f(x) -> (series, diagnostics)`` for ``x`` (starts, fitted): the forward half of
     :func:`jacobian_function`, no derivatives (for derivative-free optimizers driving the same
     batched boxes). Built once per problem and ``starts``."""
-    import jax
-    import jax.numpy as jnp
-
     built = prob.__dict__.setdefault("_values", {})
     if starts in built:
         return built[starts]
@@ -649,8 +635,6 @@ def loss_function(prob: Problem, sigma=None) -> Callable:
     """``loss(x) -> (loss, (speeds, diagnostics))`` with x the fitted constants (their own units):
     sum_i w_i ((u_sim,i - u_i) / sigma_i)^2 / sum_i w_i, ``sigma`` (m/s) per row (default: the
     measured speeds, a relative error)."""
-    import jax.numpy as jnp
-
     measured = jnp.asarray([r.settling_velocity for r in prob.rows], prob.dtype)
     sigma = measured if sigma is None else jnp.asarray(sigma, prob.dtype)
     weight = jnp.asarray([r.weight for r in prob.rows], prob.dtype)
@@ -668,8 +652,6 @@ def loss_function(prob: Problem, sigma=None) -> Callable:
 
 def initial_constants(prob: Problem):
     """The fitted constants' starting values (their own units), as an array of the problem's dtype."""
-    import jax.numpy as jnp
-
     return jnp.asarray([prob.fixed[k] for k in prob.fit], prob.dtype)
 
 
@@ -677,8 +659,6 @@ def check_runs(prob: Problem, diagnostics, final=None) -> None:
     """Raise SimulationError if any member's rollout failed a runtime check; the message names the
     data row and gives times in s (``final``, the batched final state, lets it say where a NaN
     arose). ``diagnostics``: the members' (one start's)."""
-    import jax.numpy as jnp
-
     cfg = prob.scaled[0]
     n = prob.members
     state = final if final is not None else prob.state
@@ -693,8 +673,6 @@ def check_runs(prob: Problem, diagnostics, final=None) -> None:
 def row_error(prob: Problem, err: Exception) -> Exception:
     """A batched run's SimulationError ("member k: ... t = T ...", box units) in the data row's terms:
     the row's number, voidage and replica, times in s."""
-    import re
-
     text = str(err)
     match = re.match(r"member (\d+): (.*)", text, flags=re.S)
     if not match:
@@ -771,9 +749,6 @@ def balance_model(rows: Sequence[DataRow], fit: Sequence[str], fixed: Optional[D
     du/dx = -eps (dF/dx) / (dF/dslip). A fast stand-in for the boxes, which reproduce it within
     0.1 % (docs/calibration.md): for checking the optimizer, and for a first look at the constants
     data ask for."""
-    import jax
-    import jax.numpy as jnp
-
     dtype = dtype_of(Config(precision="float64"))
     names = law_constants(law)
     base = {k: float(getattr(DragConfig(), k)) for k in names}

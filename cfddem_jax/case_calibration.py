@@ -23,9 +23,12 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 from dataclasses import dataclass
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from . import cases, observables as obs_mod
@@ -220,9 +223,6 @@ def observables_function(prob: CaseProblem, starts: int) -> Callable:
     """Jitted ``f(x) -> (values, jacobian, final)`` for ``x`` (starts, fitted): every run's
     observables (starts, runs, keys), their derivatives (starts, runs, keys, fitted) and the batched
     final state (for its runtime checks). Built once per problem and ``starts``."""
-    import jax
-    import jax.numpy as jnp
-
     built = prob.__dict__.setdefault("_functions", {})
     if starts in built:
         return built[starts]
@@ -282,8 +282,6 @@ def case_model(prob: CaseProblem, starts: int) -> Callable:
 
 
 def _run_words(text: str) -> str:
-    import re
-
     return re.sub(r"member (\d+)", lambda m: f"run {int(m.group(1)) + 1}", text)
 
 

@@ -13,6 +13,8 @@ import functools
 import math
 import warnings
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._jax_md import load
@@ -59,9 +61,6 @@ def relaxed_random(cfg: Config, max_iterations: int = 20000, chunk: int = 100):
 @functools.lru_cache(maxsize=8)
 def _relaxed_random(key, max_iterations, chunk):
     """Centres in diameters (sigma = 1) for ``_key``'s problem."""
-    import jax
-    import jax.numpy as jnp
-
     energy, minimize, space = load("energy", "minimize", "space")
 
     solid_fraction, seed, lo, hi, size, periodic = key
@@ -134,8 +133,6 @@ def periodic_cube(count: int, side: float, seed: int, tolerance: float = 1e-4, m
     calibration's) only: the pair sum is count^2. Raises ConfigError if an overlap of more than
     ``tolerance`` diameters remains after ``max_iterations`` steps.
     """
-    import jax.numpy as jnp
-
     x = np.random.default_rng(seed).uniform(0.0, side, size=(count, 3))
     pos, worst = _cube_relaxer(count, tolerance, max_iterations)(jnp.asarray(x), jnp.asarray(float(side)))
     if not float(worst) < tolerance:
@@ -147,9 +144,6 @@ def periodic_cube(count: int, side: float, seed: int, tolerance: float = 1e-4, m
 
 @functools.lru_cache(maxsize=None)
 def _cube_relaxer(count, tolerance, max_iterations):
-    import jax
-    import jax.numpy as jnp
-
     def overlaps(x, side):
         d = x[:, None, :] - x[None, :, :]
         d = d - side * jnp.round(d / side)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Callable, Optional
 
 import jax
@@ -574,8 +575,6 @@ def chunk_fn(step, n_steps: int, checkpoint_steps: bool = False):
 def member_mesh(n_members: int):
     """A one-axis ``Mesh`` ("members") over as many of ``jax.devices()`` (every process's) as divide
     the number of members evenly."""
-    import math
-
     devices = jax.devices()
     n_devices = math.gcd(n_members, len(devices))
     return jax.sharding.Mesh(np.array(devices[:n_devices]), ("members",))

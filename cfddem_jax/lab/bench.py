@@ -20,6 +20,7 @@ device, compile excluded. They return plain dicts (the ``--json`` objects).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import platform
@@ -27,6 +28,8 @@ import statistics
 import time
 from typing import Optional
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .. import cases, native
@@ -42,8 +45,6 @@ SETTLE_DIAMETER, SETTLE_DENSITY, SETTLE_GAP, SETTLE_VMAX = 0.005, 2500.0, 0.0000
 
 def machine() -> dict:
     """What the figures were measured on."""
-    import jax
-
     cpu = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo") as f:
@@ -165,8 +166,6 @@ def fluid_config(cells: int = 64, steps: int = 10, precision: str = "float32") -
 
 def _time_chunks(cfg: Config, fluid_steps: int, repeats: int):
     """Compile time and the median wall time of ``fluid_steps`` jitted steps (after one warm-up)."""
-    import jax
-
     state, params = init(cfg)
     step = make_step(cfg)
     t0 = time.perf_counter()
@@ -188,8 +187,6 @@ def dem(path, steps: int = 2000, substeps: int = 100, precision: str = "float32"
     later compilation (a neighbour list that regrows recompiles the step) and the runtime checks;
     ``window_rates`` particle-steps/s in each window of ``window`` DEM steps; ``particle_steps_per_s``
     over ``wall_s`` and ``total_s`` = compile_s + wall_s."""
-    import jax
-
     substeps = min(substeps, steps)
     cfg = dem_config(path, substeps, precision)
     fluid_steps = max(1, math.ceil(steps / substeps))
@@ -258,8 +255,6 @@ def value_and_grad_times(fn, arg, repeats: int):
     Each is compiled (and run once) first; then they run alternately ``repeats`` times, so both
     see the same machine.
     """
-    import jax
-
     fns = dict(value=jax.jit(fn), value_and_grad=jax.jit(jax.value_and_grad(fn)))
     compile_s, times = {}, {k: [] for k in fns}
     for name, f in fns.items():
@@ -284,10 +279,6 @@ def grad(substeps: int = 1000, particles: Optional[int] = None, repeats: int = 3
     calibration needs) or every constant of the params (``wrt="all"``: the contact constants'
     derivative then also runs the JAX version of the contact law backwards, see native.py).
     """
-    import dataclasses
-
-    import jax.numpy as jnp
-
     cfg = cases.get("small-cloud")
     updates = {"precision": precision, "coupling.substeps": 50}
     if particles is not None:

@@ -19,12 +19,14 @@ the DEM and compile both sides, wait at least :data:`STARTUP` seconds.
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from typing import Callable, Optional
@@ -55,8 +57,6 @@ class Endpoint:
             if self.dem is not None:
                 raise PartitionError("a second hello: this DEM already serves a run")
             messages.check_hello(fields, "fluid side")
-            import json
-
             self.dem = self.make_dem(validate(from_dict(json.loads(fields["config"]))))
             return messages.hello(**self.dem.hello())
         if self.dem is None:
@@ -324,8 +324,6 @@ def serve(make_dem: Callable, address: str, timeout: float = 60.0, log=sys.stder
 def spawn(dem: str, timeout: float, address: Optional[str] = None):
     """Start ``cfddem dem-serve`` for ``dem`` (``own``, ``liggghts[:FILE]``) as a child process and
     return a :class:`ZmqLink` to it (``address``: default a fresh ``ipc://`` path)."""
-    import tempfile
-
     folder = None
     if address is None:
         folder = tempfile.mkdtemp(prefix="cfddem-dem-")
