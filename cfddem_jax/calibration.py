@@ -168,6 +168,8 @@ def read_csv(path, defaults: Optional[Dict[str, float]] = None, min_voidage: Opt
         raise DataError(path, None, None, "no header row (and no data)")
     header_line, header = lines[0]
     columns = [c.strip() for c in next(csv.reader([header]))]
+    if repeated(columns):
+        raise DataError(path, header_line, repeated(columns)[0], "named twice in the header")
     for name in ("voidage", "settling_velocity"):
         if name not in columns:
             raise DataError(path, header_line, name, "required column missing; the header has " + ", ".join(columns))

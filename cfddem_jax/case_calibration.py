@@ -291,8 +291,16 @@ def calibrate(case: str, fit: Sequence[str], runs, init: Optional[Dict[str, floa
     ``runs`` (a runs CSV's path, or :class:`Run` s) within the configuration's ranges; options as
     :func:`cfddem_jax.fitting.fit`. ``params`` of the result are keyed by the dotted keys; its
     ``speeds`` are the simulated values of the measured (run, key) pairs (:meth:`CaseProblem.pairs`)."""
+    if isinstance(fit, str):
+        raise ConfigError("fit", fit, "a list of keys, e.g. ['fluid.mu'] (a single key too)")
     if isinstance(runs, (str, bytes)) or hasattr(runs, "__fspath__"):
         runs = read_runs(runs, case_config(case, precision=precision).name)
+    runs = tuple(runs)
+    if not runs:
+        raise ConfigError("runs", runs, "no runs to fit: a runs CSV's path or at least one Run")
+    wrong = next((r for r in runs if not isinstance(r, Run)), None)
+    if wrong is not None:
+        raise ConfigError("runs", wrong, "each run must be a cfddem_jax.case_calibration.Run (or give a runs CSV's path)")
     prob = problem(case, fit, runs, init, precision)
     return fit_problem(prob, starts=starts, method=method, **options)
 

@@ -74,7 +74,14 @@ class ConfigError(ValueError):
 
 
 def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    """A finite real number: Python's, numpy's (np.float32(0.02)) or a 0-d array's (jnp.array(0.02))."""
+    if isinstance(value, (bool, np.bool_)):
+        return False
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return math.isfinite(value)
+    if getattr(value, "shape", None) == () and np.issubdtype(getattr(value, "dtype", np.dtype(object)), np.number):
+        return bool(np.isfinite(value)) and not np.issubdtype(value.dtype, np.complexfloating)
+    return False
 
 
 def _is_integer(value) -> bool:
@@ -645,6 +652,19 @@ def parse_value(key: str, text: str, current: Any):
     return value
 
 
+def _plain(value):
+    """numpy's and JAX's scalars (np.float32(0.02), jnp.array(0.02)) as Python numbers, in tuples
+    too: a configuration holds plain values (it is hashed, compared and written as JSON)."""
+    if isinstance(value, (list, tuple)):
+        return type(value)(_plain(v) for v in value)
+    if isinstance(value, (np.generic, np.ndarray)) or (hasattr(value, "shape") and hasattr(value, "dtype")):
+        try:
+            return np.asarray(value).item() if np.ndim(value) == 0 else value
+        except (TypeError, ValueError):
+            return value
+    return value
+
+
 def _packing_after(cfg: Config, items) -> str:
     given = dict(items).get("particles.packing")
     return str(given).strip().strip("'\"") if given is not None else cfg.particles.packing
@@ -655,10 +675,12 @@ def with_updates(cfg: Config, updates) -> Config:
 
     Values that are not strings are used as they are.
     """
-    items = list(updates.items() if isinstance(updates, dict) else updates)
+    items = [(key, _plain(raw)) for key, raw in (updates.items() if isinstance(updates, dict) else updates)]
     sections = {}
     top = {}
     for key, raw in items:
+        if not isinstance(key, str):
+            raise ConfigError(repr(key), raw, "a key is a dotted name as text, e.g. 'fluid.mu'")
         parts = key.split(".")
         if len(parts) == 1 and parts[0] in {f.name for f in dataclasses.fields(cfg)} and parts[0] not in _sections(cfg):
             current = getattr(cfg, parts[0])
@@ -780,6 +802,11 @@ def validate(cfg: Config) -> Config:
             arr = getattr(p, name)
             if arr is not None and len(arr) != n:
                 raise ConfigError(f"particles.{name}", f"{len(arr)} entries", f"must have one entry per position ({n})")
+        for name, unit in (("positions", "m"), ("velocities", "m/s")):
+            for i, x in enumerate(getattr(p, name) or ()):
+                if not (isinstance(x, (tuple, list)) and len(x) == 3 and all(_is_number(v) for v in x)):
+                    raise ConfigError(f"particles.{name}", f"entry {i}: {x!r}", f"must be 3 finite numbers [x, y, z] "
+                                      f"in {unit}")
         for i, x in enumerate(p.positions):
             for axis in range(3):
                 if not (0.0 <= x[axis] <= d.size[axis]):
@@ -811,6 +838,8 @@ def validate(cfg: Config) -> Config:
     if not cfg.output.path:
         raise ConfigError("output.path", cfg.output.path, "must be a file path")
 
+    if cfg.precision == "float32":
+        _check_float32(cfg)
     steps = cfg.time.t_end / cfg.time.dt
     if steps > MAX_STEPS:
         raise ConfigError("time.t_end", cfg.time.t_end, f"must be at most {MAX_STEPS:.0e} fluid steps of time.dt = "
@@ -818,6 +847,18 @@ def validate(cfg: Config) -> Config:
     _check_cells(cfg)
     _check_time_steps(cfg)
     return cfg
+
+
+def _check_float32(cfg: Config) -> None:
+    """A traced constant that float32 cannot hold (1e-300 passes '> 0', and becomes 0 in the run)."""
+    info = np.finfo(np.float32)
+    tiny, huge = float(info.tiny), float(info.max)
+    for key in PHYSICAL:
+        value = get(cfg, key)
+        for v in (value if isinstance(value, tuple) else (value,)):
+            if v != 0 and not tiny <= abs(v) <= huge:
+                raise ConfigError(key, value, f"float32 cannot hold it (|x| from {tiny:.3g} to {huge:.3g}); use "
+                                  f"precision = float64")
 
 
 def _check_overlaps(cfg: Config) -> None:

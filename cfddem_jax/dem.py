@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -250,7 +251,12 @@ def allocate_neighbours(box: Box, position, extra_capacity: int = 0, capacity_mu
 
 def _allocate(box: Box, position, extra_capacity: int = 0, capacity_multiplier: float = 1.5):
     nf = _neighbour_fn(box.sides(), box.cutoff, box.skin, capacity_multiplier)
-    return _shared_cell_list_fn(nf.allocate(position, extra_capacity=extra_capacity))
+    with warnings.catch_warnings():
+        # jax-md's dense list writes int64 indices into its int32 array under x64 (a FutureWarning
+        # every float64 run would print; the values fit, the list is the same).
+        warnings.filterwarnings("ignore", "scatter inputs have incompatible types", FutureWarning)
+        allocated = nf.allocate(position, extra_capacity=extra_capacity)
+    return _shared_cell_list_fn(allocated)
 
 
 def densest_positions(box: Box, count: int, radius: float) -> np.ndarray:

@@ -650,6 +650,20 @@ def _traced_rollout(step, state, params, n_chunks, save_every, checkpoint_steps)
     return lax.scan(outer, state, None, length=n_chunks)
 
 
+def _check_state_fits(step, state) -> None:
+    """A ValueError when ``state``'s fluid grid is not the one ``step`` was made for (a state of
+    another configuration would fail deep inside the step with a broadcasting error)."""
+    static = getattr(step, "static", None)
+    grid = getattr(getattr(static, "layout", None), "shape", None)
+    p = getattr(getattr(state, "fluid", None), "p", None)
+    if grid is None or p is None:
+        return  # a user's own step: nothing to compare with
+    shape = tuple(np.shape(p))[-3:]
+    if shape != tuple(grid):
+        raise ValueError(f"the state's fluid grid {shape} is not this step's {tuple(grid)}: make the state with "
+                         f"cfddem_jax.init of the configuration the step was made from")
+
+
 def rollout(step: Callable, state: State, params: Params, n_steps: int, save_every: Optional[int] = None,
             callback=None, checkpoint_steps: bool = False):
     """Run ``n_steps`` fluid steps of ``step(state, params) -> state``; return ``(final_state, frames)``.
@@ -682,6 +696,7 @@ def rollout(step: Callable, state: State, params: Params, n_steps: int, save_eve
     if n_steps % save_every:
         raise ValueError(f"n_steps = {n_steps} must be a positive multiple of save_every = {save_every}")
     n_steps, save_every = int(n_steps), int(save_every)
+    _check_state_fits(step, state)
     n_chunks = n_steps // save_every
     if _traced(state, params):
         if members(state):

@@ -183,7 +183,11 @@ class ZmqLink:
         self._sock.setsockopt(zmq.REQ_RELAXED, 1)
         self._sock.setsockopt(zmq.REQ_CORRELATE, 1)
         try:
+            check_port(address)
             self._sock.connect(address)
+        except PartitionError:
+            self._sock.close(0)
+            raise
         except zmq.ZMQError as err:
             self._sock.close(0)
             raise PartitionError(f"cannot reach a DEM at {address!r}: {err} (tcp://HOST:PORT or ipc://PATH)") from None
@@ -252,6 +256,14 @@ class ZmqLink:
             shutil.rmtree(self._folder, ignore_errors=True)
 
 
+def check_port(address: str) -> None:
+    """A PartitionError for a tcp:// port outside 1..65535 (ZeroMQ takes 99999 as 99999 mod 65536)."""
+    scheme, _, rest = address.partition("://")
+    port = rest.rpartition(":")[2]
+    if scheme == "tcp" and port.isdigit() and not 1 <= int(port) <= 65535:
+        raise PartitionError(f"{address}: port {port} is not in 1..65535")
+
+
 def _nothing_listens(address: str, wait: float) -> str:
     """Why no DEM server is at ``address`` after looking for ``wait`` s ('' when something accepts
     connections there, or the transport is one this cannot look at)."""
@@ -288,6 +300,7 @@ def serve(make_dem: Callable, address: str, timeout: float = 60.0, log=sys.stder
     asking for ``timeout`` s after the hello (the message names it)."""
     zmq = _zmq()
     ctx = zmq.Context.instance()
+    check_port(address)
     sock = ctx.socket(zmq.REP)
     sock.setsockopt(zmq.LINGER, 0)
     sock.bind(address)
