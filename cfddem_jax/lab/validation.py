@@ -489,9 +489,9 @@ def _analytic_single(cfg: Config) -> float:
 # ---------------------------------------------------------------------------
 # 5. cloud
 
-# 800 spheres in a 0.35 m cube: the paper's number density in a smaller cloud. With 600 in a
-# 0.32 m cube the coupled spread was 0.55 of the uncoupled one (the collective drag-down weakens
-# as the cloud shrinks), with 1200 over only 0.5 s the coupled cloud had not yet overtaken.
+# 800 spheres in a 0.35 m cube: the paper's number density in a smaller cloud, large enough for
+# the collective drag-down the section checks to show within the quick run (docs/design.md,
+# "Validation", has the smaller clouds that were too weak).
 CLOUD_QUICK = {"particles.count": 800, "particles.region": ((0.325, 0.325, 1.6), (0.675, 0.675, 1.95))}
 
 
