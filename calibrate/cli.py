@@ -7,9 +7,11 @@ on stderr and exit with status 2; existing output files are never replaced witho
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
+import signal
 import sys
 
 
@@ -195,22 +197,47 @@ def cmd_synth(args) -> int:
     return 0
 
 
-def _write_result(out: dict, path: str) -> str:
-    """Write the fit's JSON to ``path``; if that fails, to a file in the temporary folder (named in
-    the returned path) so that the result is never lost."""
+def _write_result(out: dict, path: str, found=None):
+    """Write the fit's JSON to ``path`` whole, replacing only the file ``found`` there when the fit
+    began (its :func:`cfddem_jax.paths.identity`; None: none): if another job wrote ``path``
+    meanwhile, that result is kept and this one goes beside it under a free name (``fit-2.json``).
+    If writing fails, the JSON goes to a file in the temporary folder, so that the result is never
+    lost. Returns ``(where, error)``: error is None, or the OSError that kept it from ``path``;
+    where is None when the temporary folder cannot be written either."""
     import tempfile
 
-    from cfddem_jax.paths import write_text
+    from cfddem_jax import paths
 
     text = json.dumps(out, indent=1)
     try:
-        write_text(path, text)
-        return path
-    except OSError:
+        return paths.write_file(path, lambda tmp: paths.write_text(tmp, text), found), None
+    except OSError as err:
+        error = err
+    fallback = None
+    try:
         fd, fallback = tempfile.mkstemp(prefix="cfddem-fit-", suffix=".json")
         with os.fdopen(fd, "w") as f:
             f.write(text)
-        return fallback
+        return fallback, error
+    except OSError:
+        if fallback is not None and os.path.exists(fallback):
+            os.remove(fallback)
+        return None, error
+
+
+def _report_written(out: dict, out_path: str, where, error, what: str) -> str:
+    """The words saying where ``_write_result`` put the JSON, ``what`` naming it with its verb
+    ("the result is", "they are"); "" when it is at ``out_path``. When it is nowhere, the whole
+    JSON is printed on stdout, the last place left."""
+    why = f"cannot write {out_path} ({error.strerror or error})" if error is not None else ""
+    if where is None:
+        print(json.dumps(out, indent=1))
+        return f"{why}, nor a file in the temporary folder; {what} on stdout"
+    if error is not None:
+        return f"{why}; {what} in {where}"
+    if where != out_path:
+        return f"another job wrote {out_path} while this fit ran; left it as it is, {what} in {where}"
+    return ""
 
 
 def cmd_fit_case(args) -> int:
@@ -258,8 +285,11 @@ def _fit_and_write(args, run, start, names, label, record, out_path, plot_path, 
     (Ctrl-C, SIGTERM, SIGHUP), the best constants so far are written and the exit status is 128 + the
     signal's number (130 for Ctrl-C)."""
     from cfddem_jax import interrupts
+    from cfddem_jax.paths import identity, write_file
     from cfddem_jax.step import SimulationError
 
+    # What is at the outputs now: a result another job writes there meanwhile is kept, not replaced.
+    found = {path: identity(path) for path in (out_path, plot_path) if path}
     bar = None
     if not args.quiet:
         from tqdm import tqdm
@@ -272,6 +302,7 @@ def _fit_and_write(args, run, start, names, label, record, out_path, plot_path, 
         best["iterations"] = it
         if loss < best["loss"]:
             best.update(loss=loss, values=dict(values))
+        interrupts.check()  # a Ctrl-C that a callback swallowed stops the fit here, this iteration kept
         if bar is not None:
             bar.set_description(label)
             bar.update(1)
@@ -289,9 +320,11 @@ def _fit_and_write(args, run, start, names, label, record, out_path, plot_path, 
             return interrupts.status(err)
         partial = record(dict(params=best["values"], loss=best["loss"], iterations=best["iterations"],
                               converged=False, reason=how, interrupted=True))
-        written = _write_result(partial, out_path)
+        written, error = _write_result(partial, out_path, found[out_path])
+        where = _report_written(partial, out_path, written, error, "they are")
         print(f"cfddem-calibrate: {how} after {best['iterations']} iterations; the best constants so far "
-              f"(loss {best['loss']:.3e}) are in {written}", file=sys.stderr)
+              f"(loss {best['loss']:.3e}) " + (f"are in {written}" if not where else f"were kept: {where}"),
+              file=sys.stderr)
         return interrupts.status(err)
     except SimulationError as err:
         if bar is not None:
@@ -301,12 +334,30 @@ def _fit_and_write(args, run, start, names, label, record, out_path, plot_path, 
     if bar is not None:
         bar.close()
     out = record(result.to_json())
-    written = _write_result(out, out_path)
-    if written != out_path:
-        print(f"cfddem-calibrate: error: cannot write {out_path}; the result is in {written}", file=sys.stderr)
+    written, error = _write_result(out, out_path, found[out_path])
+    if error is not None:
+        print(f"cfddem-calibrate: error: {_report_written(out, out_path, written, error, 'the result is')}",
+              file=sys.stderr)
         return 1
+    if written != out_path:
+        print(f"cfddem-calibrate: warning: {_report_written(out, out_path, written, error, 'this result is')}",
+              file=sys.stderr)
     if plot_path:
-        plot(out, plot_path)
+        # Drawn whole under a temporary name beside it and renamed when complete (no stub on a full
+        # disk or an interruption), replacing only the picture found there when the fit began.
+        try:
+            drawn = write_file(plot_path, lambda tmp: plot(out, tmp), found[plot_path])
+        except OSError as err:
+            print(f"cfddem-calibrate: error: cannot write --plot {plot_path} ({err.strerror or err}); no picture "
+                  f"written, the result is in {written}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt as err:
+            print(f"cfddem-calibrate: {interrupts.describe(err)} while drawing --plot {plot_path}; no picture "
+                  f"written, the result is in {written}", file=sys.stderr)
+            return interrupts.status(err)
+        if drawn != plot_path:
+            print(f"cfddem-calibrate: warning: another job wrote {plot_path} while this fit ran; left it as it is, "
+                  f"this picture is in {drawn}", file=sys.stderr)
     _notes(out)
     print(f"cfddem-calibrate: wrote {written}", file=sys.stderr)
     keys = ("params", "params_std", "at_bound", "loss", "consistent", "iterations", "converged", "reason")
@@ -375,35 +426,74 @@ def cmd_fit(args) -> int:
                           plot_path, plot)
 
 
-def main(argv=None) -> int:
-    parser = _parser()
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return 0
-    try:
-        from cfddem_jax import compilation_cache, interrupts
-        from cfddem_jax.calibration import DataError
-        from cfddem_jax.case_calibration import RunsError
-        from cfddem_jax.config import ConfigError
-        from cfddem_jax.paths import OutputError
-        from cfddem_jax.step import SimulationError
+@contextlib.contextmanager
+def _loading(stopped: list):
+    """Within the block (the import of cfddem_jax, and of JAX) Ctrl-C raises KeyboardInterrupt, as
+    ever, and is remembered in ``stopped`` even where a garbage-collection callback of JAX's
+    swallows it (whose "Exception ignored" report is then not printed). The same as
+    cfddem_entry.loading, the ``cfddem`` script's: neither imports the other."""
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield  # ignored (a background job), or handled by someone else
+        return
 
-        compilation_cache.enable()  # a fit's boxes compile once across runs (see compilation_cache)
+    def handler(signum, frame):
+        stopped.append(signum)
+        raise KeyboardInterrupt
+
+    hook = sys.unraisablehook
+
+    def unraisable(info):
+        if not (stopped and isinstance(info.exc_value, KeyboardInterrupt)):
+            hook(info)
+
+    signal.signal(signal.SIGINT, handler)
+    sys.unraisablehook = unraisable
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        sys.unraisablehook = hook
+
+
+def main(argv=None) -> int:
+    """``cfddem-calibrate``'s exit status; standard output that cannot be written ends it as it ends
+    ``cfddem`` (cfddem_jax.cli.STDOUT_CLOSED: 141 for a reader that left, ``| true``, 1 otherwise)."""
+    stopped = []
+    try:
+        with _loading(stopped):
+            parser = _parser()  # which imports cfddem_jax, and JAX (the boxes' defaults in the help)
+            from cfddem_jax import compilation_cache, interrupts
+            from cfddem_jax.calibration import DataError
+            from cfddem_jax.case_calibration import RunsError
+            from cfddem_jax.cli import checked_stdout
+            from cfddem_jax.config import ConfigError
+            from cfddem_jax.paths import OutputError
+            from cfddem_jax.step import SimulationError
     except KeyboardInterrupt:
+        stopped.append(signal.SIGINT)
+    if stopped:  # raised, or swallowed on the way (while JAX starts up)
         print("cfddem-calibrate: interrupted", file=sys.stderr)
         return 130
-    try:
-        with interrupts.as_interrupt():
-            return {"fit": cmd_fit, "synth": cmd_synth}[args.command](args)
-    except (DataError, RunsError, ConfigError, OutputError, ValueError) as exc:
-        return _fail(str(exc))
-    except SimulationError as exc:
-        print(f"cfddem-calibrate: stopped: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt as err:  # while starting up or compiling
-        print(f"cfddem-calibrate: {interrupts.describe(err)}", file=sys.stderr)
-        return interrupts.status(err)
+
+    def command() -> int:
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return 0
+        try:
+            with interrupts.as_interrupt():
+                compilation_cache.enable()  # a fit's boxes compile once across runs (see compilation_cache)
+                return {"fit": cmd_fit, "synth": cmd_synth}[args.command](args)
+        except (DataError, RunsError, ConfigError, OutputError, ValueError) as exc:
+            return _fail(str(exc))
+        except SimulationError as exc:
+            print(f"cfddem-calibrate: stopped: {exc}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt as err:  # while starting up or compiling
+            print(f"cfddem-calibrate: {interrupts.describe(err)}", file=sys.stderr)
+            return interrupts.status(err)
+
+    return checked_stdout("cfddem-calibrate", command)
 
 
 if __name__ == "__main__":

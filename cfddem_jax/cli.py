@@ -4,12 +4,15 @@
 Errors in what the user asked for print one line on stderr
 (``cfddem: error: KEY = VALUE: allowed range``) and exit with status 2; a
 run stopped by a runtime check exits with status 1 and keeps the frames it
-wrote.
+wrote. Ctrl-C, SIGTERM and SIGHUP keep what was written too (status 130, 143, 129:
+cfddem_jax.interrupts); standard output that cannot be written ends a command with status 141
+(a reader that left: ``| head -1``) or 1 (a full disk), without a traceback (STDOUT_CLOSED).
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import math
 import os
@@ -183,8 +186,8 @@ def _prepare(args):
     """(cfg, state, params, writer, n_steps) for a new run or a restart; raises on bad input."""
     from . import cases
     from .config import ConfigError, particle_count, with_updates
-    from .output import OutputError, Writer, read_config, restore_state
-    from .paths import check_output
+    from .output import Writer, read_config, restore_state
+    from .paths import check_result, sidecar_path
     from .simulation import init
 
     if args.restart is None:
@@ -199,24 +202,28 @@ def _prepare(args):
         if particle_count(cfg) == 0 and cfg.particles.packing == "random":
             raise ConfigError("particles.count", 0, "must be >= 1 for cfddem run (its output holds particles); "
                               "a fluid-only run goes from a script: cfddem_jax.rollout")
-        if os.path.exists(cfg.output.path) and not args.force:
-            if args.out:
-                raise OutputError(f"output file {cfg.output.path} already exists; pass --force to replace it "
-                                  f"or --out to write elsewhere")
-            # Without --out a repeated command must not stop at its own earlier result: the next free name.
-            taken, cfg = cfg.output.path, with_updates(cfg, {"output.path": _free_name(cfg.output.path)})
+        if not (args.out or args.force) and _taken(cfg.output.path):
+            # Without --out a repeated command must not stop at its own earlier result: the next free name
+            # (whose sidecar is free too: the sidecar is part of the output).
+            taken = next(p for p in (cfg.output.path, sidecar_path(cfg.output.path)) if os.path.lexists(p))
+            cfg = with_updates(cfg, {"output.path": _free_name(cfg.output.path)})
             if not args.quiet:
                 print(f"cfddem: {taken} exists (kept); writing {cfg.output.path} (--out FILE names the output, "
                       f"--force replaces it)", file=sys.stderr)
-        check_output(cfg.output.path, force=True, option="--out" if args.out else "output.path")
+        # Before anything is computed: a folder, a device, an .xdmf name, a file or sidecar that is
+        # there without --force.
+        check_result(cfg.output.path, force=args.force, option="--out" if args.out else "output.path")
         if (args.dem or args.dem_process or args.dem_connect) and cfg.coupling.scheme == "monolithic":
             cfg = with_updates(cfg, {"coupling.scheme": "serial"})
         coupled = _partitioned(args, cfg)
+        writer = None
         try:
             state, params = (coupled.state, coupled.params) if coupled is not None else init(cfg)
             writer = Writer(cfg.output.path, cfg, state, force=args.force)
             writer.append(state)
         except BaseException:
+            if writer is not None:
+                writer.discard()  # a file without a frame would only block the next run
             if coupled is not None:
                 coupled.close()
             raise
@@ -244,11 +251,18 @@ def _prepare(args):
     return cfg, state, params, writer, remaining, None
 
 
+def _taken(path: str) -> bool:
+    """Whether a run's file ``path`` or its sidecar is there (a link to nothing too)."""
+    from .paths import sidecar_path
+
+    return os.path.lexists(path) or os.path.lexists(sidecar_path(path))
+
+
 def _free_name(path: str) -> str:
-    """``RUN-2.h5``, ``RUN-3.h5``, ...: the first beside ``path`` that does not exist."""
+    """``RUN-2.h5``, ``RUN-3.h5``, ...: the first beside ``path`` that is not :func:`_taken`."""
     root, ext = os.path.splitext(path)
     k = 2
-    while os.path.exists(f"{root}-{k}{ext}"):
+    while _taken(f"{root}-{k}{ext}"):
         k += 1
     return f"{root}-{k}{ext}"
 
@@ -281,6 +295,18 @@ def _partitioned(args, cfg):
     return Coupled(cfg, link)  # which closes the link if it cannot start
 
 
+def _close_writer(writer, complete: bool) -> str:
+    """Close ``writer``: '' when done, else the one line that says its file could not be put in
+    place and where its frames are kept."""
+    from .output import OutputError
+
+    try:
+        writer.close(complete=complete)
+    except (OutputError, OSError) as err:
+        return str(err)
+    return ""
+
+
 def cmd_run(args) -> int:
     from . import cases
     from .config import ConfigError
@@ -293,7 +319,8 @@ def cmd_run(args) -> int:
     except (ConfigError, OutputError, _UsageError, PartitionError) as err:
         return _fail(str(err))
     except OSError as err:
-        return _fail(f"cannot write the output: {err.strerror or err} ({getattr(err, 'filename', None) or ''})")
+        where = getattr(err, "filename", None)
+        return _fail(f"cannot write the output: {err.strerror or err}" + (f" ({where})" if where else ""))
 
     import jax
     from tqdm import tqdm
@@ -314,6 +341,7 @@ def cmd_run(args) -> int:
                desc=f"{cfg.name}", dynamic_ncols=True)
     try:
         for n in _chunks(n_steps, cfg.save_every):
+            interrupts.check()  # a Ctrl-C that a callback swallowed stops the run here
             state = advance(state, n)
             check(state, cfg)  # before writing: a frame that failed a check is not kept
             writer.append(state)
@@ -322,29 +350,27 @@ def cmd_run(args) -> int:
             bar.set_postfix_str(f"t={float(state.time):.3f} s", refresh=False)
     except (SimulationError, PartitionError) as err:
         bar.close()
-        writer.close(complete=False)
-        print(f"cfddem: stopped: {err}; {writer.frames} frames kept in {writer.written_path}", file=sys.stderr)
+        kept = _close_writer(writer, complete=False) or f"{writer.frames} frames kept in {writer.written_path}"
+        print(f"cfddem: stopped: {err}; {kept}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as err:
         bar.close()
-        writer.close(complete=False)
-        print(f"cfddem: {interrupts.describe(err)}; {writer.frames} frames kept in {writer.written_path}",
-              file=sys.stderr)
+        kept = _close_writer(writer, complete=False) or f"{writer.frames} frames kept in {writer.written_path}"
+        print(f"cfddem: {interrupts.describe(err)}; {kept}", file=sys.stderr)
         return interrupts.status(err)
     except OSError as err:
         bar.close()
         failed_on = writer.written_path
-        try:
-            writer.close(complete=False)
-        except OSError:
-            pass
+        _close_writer(writer, complete=False)
         return _fail(f"writing {failed_on} failed: {err.strerror or err}; {writer.frames} frames kept in "
                      f"{writer.written_path}", 1)
     finally:
         if coupled is not None:
             coupled.close()  # after the message: a DEM that hangs is not waited for
     bar.close()
-    writer.close(complete=True)
+    unplaced = _close_writer(writer, complete=True)
+    if unplaced:  # the run's file could not be put in place: it is kept beside it
+        return _fail(unplaced, 1)
     wall = time.perf_counter() - wall0
 
     stacked = jax.tree_util.tree_map(lambda *xs: jax.numpy.stack(xs), *frames)
@@ -500,8 +526,8 @@ def cmd_sweep(args) -> int:
             writers.append(Writer(p, c, member(state, m), force=args.force))
             writers[-1].append(member(state, m))
     except (OSError, OutputError) as err:
-        for w in writers:
-            w.close(complete=False)
+        for w in writers:  # nothing is computed yet: no member's file is left to block the next sweep
+            w.discard()
         return _fail(f"cannot write the members' files in {args.out}: {getattr(err, 'strerror', None) or err}")
     frames = [frame_of(state)]
     bar = tqdm(total=base.n_steps, unit="step", file=sys.stderr, disable=args.quiet, dynamic_ncols=True,
@@ -511,6 +537,7 @@ def cmd_sweep(args) -> int:
     interrupted = None
     try:
         for n in _chunks(base.n_steps, base.save_every):
+            interrupts.check()  # a Ctrl-C that a callback swallowed stops the sweep here
             t0 = time.perf_counter()
             state = advance_chunk(step, state, params, n)
             host = jax.device_get(state)
@@ -611,43 +638,76 @@ def cmd_info(args) -> int:
     except OutputError as err:
         return _fail(str(err))
     attrs = data["attrs"]
-    cfg = json.loads(attrs["config"])
+    cfg = json.loads(attrs["config"])  # valid JSON, an object: read() checks it
     t = data["time"]
-    print(f"file: {args.file}")
-    print(f"case: {attrs.get('case')}  written by cfddem {attrs.get('cfddem_version')} "
-          f"(format {attrs.get('format_version')}, {attrs.get('created')})")
-    print(f"particles: {len(data['radius'])}  radius {data['radius'].min():.4g}..{data['radius'].max():.4g} m"
-          if len(data["radius"]) else "particles: 0")
-    dom = cfg["domain"]
-    print(f"domain: {tuple(dom['size'])} m on {tuple(dom['cells'])} cells, faces "
-          + " ".join(f"{k}={dom[k]}" for k in ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi")))
-    print(f"fluid: rho {cfg['fluid']['rho']} kg/m^3, mu {cfg['fluid']['mu']} Pa s;  drag: {cfg['drag']['law']} "
-          f"({cfg['drag']['slip']});  coupling: two_way={cfg['coupling']['two_way']}, "
-          f"substeps={cfg['coupling']['substeps']}, drag {cfg['coupling'].get('drag', 'explicit')}, "
-          f"model {cfg['coupling'].get('formulation', 'A')}, scheme {cfg['coupling'].get('scheme', 'monolithic')}")
-    if len(t):
-        print(f"frames: {len(t)}  time: {t[0]:.4g} .. {t[-1]:.4g} s  (dt {cfg['time']['dt']} s)")
-    else:
-        print("frames: 0")
+    lines = [f"file: {args.file}"]
+    lines.append(f"case: {attrs.get('case')}  written by cfddem {attrs.get('cfddem_version')} "
+                 f"(format {attrs.get('format_version')}, {attrs.get('created')})")
+    lines.append(f"particles: {len(data['radius'])}  radius {data['radius'].min():.4g}..{data['radius'].max():.4g} m"
+                 if len(data["radius"]) else "particles: 0")
+    try:  # all lines first: a configuration that lacks a key gives one line, not half a description
+        dom = cfg["domain"]
+        lines.append(f"domain: {tuple(dom['size'])} m on {tuple(dom['cells'])} cells, faces "
+                     + " ".join(f"{k}={dom[k]}" for k in ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi")))
+        lines.append(f"fluid: rho {cfg['fluid']['rho']} kg/m^3, mu {cfg['fluid']['mu']} Pa s;  drag: "
+                     f"{cfg['drag']['law']} ({cfg['drag']['slip']});  coupling: two_way={cfg['coupling']['two_way']}, "
+                     f"substeps={cfg['coupling']['substeps']}, drag {cfg['coupling'].get('drag', 'explicit')}, "
+                     f"model {cfg['coupling'].get('formulation', 'A')}, "
+                     f"scheme {cfg['coupling'].get('scheme', 'monolithic')}")
+        lines.append(f"frames: {len(t)}  time: {t[0]:.4g} .. {t[-1]:.4g} s  (dt {cfg['time']['dt']} s)"
+                     if len(t) else "frames: 0")
+    except (KeyError, TypeError, AttributeError) as err:
+        missing = (f"lacks the key {err.args[0]!r}" if isinstance(err, KeyError) and err.args
+                   else f"is malformed ({err})")
+        return _fail(f"{args.file}: its config attribute {missing}; it is not a configuration this cfddem reads")
+    print("\n".join(lines))
     return 0
 
 
 def cmd_plot(args) -> int:
+    import subprocess
+
     from . import plot
     from .output import OutputError
-    from .paths import check_output
+    from .paths import check_output, identity
 
+    def target(path, option):
+        """``path`` checked (never the input file, even with --force), and its identity now: the
+        picture replaces only the file found here (another job's written meanwhile is kept)."""
+        try:
+            same = os.path.samefile(path, args.file)
+        except (OSError, ValueError):  # one of them missing (the input's own errors come from reading it)
+            same = False
+        if same:
+            raise OutputError(f"{option} {path}: is the input file {args.file}; name another file for the "
+                              f"{'movie' if option == '--movie' else 'picture'}")
+        out = check_output(path, force=args.force, option=option)
+        return out, identity(out)
+
+    out, option = None, "--movie" if args.movie is not None else "--out"
     try:
-        if args.movie:
-            out = check_output(args.movie, force=args.force, option="--movie")
-            plot.movie(args.file, out, color=args.color, background=args.background)
+        if args.movie is not None:
+            out, found = target(args.movie, option)
+            written = plot.movie(args.file, out, color=args.color, background=args.background, found=found)
         else:
             plot.check_time(args.file, args.time)  # the inputs first, then where the picture goes
-            out = check_output(args.out or os.path.splitext(args.file)[0] + ".png", force=args.force)
-            plot.side_view(args.file, time=args.time, color=args.color, background=args.background, out=out)
+            out, found = target(args.out if args.out is not None else os.path.splitext(args.file)[0] + ".png",
+                                option)
+            written = plot.side_view(args.file, time=args.time, color=args.color, background=args.background,
+                                     out=out, found=found)
     except (OutputError, ValueError) as err:
         return _fail(str(err))
-    print(f"wrote {out}")
+    except (OSError, subprocess.CalledProcessError) as err:  # a full disk, ffmpeg failing: no file is left
+        why = err.strerror if isinstance(err, OSError) and err.strerror else str(err).splitlines()[0]
+        return _fail(f"{option} {out}: cannot write it ({why}); nothing written", 1)
+    except KeyboardInterrupt as err:  # Ctrl-C, SIGTERM, SIGHUP: the partial picture or movie is removed
+        print(f"cfddem: {interrupts.describe(err)}; nothing written" + (f" to {out}" if out else ""),
+              file=sys.stderr)
+        return interrupts.status(err)
+    if written != out:
+        print(f"cfddem: warning: another job wrote {out} while this one drew; left it as it is, this "
+              f"{'movie' if args.movie is not None else 'picture'} is in {written}", file=sys.stderr)
+    print(f"wrote {written}")
     return 0
 
 
@@ -659,14 +719,24 @@ def cmd_reference(args) -> int:
 
 
 def cmd_validate(args) -> int:
+    import shutil
+    import tempfile
+
     from .lab import report, validation
+    from .paths import OutputError, check_folder
 
     only = None
-    if args.only:
+    if args.only is not None:  # an empty --only names no section; it is not "all of them"
         only = [x.strip() for x in args.only.split(",") if x.strip()]
+        if not only:
+            return _fail(f"--only {args.only!r}: name at least one section; known: {', '.join(validation.SECTIONS)}")
         unknown = [x for x in only if x not in validation.SECTIONS]
         if unknown:
             return _fail(f"--only {','.join(unknown)}: unknown section; known: {', '.join(validation.SECTIONS)}")
+    try:  # where the report goes, before any simulation: a file, a read-only folder, a full disk
+        check_folder(args.out, option="--out")
+    except OutputError as err:
+        return _fail(str(err))
     if os.path.exists(os.path.join(args.out, "report.md")) and not args.force:
         return _fail(f"--out {args.out}: a report is already there; use --force to replace it")
     peer_section = None
@@ -683,7 +753,27 @@ def cmd_validate(args) -> int:
     sections = validation.run_all(quick=args.quick, only=only)
     if peer_section is not None:
         sections.append(peer_section)
-    path = report.write(sections, args.out, command, time.time() - t0, args.quick)
+    wall = time.time() - t0
+    made = not os.path.exists(args.out)
+    try:
+        path = report.write(sections, args.out, command, wall, args.quick)
+    except OSError as err:  # after the simulations: the disk filled meanwhile, the folder went away...
+        why = err.strerror or str(err)
+        if made:  # the folder this command made, left empty by the failed report
+            try:
+                os.rmdir(args.out)
+            except OSError:
+                pass
+        kept = None
+        try:
+            kept = tempfile.mkdtemp(prefix="cfddem-validate-")
+            report.write(sections, kept, command, wall, args.quick)
+        except OSError:
+            if kept:
+                shutil.rmtree(kept, ignore_errors=True)
+            kept = None
+        return _fail(f"--out {args.out}: cannot write the report there ({why}); nothing written there"
+                     + (f"; the report is in {kept}" if kept else ", nor in the temporary folder"), 1)
     failed = [s.key for s in sections if not s.passed]
     print(f"{path}: " + ("all sections pass" if not failed else "FAIL in " + ", ".join(failed)))
     return 0 if not failed else 1
@@ -758,7 +848,116 @@ def cmd_dem_serve(args) -> int:
 CACHED_COMMANDS = ("run", "sweep", "validate", "dem-serve")
 
 
+# Standard output that cannot be written ends a command without a traceback (main, and
+# cfddem-calibrate's). A reader that left early (`cfddem cases | head -1`: EPIPE) ends it quietly
+# with status 141, 128 + SIGPIPE, as SIGPIPE ends a C program (Python ignores SIGPIPE and gets
+# BrokenPipeError instead); any other failure (a full disk: `cfddem reference > /full/ref.md`)
+# says so in one line on stderr, status 1. The commands write stdout last, so the files they wrote
+# are complete. What is still buffered then goes to os.devnull, so that Python's own flush at exit
+# does not fail a second time (docs.python.org/3/library/signal.html#note-on-sigpipe).
+STDOUT_CLOSED = 141
+
+
+class StdoutError(Exception):
+    """Standard output could not be written: ``error`` is the OSError; ``note`` is added to the
+    message (what was done all the same). Not an OSError, so that no handler takes it for a failing
+    output file."""
+
+    def __init__(self, error: OSError):
+        super().__init__(error)
+        self.error = error
+        self.note = ""
+
+
+class _CheckedStdout:
+    """``sys.stdout``, whose failures raise :class:`StdoutError` (``None``: stdout was closed when
+    Python started, ``cfddem cases >&-``)."""
+
+    def __init__(self, stream):
+        self.stream = stream
+
+    def __getattr__(self, name):
+        return getattr(self.stream, name)
+
+    def _do(self, name, *args):
+        if self.stream is None:
+            if name == "flush":
+                return None
+            raise StdoutError(OSError(errno.EBADF, os.strerror(errno.EBADF)))
+        try:
+            return getattr(self.stream, name)(*args)
+        except OSError as err:
+            raise StdoutError(err) from err
+
+    def write(self, text):
+        return self._do("write", text)
+
+    def writelines(self, lines):
+        return self._do("writelines", lines)
+
+    def flush(self):
+        return self._do("flush")
+
+
+def _settle(stream) -> None:
+    """Flush ``stream``; where that fails, point its file descriptor at os.devnull, for what is
+    still buffered (a stream without a descriptor, a test's, is left as it is)."""
+    try:
+        stream.flush()
+        return
+    except (OSError, ValueError, AttributeError):
+        pass
+    try:
+        fd = stream.fileno()
+    except (OSError, ValueError, AttributeError):
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+    finally:
+        os.close(devnull)
+
+
+def checked_stdout(prog: str, body) -> int:
+    """``body()``'s exit status, with standard output that cannot be written handled as above
+    STDOUT_CLOSED says; ``prog`` names the command in the message."""
+    stdout = sys.stdout
+    sys.stdout = _CheckedStdout(stdout)
+    try:
+        try:
+            code = body()
+        except SystemExit:  # argparse's, after --help
+            sys.stdout.flush()
+            raise
+        sys.stdout.flush()  # what is still buffered goes now, while a failure can be told
+        return code
+    except (StdoutError, BrokenPipeError) as err:  # BrokenPipeError: past the check (stdout.buffer, stderr)
+        sys.stdout = stdout
+        return stdout_failed(prog, *((err.error, err.note) if isinstance(err, StdoutError) else (err,)))
+    finally:
+        sys.stdout = stdout
+
+
+def stdout_failed(prog: str, error: OSError, note: str = "") -> int:
+    """The exit status once writing standard output failed with ``error``, which is said on stderr
+    (``note`` added) unless the reader left; what is still buffered will go to os.devnull."""
+    if not isinstance(error, BrokenPipeError):
+        try:
+            print(f"{prog}: error: cannot write to standard output: {error.strerror or error}{note}",
+                  file=sys.stderr)
+        except OSError:
+            pass
+    for stream in (sys.stdout, sys.stderr):
+        _settle(stream)
+    return STDOUT_CLOSED if isinstance(error, BrokenPipeError) else 1
+
+
 def main(argv=None) -> int:
+    """The ``cfddem`` command's exit status (standard output that cannot be written: see STDOUT_CLOSED)."""
+    return checked_stdout("cfddem", lambda: _command(argv))
+
+
+def _command(argv) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     if args.command is None:
@@ -767,11 +966,17 @@ def main(argv=None) -> int:
     handler = {"cases": cmd_cases, "show": cmd_show, "run": cmd_run, "sweep": cmd_sweep, "info": cmd_info, "plot": cmd_plot,
                "reference": cmd_reference, "validate": cmd_validate, "bench": cmd_bench,
                "dem-serve": cmd_dem_serve}[args.command]
-    if args.command in CACHED_COMMANDS:
-        compilation_cache.enable()
     try:
         with interrupts.as_interrupt():
-            return handler(args)
+            if args.command in CACHED_COMMANDS:
+                compilation_cache.enable()
+            code = handler(args)
+            sys.stdout.flush()  # a failure shows here, while the command is known
+            return code
+    except StdoutError as err:
+        if args.command == "run":  # which writes stdout once its output file is complete
+            err.note = "; the run finished and its .h5 file is complete"
+        raise
     except KeyboardInterrupt as err:  # while starting up (imports, compiling) or anywhere not handled nearer
         print(f"cfddem: {interrupts.describe(err)}", file=sys.stderr)
         return interrupts.status(err)

@@ -32,6 +32,17 @@ runs that start on one free name the second writes beside it. A restart
 (``append=True``) grows a copy of the file it continues and puts it in place
 when it closes, complete or interrupted; a write that fails (a full disk) leaves
 the file as it was.
+
+The sidecar is part of the output: an existing ``RUN.xdmf`` needs ``force`` like
+``RUN.h5``, and an output named ``*.xdmf`` (its own sidecar) is refused. ``force``
+replaces regular files and symbolic links (the link, not the file it names);
+a folder, device, pipe or socket (``/dev/null``) is never replaced. A writer
+that fails while creating its file (a full disk) removes what it created, and
+only that (:meth:`Writer.discard` too, for a run that stops before its first
+frame). When the file a forced run or a restart found cannot be replaced at the
+end (``chattr +i``), it is left as it was and ``close`` raises
+:class:`OutputError` naming the partial file that keeps the frames (a restart
+that added none leaves nothing beside it).
 """
 
 from __future__ import annotations
@@ -53,7 +64,7 @@ from . import __version__
 from .config import from_dict
 from .fluid import face_to_cell
 from .paths import OutputError  # noqa: F401  (part of this module's interface)
-from .paths import check_output, write_text
+from .paths import check_result, check_sidecar, sidecar_path, write_text
 from .simulation import init
 
 FORMAT_VERSION = 1
@@ -103,24 +114,29 @@ class Writer:
         self.path = os.fspath(path)
         self.cfg = cfg
         self._periodic = cfg.domain.periodic
-        exists = os.path.exists(self.path)
+        exists = os.path.lexists(self.path)  # a link to nothing too: it is not replaced without force
         self.displaced = False  # another run wrote PATH while this one ran: this one's frames stay beside it
         self._failed = False  # a write failed: what this writer wrote may be incomplete
         self._appending = append
+        self._file = None
+        self._made = None  # (path, device, inode) of the file this writer created
+        self._wrote_sidecar = False  # whether this writer has written the sidecar of _write_path
         if append:
             # A restart grows a copy and puts it in place when it closes: a write that fails (a full
             # disk) then leaves the frames the file had, not a file HDF5 cannot read.
             _open(self.path, "r").close()  # the file's own errors first (version, not HDF5)
+            check_sidecar(self.path, force=True, option="--restart")  # a folder there: before computing
             self._found = _identity(self.path)
             self._write_path = f"{self.path}.{os.getpid()}-{next(_WRITERS)}.partial"
             try:
                 shutil.copyfile(self.path, self._write_path)
-            except OSError as err:
+                self._file = _open(self._write_path, "a")
+            except (OSError, OutputError) as err:
                 if os.path.exists(self._write_path):
                     os.remove(self._write_path)
+                why = err.strerror or err if isinstance(err, OSError) else err
                 raise OutputError(f"cannot continue {self.path}: copying it to grow the copy failed "
-                                  f"({err.strerror or err}); the file is as it was") from None
-            self._file = _open(self._write_path, "a")
+                                  f"({why}); the file is as it was") from None
             self._series = {name: self._file[name] for name in SERIES}
             self._time = self._file["time"]
             self.frames = self._found_frames = int(self._time.shape[0])
@@ -128,29 +144,77 @@ class Writer:
         if exists and not force:
             raise OutputError(f"output file {self.path} already exists; pass --force to replace it "
                               f"or --out to write elsewhere")
-        check_output(self.path, force=True, option="output.path")
+        # The sidecar too (it is part of the output), and never a device, pipe or socket.
+        check_result(self.path, force=force, option="output.path")
         self.frames = 0
         self._found = _identity(self.path)
+        self._write_path = self.path
+        try:
+            if self._found is None:
+                try:
+                    self._file = self._new_file(self.path)
+                except FileExistsError:  # another run created it since the check above
+                    if not force:
+                        raise OutputError(f"output file {self.path} was just created by another run; pass "
+                                          f"--force to replace it or --out to write elsewhere") from None
+            if self._file is None:
+                self._write_path = f"{self.path}.{os.getpid()}-{next(_WRITERS)}.partial"
+                self._file = self._new_file(self._write_path)
+            self._create(cfg, state)
+        except BaseException as err:
+            self._discard_files()  # no stub file that would block the next run
+            if isinstance(err, (OSError, RuntimeError)) and not isinstance(err, OutputError):
+                raise _write_error(err, self.path) from None  # one line (h5py's text spans lines)
+            raise
+
+    def _new_file(self, path: str) -> h5py.File:
+        """Create ``path`` exclusively (FileExistsError if it is there) and open it for HDF5, noting
+        it as this writer's own, which is all that :meth:`discard` removes."""
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        try:
+            st = os.fstat(fd)
+        finally:
+            os.close(fd)
+        self._made = (path, st.st_dev, st.st_ino)
         # The default (earliest) file format: no "open for write" flag that would make a killed
         # run's file unreadable without h5clear.
-        self._write_path, self._file = self.path, None
-        if self._found is None:
+        return h5py.File(path, "w")
+
+    def _discard_files(self) -> None:
+        """Close the file and remove what this writer created: its file (while it is the one it
+        created) and the sidecar it wrote; nothing else."""
+        if self._file is not None:
             try:
-                self._file = h5py.File(self.path, "x")
-            except FileExistsError:  # another run created it since the check above
-                if not force:
-                    raise OutputError(f"output file {self.path} was just created by another run; pass --force "
-                                      f"to replace it or --out to write elsewhere") from None
-        if self._file is None:
-            self._write_path = f"{self.path}.{os.getpid()}-{next(_WRITERS)}.partial"
-            self._file = h5py.File(self._write_path, "w")
-        try:
-            self._create(cfg, state)
-        except BaseException:
-            self._file.close()
+                self._file.close()
+            except (OSError, RuntimeError):
+                pass
             self._file = None
-            os.remove(self._write_path)  # no stub file that would block the next run
-            raise
+        if self._made is not None:
+            path, dev, ino = self._made
+            try:
+                st = os.lstat(path)
+                if (st.st_dev, st.st_ino) == (dev, ino):
+                    os.remove(path)
+            except OSError:
+                pass
+            self._made = None
+        if self._wrote_sidecar:
+            try:
+                os.remove(self._sidecar(self._write_path))
+            except OSError:
+                pass
+            self._wrote_sidecar = False
+
+    def discard(self) -> None:
+        """Close and remove what this writer created, for a run that stops before its first frame
+        is written (a full disk): no file without a frame is left to block the next run. A
+        restart's file is left as it was."""
+        if self._appending:
+            self._failed = True
+            self.close(complete=False)
+            return
+        self._discard_files()
+        self.frames = 0
 
     def _create(self, cfg, state) -> None:
         f = self._file
@@ -175,7 +239,7 @@ class Writer:
             self._append(state)
         except (OSError, RuntimeError) as err:  # h5py reports a failed write (a full disk) as RuntimeError
             self._failed = True
-            raise _write_error(err) from None
+            raise _write_error(err, self.path) from None
 
     def _append(self, state) -> None:
         values = _frame_values(state, self._periodic)
@@ -191,6 +255,7 @@ class Writer:
         self.frames = k + 1
         # The sidecar follows the file being written (PATH.partial.xdmf during a forced rerun).
         write_xdmf(self._file, self._sidecar(self._write_path), h5_name=os.path.basename(self._write_path))
+        self._wrote_sidecar = True
 
     def _sidecar(self, h5_path):
         return _xdmf_path(h5_path) if h5_path == self.path else h5_path + ".xdmf"
@@ -202,7 +267,10 @@ class Writer:
 
     def close(self, complete: bool = True) -> None:
         """Close the file; a forced run that is ``complete`` (and a restart, complete or not, whose
-        writes did not fail) puts its file in place of the one it found."""
+        writes did not fail) puts its file in place of the one it found. When that file cannot be
+        replaced (``chattr +i``, a read-only folder) it is left as it was and :class:`OutputError`
+        says so and where this run's frames are kept; a restart that added no frame leaves nothing
+        beside it."""
         if self._file is None:
             return
         try:
@@ -210,7 +278,8 @@ class Writer:
         except (OSError, RuntimeError):
             self._failed = True
         self._file = None
-        if self._appending and self._failed:  # the file it continues keeps the frames it had
+        if self._appending and (self._failed or self.frames == self._found_frames):
+            # the file it continues keeps the frames it had (all of them, when none was added)
             for leftover in (self._write_path, self._sidecar(self._write_path)):
                 if os.path.exists(leftover):
                     os.remove(leftover)
@@ -224,12 +293,26 @@ class Writer:
             self.displaced = True
             return
         partial_sidecar = self._sidecar(self._write_path)
-        os.replace(self._write_path, self.path)
+        try:
+            os.replace(self._write_path, self.path)
+        except OSError as err:
+            frames = (f"{self.frames} frames, {self.frames - self._found_frames} of them this restart's,"
+                      if self._appending else f"this run's {self.frames} frames")
+            raise OutputError(f"cannot put {self._write_path} in place of {self.path} ({err.strerror or err}): "
+                              f"{self.path} is as it was; {frames} are kept in {self._write_path} (ParaView: "
+                              f"{partial_sidecar})") from None
         self._write_path = self.path
-        with h5py.File(self.path, "r") as f:
-            write_xdmf(f, self._sidecar(self.path), h5_name=os.path.basename(self.path))
-        if os.path.exists(partial_sidecar):
-            os.remove(partial_sidecar)
+        side = self._sidecar(self.path)
+        try:
+            with h5py.File(self.path, "r") as f:
+                write_xdmf(f, side, h5_name=os.path.basename(self.path))
+        except (OSError, RuntimeError) as err:
+            why = _write_error(err).strerror
+            raise OutputError(f"{self.path} holds this run's {self.frames} frames, but its ParaView sidecar {side} "
+                              f"could not be written ({why})") from None
+        finally:
+            if os.path.exists(partial_sidecar):
+                os.remove(partial_sidecar)
 
     @property
     def written_path(self) -> str:
@@ -249,13 +332,15 @@ class Writer:
         self.close(complete=exc_type is None)
 
 
-def _write_error(err: BaseException) -> OSError:
-    """An OSError for a failed write: h5py's text carries the system's errno (28: a full disk)."""
+def _write_error(err: BaseException, path=None) -> OSError:
+    """An OSError for a failed write of ``path``, its text one line: h5py's text carries the
+    system's errno (28: a full disk) and spans lines."""
     if isinstance(err, OSError) and err.errno:
-        return err
+        return OSError(err.errno, os.strerror(err.errno), err.filename or path)
     text = str(err)
     code = errno.ENOSPC if "errno = 28" in text else errno.EIO
-    return OSError(code, os.strerror(code) if code == errno.ENOSPC else text.splitlines()[0])
+    return OSError(code, os.strerror(code) if code == errno.ENOSPC else (text.splitlines() or ["write failed"])[0],
+                   path)
 
 
 def _identity(path: str):
@@ -268,8 +353,7 @@ def _identity(path: str):
 
 
 def _xdmf_path(h5_path: str) -> str:
-    root, _ = os.path.splitext(h5_path)
-    return root + ".xdmf"
+    return sidecar_path(h5_path)
 
 
 def _open(path: str, mode: str = "r") -> h5py.File:
@@ -278,6 +362,10 @@ def _open(path: str, mode: str = "r") -> h5py.File:
     try:
         f = h5py.File(path, mode)
     except OSError as err:
+        if isinstance(err, BlockingIOError) or "unable to lock file" in str(err):
+            # HDF5 locks a file while it is written: a run is writing it (or was killed mid-write).
+            raise OutputError(f"{path} is being written by another process (HDF5 has it locked): wait until that "
+                              f"run ends, or set HDF5_USE_FILE_LOCKING=FALSE to read it as it is now") from None
         raise OutputError(f"{path} is not a readable HDF5 file ({err})") from None
     if "time" not in f or "format_version" not in f.attrs:
         f.close()
@@ -286,7 +374,25 @@ def _open(path: str, mode: str = "r") -> h5py.File:
         version = int(f.attrs["format_version"])
         f.close()
         raise OutputError(f"{path} has output format {version}; this cfddem reads format {FORMAT_VERSION}")
+    try:
+        _config_of(f, path)
+    except OutputError:
+        f.close()
+        raise
     return f
+
+
+def _config_of(f: h5py.File, path: str) -> dict:
+    """The file's ``config`` attribute as a dict; :class:`OutputError` naming the file if it is not one."""
+    if "config" not in f.attrs:
+        raise OutputError(f"{path}: has no config attribute; it is not a complete cfddem output file")
+    try:
+        cfg = json.loads(f.attrs["config"])
+    except (ValueError, TypeError) as err:
+        raise OutputError(f"{path}: its config attribute is not valid JSON ({err})") from None
+    if not isinstance(cfg, dict):
+        raise OutputError(f"{path}: its config attribute is JSON but not an object (the configuration's keys)")
+    return cfg
 
 
 def read(path: str) -> dict:
@@ -409,7 +515,7 @@ def _write_checkpoint(f: h5py.File, state) -> None:
 def read_config(path: str):
     """The configuration a result file was written with."""
     with _open(path) as f:
-        return from_dict(json.loads(f.attrs["config"]))
+        return from_dict(_config_of(f, path))
 
 
 def restore_state(path: str, cfg):

@@ -21,6 +21,7 @@ import os
 import numpy as np
 
 from .output import OutputError, read, read_frame, read_times
+from .paths import ANY, write_file
 
 COLORS = ("radius", "speed")
 BACKGROUNDS = ("eps", "speed")
@@ -40,6 +41,7 @@ def _load(path):
     data = read(os.fspath(path))
     if len(data["time"]) == 0:
         raise OutputError(f"{path} has no complete frames to plot")
+    _check_radii(path, data["radius"])
     cfg = json.loads(data["attrs"]["config"])
     data["size"] = tuple(float(s) for s in cfg["domain"]["size"])
     data["cells"] = tuple(int(n) for n in cfg["domain"]["cells"])
@@ -69,7 +71,25 @@ def check_time(path, time) -> None:
     times = read_times(path)
     if len(times) == 0:
         raise OutputError(f"{path} has no complete frames to plot")
+    import h5py
+
+    with h5py.File(path, "r") as f:  # read_times has checked that it is a result file
+        if "particles/radius" not in f:
+            raise OutputError(f"{path} lacks the dataset /particles/radius; it is not a complete cfddem output file")
+        radius = f["particles/radius"][:]
+    _check_radii(path, radius)
     _finite_frame(path, read_frame(path, _frame_index(times, time)))
+
+
+def _check_radii(path, radius) -> None:
+    """Refuse particle radii that are not finite numbers > 0 (a damaged or hand-edited file):
+    the circles could not be drawn."""
+    radius = np.asarray(radius, np.float64)
+    bad = np.flatnonzero(~(np.isfinite(radius) & (radius > 0)))
+    if bad.size:
+        raise OutputError(f"{path}: /particles/radius holds {bad.size} of {radius.size} radii that are not a "
+                          f"finite number > 0 (particle {bad[0]}: {float(radius[bad[0]]):g} m); the file cannot be "
+                          f"drawn")
 
 
 def _finite_frame(path, frame):
@@ -206,7 +226,7 @@ def _figure(data):
     return Figure(figsize=(w + 3.0, h + 1.2), dpi=DPI, layout="constrained")
 
 
-def side_view(path, time=None, color="radius", background="eps", out=None, ax=None):
+def side_view(path, time=None, color="radius", background="eps", out=None, ax=None, found=ANY):
     """Side view (x right, z up, seen along +y) of one frame of an output file.
 
     path: the HDF5 file written by ``cfddem run``.
@@ -217,9 +237,13 @@ def side_view(path, time=None, color="radius", background="eps", out=None, ax=No
     background: ``"eps"`` (voidage, -) or ``"speed"`` (fluid |u|, m/s),
         averaged over y.
     out: if given, the figure is saved there as a PNG (120 dpi) and the path
-        is returned; otherwise the matplotlib Figure is returned.
+        is returned; otherwise the matplotlib Figure is returned. It is
+        written whole (see save_png): a failed write leaves no file.
     ax: an existing matplotlib Axes to draw into (its figure is returned or
         saved); by default a new Figure is made.
+    found: out's cfddem_jax.paths.identity when the job began: a picture
+        written at out since is kept, this one goes beside it and that path
+        is returned (default: whatever is at out is replaced).
 
     Axes are in m with equal aspect. Raises ValueError for an unknown color
     or background, cfddem_jax.output.OutputError for an unusable file.
@@ -237,19 +261,20 @@ def side_view(path, time=None, color="radius", background="eps", out=None, ax=No
     _draw(ax, data, k, color, background)
     if out is None:
         return fig
-    out = os.fspath(out)
-    fig.savefig(out, dpi=DPI, format="png")
-    return out
+    return save_png(fig, out, dpi=DPI, found=found)
 
 
-def movie(path, out, color="radius", background="eps", fps=10):
+def movie(path, out, color="radius", background="eps", fps=10, found=ANY):
     """Every frame of an output file as a side-view movie (see side_view).
 
     out: ``.gif`` (written with pillow) or ``.mp4`` (needs ffmpeg on the PATH);
-        another suffix, or .mp4 without ffmpeg, raises ValueError.
+        another suffix, or .mp4 without ffmpeg, raises ValueError. The movie is
+        written under a temporary name beside out and renamed when complete: a
+        failed write or an interruption (KeyboardInterrupt) leaves no file.
     fps: frames per second of the movie (one file frame per movie frame).
+    found: as for side_view (default: whatever is at out is replaced).
     Colour scales are fixed over the whole movie (min..max over all frames).
-    Returns out.
+    Returns out (or, with found, the free name beside it the movie went to).
     """
     from matplotlib import animation
 
@@ -278,28 +303,45 @@ def movie(path, out, color="radius", background="eps", fps=10):
     ax = fig.add_subplot()
     image, particles = _draw(ax, data, 0, color, background, limits)
     diam = 2.0 * np.asarray(data["radius"], np.float64)
-    with writer.saving(fig, out, dpi=DPI):
-        for k in frames:
-            if k:
-                pos = np.asarray(data["particles/position"][k], np.float64)
-                order = np.argsort(-pos[:, 1], kind="stable")
-                image.set_data(_background(data, k, background).T)
-                particles.set_widths(diam[order])
-                particles.set_heights(diam[order])
-                particles.set_offsets(pos[order][:, [0, 2]])
-                particles.set_array(_particle_values(data, k, color)[order])
-                ax.set_title(_title(data, k))
-            writer.grab_frame()
-    return out
+
+    def write(tmp):
+        from matplotlib import rc_context
+
+        with rc_context({"savefig.bbox": None}):  # as writer.saving does: every frame one size
+            writer.setup(fig, tmp, dpi=DPI)
+            try:
+                for k in frames:
+                    if k:
+                        pos = np.asarray(data["particles/position"][k], np.float64)
+                        order = np.argsort(-pos[:, 1], kind="stable")
+                        image.set_data(_background(data, k, background).T)
+                        particles.set_widths(diam[order])
+                        particles.set_heights(diam[order])
+                        particles.set_offsets(pos[order][:, [0, 2]])
+                        particles.set_array(_particle_values(data, k, color)[order])
+                        ax.set_title(_title(data, k))
+                    writer.grab_frame()
+            except BaseException:
+                # Not writer.saving: its finish would encode the frames so far (pillow) as if complete.
+                # A pipe to ffmpeg is closed and waited for before its temporary file is removed.
+                if isinstance(writer, animation.MovieWriter):
+                    try:
+                        writer.finish()
+                    except Exception:
+                        pass
+                raise
+            writer.finish()
+
+    return write_file(out, write, found)
 
 
-def save_png(fig, path, dpi=110) -> str:
-    """Write ``fig`` to ``path`` as PNG atomically: an existing file is replaced only when complete."""
-    path = os.fspath(path)
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=dpi, format="png")
-    os.replace(tmp, path)
-    return path
+def save_png(fig, path, dpi=110, found=ANY) -> str:
+    """Write ``fig`` to ``path`` as PNG atomically: through a temporary file beside it, renamed
+    when complete, removed if writing fails (a full disk leaves no stub). ``found``: ``path``'s
+    :func:`cfddem_jax.paths.identity` when the job began, so that a picture another job wrote there
+    meanwhile is kept and this one goes beside it (:func:`cfddem_jax.paths.publish`); by default
+    whatever is there is replaced. Returns where the picture is."""
+    return write_file(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"), found)
 
 
 def _calibration_figure(result: dict, path, draw, xlabel: str, ylabel: str):

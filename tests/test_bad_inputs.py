@@ -433,3 +433,294 @@ def test_rollout_refuses_step_counts_it_cannot_honour(kwargs, words):
     state, params = cd.init(cfg)
     with pytest.raises(ValueError, match=words):
         cd.rollout(cd.make_step(cfg), state, params, **kwargs)
+
+
+def _disk_full_on_create(monkeypatch):
+    """h5py.File as it behaves on a full disk: the file is created, its first write fails (as on a
+    tmpfs filled with dd, message and all)."""
+    real = output.h5py.File
+
+    def File(name, mode="r", *args, **kwargs):
+        if mode in ("w", "x", "w-"):
+            flags = os.O_WRONLY | os.O_CREAT | (os.O_EXCL if mode in ("x", "w-") else os.O_TRUNC)
+            os.close(os.open(name, flags, 0o644))
+            raise OSError(28, f"Unable to synchronously create file (file write failed: time = Fri Dec 25 "
+                              f"02:19:25 2026\n, filename = '{name}', file descriptor = 3, errno = 28, error message "
+                              f"= 'No space left on device', buf = 0x55a95f502888, total write size = 96, bytes this "
+                              f"sub-write = 96, offset = 0)")
+        return real(name, mode, *args, **kwargs)
+
+    monkeypatch.setattr(output.h5py, "File", File)
+
+
+def test_a_full_disk_while_creating_the_output_leaves_no_file(tmp_path, capsys, monkeypatch):
+    kept = tmp_path / "kept.h5"
+    cfg = cd.with_updates(cd.cases.get("single-sphere"), {"output.path": str(kept)})
+    state = cd.init(cfg)[0]
+    with output.Writer(str(kept), cfg, state) as w:
+        w.append(state)
+    kept_bytes = kept.read_bytes()
+    _disk_full_on_create(monkeypatch)
+    out = tmp_path / "r.h5"
+    code, err = _cfddem(_short() + ["--out", str(out)], capsys)
+    assert code == 2 and one_line(err) and "No space left on device" in err and "errno" not in err, err
+    assert sorted(os.listdir(tmp_path)) == ["kept.h5", "kept.xdmf"]  # no stub that blocks the next run
+    # a forced run removes its own partial file and nothing else
+    code, err = _cfddem(_short() + ["--out", str(kept), "--force"], capsys)
+    assert code == 2 and one_line(err) and "No space left on device" in err, err
+    assert sorted(os.listdir(tmp_path)) == ["kept.h5", "kept.xdmf"] and kept.read_bytes() == kept_bytes
+    # a sweep's members
+    folder = tmp_path / "sw"
+    code, err = _cfddem(["sweep", "single-sphere", "--set", "time.t_end=0.02", "--quiet", "--out", str(folder)],
+                        capsys)
+    assert code == 2 and one_line(err) and "No space left on device" in err, err
+    assert os.listdir(folder) == []
+    monkeypatch.undo()
+    # A disk that fills with the first frame: the file that holds no frame is removed too, in a run
+    # and in a sweep (whose members written so far hold only their first frame: all are removed).
+    real, calls = output.Writer._append, []
+
+    def append(self, state):
+        calls.append(1)
+        if len(calls) in (1, 3):
+            raise RuntimeError("Can't flush cache (file write failed: errno = 28, error message = 'No space left "
+                               "on device')")
+        real(self, state)
+
+    monkeypatch.setattr(output.Writer, "_append", append)
+    code, err = _cfddem(_short() + ["--out", str(out)], capsys)
+    assert code == 2 and one_line(err) and "No space left on device" in err, err
+    assert sorted(os.listdir(tmp_path)) == ["kept.h5", "kept.xdmf", "sw"]
+    code, err = _cfddem(["sweep", "single-sphere", "--set", "drag.a=3.5,3.7", "--set", "time.t_end=0.02",
+                         "--quiet", "--out", str(folder)], capsys)
+    assert code == 2 and one_line(err) and "No space left on device" in err, err
+    assert os.listdir(folder) == []
+
+
+def test_a_restart_that_cannot_replace_its_file_says_so_in_one_line(tmp_path, capsys, monkeypatch):
+    # As with `chattr +i r.h5`: the grown copy cannot be put in place. Decided: the file is left as
+    # it was, and the copy, which holds the frames this restart added, is kept beside it and named.
+    out = tmp_path / "r.h5"
+    assert cli.main(_short("output.interval=0.01") + ["--out", str(out)]) == 0
+    capsys.readouterr()
+    before, before_bytes = output.read(str(out))["time"], out.read_bytes()
+    real = os.replace
+
+    def replace(src, dst, *args, **kwargs):
+        if os.fspath(dst) == str(out):
+            raise PermissionError(1, "Operation not permitted", os.fspath(dst))
+        return real(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", replace)
+    code, err = _cfddem(["run", "--restart", str(out), "--t-end", "0.04", "--quiet"], capsys)
+    assert code == 1 and one_line(err) and "Operation not permitted" in err and f"{out} is as it was" in err, err
+    assert out.read_bytes() == before_bytes and list(output.read(str(out))["time"]) == list(before)
+    partial = [f for f in os.listdir(tmp_path) if f.endswith(".partial")]
+    assert len(partial) == 1 and str(tmp_path / partial[0]) in err
+    assert len(output.read(str(tmp_path / partial[0]))["time"]) == len(before) + 2
+    assert sorted(os.listdir(tmp_path)) == sorted(["r.h5", "r.xdmf", partial[0], partial[0] + ".xdmf"])
+    # A restart that stops before it adds a frame (an interrupt) leaves nothing beside the file.
+    os.remove(tmp_path / partial[0])
+    os.remove(tmp_path / (partial[0] + ".xdmf"))
+    cfg = output.read_config(str(out))
+    state = output.restore_state(str(out), cfg)[0]
+    w = output.Writer(str(out), cfg, state, append=True)
+    w.close(complete=False)
+    assert sorted(os.listdir(tmp_path)) == ["r.h5", "r.xdmf"] and out.read_bytes() == before_bytes
+    # A forced run whose finished file cannot be put in place keeps it beside and says so.
+    code, err = _cfddem(_short() + ["--out", str(out), "--force"], capsys)
+    assert code == 1 and one_line(err) and "Operation not permitted" in err and f"{out} is as it was" in err, err
+    partial = [f for f in os.listdir(tmp_path) if f.endswith(".partial")]
+    assert len(partial) == 1 and str(tmp_path / partial[0]) in err and out.read_bytes() == before_bytes
+
+
+# ---------------------------------------------------------------------------
+# The calibration's result files and the validation report: written whole, never over another
+# job's, a full disk said in one line; the report's folder checked before any simulation.
+
+
+def _full_disk_under(monkeypatch, folder):
+    """PIL's save (every PNG and GIF) as on a full disk for files in ``folder``: it creates the
+    file, then its final flush fails."""
+    import errno
+
+    from PIL import Image
+
+    save = Image.Image.save
+
+    def full(self, fp, *args, **kwargs):
+        if not os.path.abspath(os.fspath(fp)).startswith(os.path.abspath(folder) + os.sep):
+            return save(self, fp, *args, **kwargs)
+        open(fp, "wb").close()
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Image.Image, "save", full)
+
+
+def test_fit_plot_on_a_full_disk_is_one_line_and_leaves_no_stub(tmp_path, capsys, monkeypatch):
+    data = _data(tmp_path, "voidage,settling_velocity\n0.7,0.03\n")
+    full = tmp_path / "full"
+    full.mkdir()
+    monkeypatch.setattr(cal, "fit", _stub_fit(2))
+    _full_disk_under(monkeypatch, full)
+    out = tmp_path / "fit.json"
+    code, err = _cal(["fit", "--data", data, *PROPS, "--out", str(out), "--plot", str(full / "fit.png"),
+                      "--quiet"], capsys)
+    assert code == 1 and one_line(err) and f"cannot write --plot {full / 'fit.png'} (No space left on device)" in err
+    assert f"the result is in {out}" in err and json.loads(out.read_text())["params"]["a"] == 3.5
+    assert os.listdir(full) == []  # no fit.png, no fit.png.tmp.png
+    monkeypatch.undo()  # room again: the same --plot is not refused by a stub
+    monkeypatch.setattr(cal, "fit", _stub_fit(2))
+    code, err = _cal(["fit", "--data", data, *PROPS, "--out", str(tmp_path / "again.json"),
+                      "--plot", str(full / "fit.png"), "--quiet"], capsys)
+    assert code == 0 and os.listdir(full) == ["fit.png"]
+
+
+def test_two_fits_at_once_keep_both_results(tmp_path, capsys, monkeypatch):
+    data = _data(tmp_path, "voidage,settling_velocity\n0.7,0.03\n")
+    out, png = tmp_path / "fit.json", tmp_path / "fit.png"
+    stub = _stub_fit(2)
+
+    def fit_while_another_finishes(prob, callback=None, **kw):
+        def callback_and_other_job(it, loss, values):
+            callback(it, loss, values)
+            if it == 1:  # the other fit, started on the same free names, finishes first
+                out.write_text('{"other": true}')
+                png.write_bytes(b"the other fit's picture")
+        return stub(prob, callback=callback_and_other_job, **kw)
+
+    monkeypatch.setattr(cal, "fit", fit_while_another_finishes)
+    code, err = _cal(["fit", "--data", data, *PROPS, "--out", str(out), "--plot", str(png), "--quiet"], capsys)
+    assert code == 0, err
+    assert json.loads(out.read_text()) == {"other": True} and png.read_bytes() == b"the other fit's picture"
+    assert json.loads((tmp_path / "fit-2.json").read_text())["params"]["a"] == 3.5
+    assert (tmp_path / "fit-2.png").read_bytes()[:4] == b"\x89PNG"
+    assert f"another job wrote {out} while this fit ran; left it as it is, this result is in " \
+           f"{tmp_path / 'fit-2.json'}" in err and f"this picture is in {tmp_path / 'fit-2.png'}" in err
+    assert f"wrote {tmp_path / 'fit-2.json'}" in err
+    assert sorted(os.listdir(tmp_path)) == ["data.csv", "fit-2.json", "fit-2.png", "fit.json", "fit.png"]
+    # Forced, it replaces the file it found when it began (no third name).
+    monkeypatch.setattr(cal, "fit", _stub_fit(2))
+    code, err = _cal(["fit", "--data", data, *PROPS, "--out", str(out), "--plot", str(png), "--quiet", "--force"],
+                     capsys)
+    assert code == 0 and json.loads(out.read_text())["params"]["a"] == 3.5 and png.read_bytes()[:4] == b"\x89PNG"
+    assert len(os.listdir(tmp_path)) == 5
+
+
+def test_an_interrupted_fit_keeps_another_jobs_result(tmp_path, capsys, monkeypatch):
+    data = _data(tmp_path, "voidage,settling_velocity\n0.7,0.03\n")
+    out = tmp_path / "fit.json"
+
+    def fit(prob, iterations=200, method="lbfgs", lr=0.05, callback=None, **kw):
+        callback(1, 0.5, {**prob.fixed, "a": 3.6})
+        out.write_text('{"other": true}')
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cal, "fit", fit)
+    code, err = _cal(["fit", "--data", data, *PROPS, "--out", str(out), "--quiet"], capsys)
+    assert code == 130 and one_line(err) and json.loads(out.read_text()) == {"other": True}
+    assert err.strip().endswith(f"they are in {tmp_path / 'fit-2.json'}"), err
+    assert json.loads((tmp_path / "fit-2.json").read_text())["interrupted"]
+
+
+def _no_simulations(monkeypatch):
+    from cfddem_jax.lab import validation
+
+    monkeypatch.setattr(validation, "run_all", lambda *a, **k: pytest.fail("the simulations started"))
+
+
+@pytest.mark.parametrize("problem", ["file", "read-only", "full", "under-a-file", "empty-only"])
+def test_validate_refuses_an_unusable_out_before_simulating(tmp_path, capsys, monkeypatch, problem):
+    import errno
+    import tempfile
+
+    _no_simulations(monkeypatch)
+    out = tmp_path / "report"
+    only = "single-sphere"
+    if problem == "file":
+        out.write_text("a file")
+        words = f"--out {out}: is a file, not a folder"
+    elif problem == "under-a-file":
+        (tmp_path / "f").write_text("a file")
+        out = tmp_path / "f" / "report"
+        words = f"--out {out}: {tmp_path / 'f'} is a file, not a folder"
+    elif problem == "read-only":
+        out.mkdir()
+        os.chmod(out, 0o555)
+        access = os.access  # root may write anywhere: report what the folder's mode says
+        monkeypatch.setattr(os, "access", lambda p, mode, **k: os.fspath(p) != str(out) and access(p, mode, **k))
+        words = f"--out {out}: the folder {out} cannot be written"
+    elif problem == "full":
+        out.mkdir()
+
+        class Full:
+            def __init__(self, *a, **k):
+                pass
+
+            def __enter__(self):
+                return self
+
+            def __exit__(self, *exc):
+                return False
+
+            def write(self, data):
+                raise OSError(errno.ENOSPC, "No space left on device")
+
+        monkeypatch.setattr(tempfile, "TemporaryFile", Full)
+        words = f"--out {out}: cannot write in {out} (the disk is full)"
+    else:
+        only = ""
+        words = "--only '': name at least one section"
+    code, err = _cfddem(["validate", "--quick", "--only", only, "--out", str(out)], capsys)
+    if out.is_dir():
+        os.chmod(out, 0o755)
+    assert code == 2 and one_line(err) and words in err, err
+    assert not out.is_dir() or os.listdir(out) == []
+
+
+def _sphere_section():
+    from cfddem_jax.lab.validation import VALIDATION, Row, Section
+
+    re = [1.0, 10.0, 100.0]
+    data = {"reynolds": re, "analytic": [0.01, 0.05, 0.2], "simulated": [0.0101, 0.0505, 0.201],
+            "standard": [0.0102, 0.051, 0.199], "schiller_naumann": [0.0099, 0.049, 0.198]}
+    row = Row("v_t", 0.0101, 0.01, "rel <= 0.03", True, 0.01, kind=VALIDATION)
+    return Section("single-sphere", "Single sphere", [row], data)
+
+
+@pytest.mark.parametrize("failing", ["figure", "results.json", "figure in a new folder"])
+def test_validate_that_cannot_write_its_report_keeps_it_and_leaves_no_stub(tmp_path, capsys, monkeypatch, failing):
+    import errno
+    import shutil
+
+    from cfddem_jax.lab import report, validation
+
+    out = tmp_path / "report"
+    if failing != "figure in a new folder":
+        (out / "old").mkdir(parents=True)
+    monkeypatch.setattr(validation, "run_all", lambda *a, **k: [_sphere_section()])
+    if failing.startswith("figure"):
+        _full_disk_under(monkeypatch, out)  # the disk fills while the simulations run
+    else:
+        atomic = report._atomic_text
+
+        def full(path, text):
+            if path.startswith(str(out)) and path.endswith("results.json"):
+                open(path + ".tmp", "w").close()
+                raise OSError(errno.ENOSPC, "No space left on device")
+            atomic(path, text)
+
+        monkeypatch.setattr(report, "_atomic_text", full)
+    code, err = _cfddem(["validate", "--quick", "--only", "single-sphere", "--out", str(out)], capsys)
+    assert code == 1 and one_line(err), err
+    assert f"--out {out}: cannot write the report there (No space left on device); nothing written there" in err
+    # No single_sphere.png(.tmp.png), no report.md, no staging folder, no empty folder this command made.
+    assert os.listdir(out) == ["old"] if out.exists() else failing == "figure in a new folder"
+    kept = err.strip().rsplit(" ", 1)[1]
+    assert sorted(os.listdir(kept)) == ["report.md", "results.json", "single_sphere.png"]
+    shutil.rmtree(kept)
+    monkeypatch.undo()  # room again: the report is written, and only when complete
+    monkeypatch.setattr(validation, "run_all", lambda *a, **k: [_sphere_section()])
+    code, err = _cfddem(["validate", "--quick", "--only", "single-sphere", "--out", str(out)], capsys)
+    assert code == 0, err
+    assert set(os.listdir(out)) - {"old"} == {"report.md", "results.json", "single_sphere.png"}

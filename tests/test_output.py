@@ -171,3 +171,184 @@ def test_a_run_that_finds_its_free_name_taken_writes_beside_it(tmp_path):
     assert b.displaced and os.path.exists(b.written_path)
     a.close()
     assert output.read(path)["time"].shape[0] == 2
+
+
+# ---------------------------------------------------------------------------
+# the run's output paths: the HDF5 file and its sidecar, checked before any computing
+
+
+def _one_line(err):
+    lines = [line for line in err.strip().splitlines() if line.strip()]
+    return len(lines) == 1 and "Traceback" not in err
+
+
+def _no_computing(monkeypatch):
+    from cfddem_jax import simulation
+
+    monkeypatch.setattr(simulation, "init", lambda *a, **k: pytest.fail("computing started"))
+
+
+def _written_file(path, frames=1):
+    """A small result file written through Writer (no simulation)."""
+    cfg = cd.with_updates(cd.cases.get("single-sphere"), {"output.path": str(path)})
+    state = cd.init(cfg)[0]
+    with output.Writer(str(path), cfg, state) as w:
+        for _ in range(frames):
+            w.append(state)
+    return cfg, state
+
+
+SHORT_RUN = ["run", "single-sphere", "--t-end", "0.02", "--quiet"]
+
+
+def test_an_output_path_that_is_a_folder_is_refused_at_once(tmp_path, capsys, monkeypatch):
+    _no_computing(monkeypatch)
+    folder = tmp_path / "d"
+    folder.mkdir()
+    for force in ([], ["--force"]):
+        code, _, err = _run(SHORT_RUN + ["--out", str(folder)] + force, capsys)
+        assert code == 2 and _one_line(err) and f"--out {folder}: is a folder" in err, err
+        assert "already exists" not in err
+    assert os.listdir(folder) == []
+
+
+def test_an_xdmf_output_path_is_refused_naming_the_option(tmp_path, capsys, monkeypatch):
+    _no_computing(monkeypatch)
+    for name in ("r.xdmf", "R.XDMF"):
+        out = tmp_path / name
+        code, _, err = _run(SHORT_RUN + ["--out", str(out)], capsys)
+        assert code == 2 and _one_line(err) and f"--out {out}:" in err and "sidecar" in err, err
+        assert not out.exists()
+    cfg = cd.cases.get("single-sphere")
+    with pytest.raises(output.OutputError, match="sidecar"):  # refused before the state is looked at
+        output.Writer(str(tmp_path / "w.xdmf"), cfg, None)
+    assert os.listdir(tmp_path) == []
+
+
+def test_an_output_that_is_not_a_regular_file_is_never_replaced(tmp_path, capsys, monkeypatch):
+    import socket
+    import stat
+
+    _no_computing(monkeypatch)
+    nodes = {}
+    os.mkfifo(tmp_path / "pipe.h5")
+    nodes["pipe.h5"] = stat.S_ISFIFO
+    if os.geteuid() == 0:  # a device like /dev/null (only root may make one)
+        os.mknod(tmp_path / "null.h5", stat.S_IFCHR | 0o666, os.makedev(1, 3))
+        nodes["null.h5"] = stat.S_ISCHR
+    sock = None
+    if len(str(tmp_path / "sock.h5")) < 100:  # a socket's path is short
+        sock = socket.socket(socket.AF_UNIX)
+        sock.bind(str(tmp_path / "sock.h5"))
+        nodes["sock.h5"] = stat.S_ISSOCK
+    os.mkfifo(tmp_path / "side.xdmf")  # a sidecar that is a pipe
+    nodes["side.xdmf"] = stat.S_ISFIFO
+    try:
+        before = {name: os.lstat(tmp_path / name).st_ino for name in nodes}
+        for name in [n for n in nodes if n.endswith(".h5")] + ["side.h5"]:
+            code, _, err = _run(SHORT_RUN + ["--out", str(tmp_path / name), "--force"], capsys)
+            assert code == 2 and _one_line(err) and "not a regular file" in err and "even with --force" in err, err
+        for name, kind in nodes.items():
+            st = os.lstat(tmp_path / name)
+            assert kind(st.st_mode) and st.st_ino == before[name], name
+        assert sorted(os.listdir(tmp_path)) == sorted(nodes)
+    finally:
+        if sock is not None:
+            sock.close()
+
+
+def test_forced_output_on_a_symlink_replaces_the_link_not_its_target(tmp_path):
+    # Decided: a symbolic link is treated like a file: it needs --force, and the new file then takes
+    # the link's place; the file it named is left as it was.
+    target = tmp_path / "target.h5"
+    cfg, state = _written_file(target)
+    target_bytes = target.read_bytes()
+    link = tmp_path / "link.h5"
+    link.symlink_to(target)
+    with pytest.raises(output.OutputError, match="already exists"):
+        output.Writer(str(link), cfg, state)
+    with output.Writer(str(link), cfg, state, force=True) as w:
+        w.append(state)
+        w.append(state)
+    assert not link.is_symlink() and output.read(str(link))["time"].shape[0] == 2
+    assert target.read_bytes() == target_bytes
+    dangling = tmp_path / "dangling.h5"
+    dangling.symlink_to(tmp_path / "nowhere.h5")
+    with pytest.raises(output.OutputError, match="already exists"):
+        output.Writer(str(dangling), cfg, state)
+    assert dangling.is_symlink() and not (tmp_path / "nowhere.h5").exists()
+
+
+def test_the_sidecar_is_part_of_the_output(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "r.xdmf").write_text("mine")
+    code, _, err = _run(SHORT_RUN + ["--out", "r.h5"], capsys)
+    assert code == 2 and _one_line(err) and "r.xdmf" in err and "already exists" in err and "--force" in err, err
+    assert (tmp_path / "r.xdmf").read_text() == "mine" and not (tmp_path / "r.h5").exists()
+    # Without --out the next free name is one whose .h5 and .xdmf are both free.
+    (tmp_path / "cfddem-out.xdmf").write_text("mine")
+    (tmp_path / "cfddem-out-2.xdmf").write_text("mine")
+    code, out, err = _run(["run", "single-sphere", "--t-end", "0.02"], capsys)
+    assert code == 0, err
+    assert "cfddem-out.xdmf exists (kept); writing cfddem-out-3.h5" in err
+    assert "to cfddem-out-3.h5" in out and output.read("cfddem-out-3.h5")["time"].shape[0] == 2
+    assert not os.path.exists("cfddem-out.h5") and not os.path.exists("cfddem-out-2.h5")
+    assert (tmp_path / "cfddem-out.xdmf").read_text() == (tmp_path / "cfddem-out-2.xdmf").read_text() == "mine"
+    # A sidecar that is a folder is refused before computing, even with --force.
+    (tmp_path / "q.xdmf").mkdir()
+    _no_computing(monkeypatch)
+    for force in ([], ["--force"]):
+        code, _, err = _run(SHORT_RUN + ["--out", "q.h5"] + force, capsys)
+        assert code == 2 and _one_line(err) and "q.xdmf" in err and "is a folder" in err and ".tmp" not in err, err
+    assert not os.path.exists("q.h5") and os.listdir("q.xdmf") == []
+    # and a Writer used directly refuses a taken sidecar the same way
+    cfg = cd.cases.get("single-sphere")
+    with pytest.raises(output.OutputError, match="r.xdmf"):
+        output.Writer("r.h5", cfg, None)
+    assert not os.path.exists("r.h5")
+
+
+def test_info_on_a_file_being_written_says_so(tmp_path, capsys, monkeypatch):
+    import subprocess
+    import sys
+
+    monkeypatch.delenv("HDF5_USE_FILE_LOCKING", raising=False)
+    path = tmp_path / "w.h5"
+    _written_file(path)
+    # Another process holds it open for writing, as a run does.
+    writer = subprocess.Popen([sys.executable, "-c", "import sys, h5py\nf = h5py.File(sys.argv[1], 'a')\n"
+                               "print('open', flush=True)\nsys.stdin.read()\n", str(path)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                              env={k: v for k, v in os.environ.items() if k != "HDF5_USE_FILE_LOCKING"})
+    try:
+        assert writer.stdout.readline().strip() == "open"
+        code, _, err = _run(["info", str(path)], capsys)
+    finally:
+        writer.stdin.close()
+        writer.wait(timeout=60)
+    assert code == 2 and _one_line(err) and "being written by another process" in err, err
+    assert "HDF5_USE_FILE_LOCKING=FALSE" in err and "errno" not in err and str(path) in err
+    code, out, _ = _run(["info", str(path)], capsys)  # once it is closed
+    assert code == 0 and "frames: 1" in out
+
+
+def test_a_config_attribute_that_is_not_json_is_named(tmp_path, capsys):
+    path = tmp_path / "bad.h5"
+    _written_file(path, frames=2)
+    with h5py.File(path, "a") as f:
+        f.attrs["config"] = "{not json"
+    png = tmp_path / "bad.png"
+    for args in (["info", str(path)], ["run", "--restart", str(path), "--t-end", "1", "--quiet"],
+                 ["plot", str(path), "--out", str(png)], ["plot", str(path), "--movie", str(tmp_path / "m.gif")]):
+        code, _, err = _run(args, capsys)
+        assert code == 2 and _one_line(err), (args, err)
+        assert err.startswith(f"cfddem: error: {path}: its config attribute is not valid JSON ("), (args, err)
+    with pytest.raises(output.OutputError, match="not valid JSON"):
+        output.read_config(str(path))
+    assert sorted(os.listdir(tmp_path)) == ["bad.h5", "bad.xdmf"]
+    # JSON that is not a configuration object: one line too
+    for text in ("[1, 2]", "{}"):
+        with h5py.File(path, "a") as f:
+            f.attrs["config"] = text
+        code, _, err = _run(["info", str(path)], capsys)
+        assert code == 2 and _one_line(err) and str(path) in err and "config" in err, (text, err)

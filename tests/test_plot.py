@@ -1,8 +1,12 @@
 """cfddem_jax.plot: side-view PNGs and movies of a real (short) result file."""
 
 import json
+import os
+import shutil
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -180,3 +184,123 @@ def test_spheres_of_several_radii_get_a_radius_colour_bar(tmp_path):
     (particles,) = ax.collections
     np.testing.assert_allclose(np.sort(particles.get_array()), np.sort(1e3 * output.read(str(path))["radius"]))
     assert {a.get_ylabel() for a in fig.axes if a is not ax} == {"particle radius (mm)", "voidage eps (-), mean over y"}
+
+
+# ---------------------------------------------------------------------------
+# Pictures and movies are written whole: a full disk, an interruption or another job's picture
+# leaves no stub, no partial file and no lost picture; the input is never drawn over.
+
+
+def _full_disk(monkeypatch):
+    """PIL's save as on a full disk: it creates the file, then its final flush fails."""
+    import errno
+
+    from PIL import Image
+
+    def save(self, fp, *args, **kwargs):
+        open(fp, "wb").close()
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Image.Image, "save", save)
+
+
+def _one_line(err):
+    lines = [line for line in err.strip().splitlines() if line.strip()]
+    return len(lines) == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize("option,name", [("--out", "p.png"), ("--movie", "m.gif")])
+def test_full_disk_leaves_no_stub_and_says_so_in_one_line(result, tmp_path, monkeypatch, capsys, option, name):
+    path, _ = result
+    out = tmp_path / name
+    _full_disk(monkeypatch)
+    code = cli.main(["plot", str(path), option, str(out)])
+    err = capsys.readouterr().err
+    assert code == 1 and _one_line(err) and f"{option} {out}" in err and "No space left on device" in err, err
+    assert "nothing written" in err and os.listdir(tmp_path) == []
+    monkeypatch.undo()  # the disk has room again: the same command is not refused by a stub
+    assert cli.main(["plot", str(path), option, str(out)]) == 0
+    assert os.listdir(tmp_path) == [name] and out.stat().st_size > 0
+
+
+@pytest.mark.parametrize("signum,status,words", [(signal.SIGINT, 130, "interrupted"),
+                                                 (signal.SIGTERM, 143, "stopped by SIGTERM")])
+def test_an_interrupted_movie_leaves_no_file(result, tmp_path, monkeypatch, capsys, signum, status, words):
+    from matplotlib import animation
+
+    path, data = result
+    out = tmp_path / "mv.gif"
+    grab = animation.PillowWriter.grab_frame
+    grabbed = []
+
+    def grab_then_signal(self, **kwargs):
+        grab(self, **kwargs)
+        grabbed.append(1)
+        if len(grabbed) == 2:
+            os.kill(os.getpid(), signum)
+            time.sleep(1.0)
+
+    monkeypatch.setattr(animation.PillowWriter, "grab_frame", grab_then_signal)
+    code = cli.main(["plot", str(path), "--movie", str(out)])
+    err = capsys.readouterr().err
+    assert len(grabbed) == 2 and code == status and _one_line(err) and f"{words}; nothing written to {out}" in err
+    assert os.listdir(tmp_path) == []
+    monkeypatch.undo()  # the rerun is not refused
+    assert cli.main(["plot", str(path), "--movie", str(out)]) == 0
+    from PIL import Image
+
+    with Image.open(out) as gif:
+        assert gif.n_frames == len(data["time"])
+
+
+def test_plot_refuses_to_draw_over_its_input(result, tmp_path, monkeypatch, capsys):
+    path, _ = result
+    g = tmp_path / "g.h5"
+    shutil.copyfile(path, g)
+    os.link(g, tmp_path / "hard.h5")
+    os.symlink(g, tmp_path / "soft.png")
+    before = g.read_bytes()
+    monkeypatch.chdir(tmp_path)
+    for args in (["--out", "g.h5", "--force"], ["--out", str(g), "--force"], ["--out", "./g.h5"],
+                 ["--out", "hard.h5", "--force"], ["--out", "soft.png", "--force"], ["--movie", "g.h5", "--force"]):
+        code = cli.main(["plot", "g.h5", *args])
+        err = capsys.readouterr().err
+        assert code == 2 and _one_line(err) and f"{args[1]}: is the input file g.h5" in err, (args, err)
+    assert g.read_bytes() == before and sorted(os.listdir(tmp_path)) == ["g.h5", "hard.h5", "soft.png"]
+    assert output.read(str(g))["time"].size == 3
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), 0.0, -1e-3])
+def test_a_radius_that_cannot_be_drawn_is_named(result, tmp_path, capsys, value):
+    import h5py
+
+    path, _ = result
+    bad = tmp_path / "bad.h5"
+    shutil.copyfile(path, bad)
+    with h5py.File(bad, "a") as f:
+        f["particles/radius"][0] = value
+    words = f"{bad}: /particles/radius holds 1 of 1 radii that are not a finite number > 0 (particle 0: {value:g} m)"
+    for args in (["--out", str(tmp_path / "b.png")], ["--movie", str(tmp_path / "b.gif")]):
+        code = cli.main(["plot", str(bad), *args])
+        err = capsys.readouterr().err
+        assert code == 2 and _one_line(err) and words in err, err
+    with pytest.raises(output.OutputError, match="radius"):
+        plot.side_view(bad)
+    assert sorted(os.listdir(tmp_path)) == ["bad.h5"]
+
+
+def test_a_picture_another_job_wrote_meanwhile_is_kept(result, tmp_path):
+    from cfddem_jax import paths
+
+    path, _ = result
+    out = tmp_path / "p.png"
+    found = paths.identity(out)  # none yet, when this job begins
+    out.write_bytes(b"another job's picture")
+    written = plot.side_view(path, out=out, found=found)
+    assert written == str(tmp_path / "p-2.png") and out.read_bytes() == b"another job's picture"
+    with open(written, "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    found = paths.identity(out)  # found, replaced (--force): replaced as it was found
+    assert plot.movie(path, tmp_path / "m.gif", found=None) == str(tmp_path / "m.gif")
+    assert plot.side_view(path, out=out, found=found) == str(out) and out.read_bytes()[:4] == b"\x89PNG"
+    assert sorted(os.listdir(tmp_path)) == ["m.gif", "p-2.png", "p.png"]

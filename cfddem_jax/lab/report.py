@@ -6,6 +6,7 @@ import json
 import math
 import os
 import shutil
+import tempfile
 from typing import List
 
 import numpy as np
@@ -221,10 +222,12 @@ def _copied_figure(section: Section, out_dir: str) -> str:
 
 
 def _save(fig, plt, out_dir, name, tight=True) -> str:
-    if tight:
-        fig.tight_layout()
-    save_png(fig, os.path.join(out_dir, name))
-    plt.close(fig)
+    try:
+        if tight:
+            fig.tight_layout()
+        save_png(fig, os.path.join(out_dir, name))
+    finally:
+        plt.close(fig)  # also when the write fails: pyplot keeps no figure of a failed report
     return name
 
 
@@ -259,8 +262,24 @@ def _part_result(section: Section, kind: str) -> str:
 
 
 def write(sections: List[Section], out_dir: str, command: str, wall_s: float, quick: bool) -> str:
-    """Write report.md, the figures and results.json into ``out_dir``; returns the report's path."""
+    """Write report.md, the figures and results.json into ``out_dir``; returns the report's path.
+
+    All of them are written first into a temporary folder inside ``out_dir`` and moved in only when
+    every one is complete (the figures, then results.json, report.md last): a write that fails (a
+    full disk) raises OSError and leaves ``out_dir`` as it was, with no partial file."""
     os.makedirs(out_dir, exist_ok=True)
+    stage = tempfile.mkdtemp(prefix=".report-", suffix=".partial", dir=out_dir)
+    try:
+        _write(sections, stage, command, wall_s, quick)
+        last = {"results.json": 1, "report.md": 2}
+        for name in sorted(os.listdir(stage), key=lambda n: last.get(n, 0)):
+            os.replace(os.path.join(stage, name), os.path.join(out_dir, name))
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return os.path.join(out_dir, "report.md")
+
+
+def _write(sections: List[Section], out_dir: str, command: str, wall_s: float, quick: bool) -> str:
     counts = {kind: (sum(r.passed is True for s in sections for r in s.of_kind(kind)),
                      sum(r.passed is False for s in sections for r in s.of_kind(kind)))
               for kind in (VERIFICATION, VALIDATION)}
