@@ -155,7 +155,14 @@ PERIODIC = {f: "periodic" for f in ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_h
 def _periodic_suspension(kernel, law="di_felice", drag="explicit", formulation="A"):
     rng = np.random.default_rng(7)
     n = 24
-    pos = rng.uniform(0.0, 0.2, size=(n, 3))
+    pos = []  # random centres at least a diameter apart (periodic images too): the contacts come in flight
+    while len(pos) < n:
+        x = rng.uniform(0.0, 0.2, size=3)
+        d = np.asarray(pos).reshape(-1, 3) - x
+        d -= 0.2 * np.round(d / 0.2)
+        if not len(pos) or np.min(np.linalg.norm(d, axis=1)) >= 0.02:
+            pos.append(x)
+    pos = np.asarray(pos)
     vel = rng.uniform(-0.2, 0.2, size=(n, 3))
     cfg = Config(
         name="test",
