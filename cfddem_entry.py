@@ -17,8 +17,8 @@ import sys
 def loading(stopped: list):
     """Within the block Ctrl-C raises KeyboardInterrupt, as ever, and is remembered in ``stopped``
     even where a callback swallows it (whose "Exception ignored" report is then not printed). Left
-    alone where SIGINT is ignored (a background job) or handled by someone else. calibrate.cli's
-    ``_loading`` is the same, for cfddem-calibrate."""
+    alone where SIGINT is ignored (a background job) or handled by someone else. cfddem-calibrate's
+    main uses it too."""
     if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         yield
         return

@@ -7,12 +7,13 @@ on stderr and exit with status 2; existing output files are never replaced witho
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
 import signal
 import sys
+
+from cfddem_entry import loading  # the Ctrl-C-while-loading guard of both commands
 
 
 def _parser():
@@ -426,41 +427,12 @@ def cmd_fit(args) -> int:
                           plot_path, plot)
 
 
-@contextlib.contextmanager
-def _loading(stopped: list):
-    """Within the block (the import of cfddem_jax, and of JAX) Ctrl-C raises KeyboardInterrupt, as
-    ever, and is remembered in ``stopped`` even where a garbage-collection callback of JAX's
-    swallows it (whose "Exception ignored" report is then not printed). The same as
-    cfddem_entry.loading, the ``cfddem`` script's: neither imports the other."""
-    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
-        yield  # ignored (a background job), or handled by someone else
-        return
-
-    def handler(signum, frame):
-        stopped.append(signum)
-        raise KeyboardInterrupt
-
-    hook = sys.unraisablehook
-
-    def unraisable(info):
-        if not (stopped and isinstance(info.exc_value, KeyboardInterrupt)):
-            hook(info)
-
-    signal.signal(signal.SIGINT, handler)
-    sys.unraisablehook = unraisable
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        sys.unraisablehook = hook
-
-
 def main(argv=None) -> int:
     """``cfddem-calibrate``'s exit status; standard output that cannot be written ends it as it ends
     ``cfddem`` (cfddem_jax.cli.STDOUT_CLOSED: 141 for a reader that left, ``| true``, 1 otherwise)."""
     stopped = []
     try:
-        with _loading(stopped):
+        with loading(stopped):
             parser = _parser()  # which imports cfddem_jax, and JAX (the boxes' defaults in the help)
             from cfddem_jax import compilation_cache, interrupts
             from cfddem_jax.calibration import DataError

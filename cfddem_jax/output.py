@@ -64,7 +64,7 @@ from . import __version__
 from .config import from_dict
 from .fluid import face_to_cell
 from .paths import OutputError  # noqa: F401  (part of this module's interface)
-from .paths import check_result, check_sidecar, sidecar_path, write_text
+from .paths import check_result, check_sidecar, identity, sidecar_path, write_text
 from .simulation import init
 
 FORMAT_VERSION = 1
@@ -126,7 +126,7 @@ class Writer:
             # disk) then leaves the frames the file had, not a file HDF5 cannot read.
             _open(self.path, "r").close()  # the file's own errors first (version, not HDF5)
             check_sidecar(self.path, force=True, option="--restart")  # a folder there: before computing
-            self._found = _identity(self.path)
+            self._found = identity(self.path)
             self._write_path = f"{self.path}.{os.getpid()}-{next(_WRITERS)}.partial"
             try:
                 shutil.copyfile(self.path, self._write_path)
@@ -147,7 +147,7 @@ class Writer:
         # The sidecar too (it is part of the output), and never a device, pipe or socket.
         check_result(self.path, force=force, option="output.path")
         self.frames = 0
-        self._found = _identity(self.path)
+        self._found = identity(self.path)
         self._write_path = self.path
         try:
             if self._found is None:
@@ -287,7 +287,7 @@ class Writer:
             return
         if not (complete or self._appending) or self._write_path == self.path:
             return  # an incomplete forced run leaves the old file alone
-        if _identity(self.path) != self._found:
+        if identity(self.path) != self._found:
             # Another run replaced or created PATH since this one began: replacing it now would
             # destroy that run's result, so this one's stays where it is.
             self.displaced = True
@@ -341,15 +341,6 @@ def _write_error(err: BaseException, path=None) -> OSError:
     code = errno.ENOSPC if "errno = 28" in text else errno.EIO
     return OSError(code, os.strerror(code) if code == errno.ENOSPC else (text.splitlines() or ["write failed"])[0],
                    path)
-
-
-def _identity(path: str):
-    """What tells one file at ``path`` from another written there later; None when there is none."""
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        return None
-    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
 
 
 def _xdmf_path(h5_path: str) -> str:
