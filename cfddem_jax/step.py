@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import Callable, Optional
 
 import jax
@@ -572,26 +571,58 @@ def chunk_fn(step, n_steps: int, checkpoint_steps: bool = False):
     return run
 
 
+def member_layout(n_members: int, n_devices: int):
+    """``(devices, padded)``: how many of ``n_devices`` an ensemble of ``n_members`` runs on, and the
+    member count it is padded to so that every one of those devices gets as many members.
+
+    Every device is used as long as there are members for it (5 members on 4 devices: 4 devices, 8
+    members of which 3 are copies whose results are dropped; the wall time is that of 2 members
+    in turn instead of 5 on one device).
+    """
+    devices = max(1, min(n_members, n_devices))
+    return devices, -(-n_members // devices) * devices
+
+
 def member_mesh(n_members: int):
-    """A one-axis ``Mesh`` ("members") over as many of ``jax.devices()`` (every process's) as divide
-    the number of members evenly."""
+    """A one-axis ``Mesh`` ("members") over the devices (every process's) an ensemble of
+    ``n_members`` runs on (``member_layout``)."""
     devices = jax.devices()
-    n_devices = math.gcd(n_members, len(devices))
+    n_devices, _ = member_layout(n_members, len(devices))
     return jax.sharding.Mesh(np.array(devices[:n_devices]), ("members",))
 
 
 def _put_members(tree):
-    """A batched pytree placed with its member axis split over ``member_mesh`` (one slice per device)."""
+    """A batched pytree placed on ``member_mesh``: its member axis split over the devices, or, for a
+    member count the devices do not divide, whole on each (the chunk pads it inside the program)."""
     leaves = jax.tree_util.tree_leaves(tree)
     if not leaves:
         return tree
-    sharding = jax.sharding.NamedSharding(member_mesh(leaves[0].shape[0]), jax.sharding.PartitionSpec("members"))
+    n_members = leaves[0].shape[0]
+    mesh = member_mesh(n_members)
+    split = n_members % mesh.devices.size == 0
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("members" if split else None))
 
     def put(x):
         x = np.asarray(_host(x))
         return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
 
     return jax.tree_util.tree_map(put, tree)
+
+
+def _padded(run, n_members: int, padded: int):
+    """``run`` over ``padded`` members for a batch of ``n_members``: the last member repeated to fill
+    the batch, the copies' results dropped."""
+    if padded == n_members:
+        return run
+
+    def pad(x):
+        return jnp.concatenate([x, jnp.repeat(x[-1:], padded - n_members, axis=0)], axis=0)
+
+    def padded_run(state, params):
+        out = run(jax.tree_util.tree_map(pad, state), jax.tree_util.tree_map(pad, params))
+        return jax.tree_util.tree_map(lambda x: x[:n_members], out)
+
+    return padded_run
 
 
 def over_members(fn):
@@ -612,14 +643,16 @@ _CHUNKS: dict = {}
 
 def _chunk(step, n_steps: int, n_members: int):
     """The jitted chunk (cached per step and length); for an ensemble, ``over_members`` inside
-    ``shard_map``: each device advances its own members."""
+    ``shard_map``: each device advances its own members (the batch padded to a multiple of the
+    devices, ``member_layout``)."""
     key = (_chunk_key(step), n_steps, n_members)
     if key not in _CHUNKS:
         run = chunk_fn(step, n_steps)
         if n_members:
             spec = jax.sharding.PartitionSpec("members")
-            run = jax.shard_map(over_members(run), mesh=member_mesh(n_members), in_specs=(spec, spec),
-                                out_specs=spec, check_vma=False)
+            mesh = member_mesh(n_members)
+            run = jax.shard_map(over_members(run), mesh=mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False)
+            run = _padded(run, n_members, member_layout(n_members, mesh.devices.size)[1])
         _CHUNKS[key] = jax.jit(run)
     return _CHUNKS[key]
 

@@ -1,4 +1,5 @@
-"""``cfddem sweep``: one batched ensemble equals separate runs, on 1 and on 4 (virtual) devices."""
+"""``cfddem sweep``: one batched ensemble equals separate runs, on 1 and on 4 (virtual) devices (five
+members: four devices need the batch padded to eight)."""
 
 import contextlib
 import io
@@ -12,7 +13,7 @@ import pytest
 
 from cfddem_jax import cli
 
-VALUES = ("0.005", "0.01", "0.0185", "0.03")
+VALUES = ("0.005", "0.01", "0.0185", "0.03", "0.045")
 SHORT = ["--t-end", "0.05"]
 
 
@@ -28,7 +29,7 @@ def _cli(args, devices=None, cwd=None):
 @pytest.fixture(scope="module")
 def separate(tmp_path_factory):
     """Each value as its own ``cfddem run`` (the reference), in this process: the viscosity is a
-    traced constant, so the four runs share one compilation."""
+    traced constant, so the runs share one compilation."""
     folder = tmp_path_factory.mktemp("runs")
     out = {}
     for value in VALUES:
@@ -60,6 +61,14 @@ def test_sweep_members_equal_separate_runs(tmp_path, separate, devices):
         with h5py.File(path) as f:
             assert f["time"].shape[0] == ref["frames"]
     assert json.loads((folder / "summary.json").read_text())["members"] == result["members"]
+
+
+@pytest.mark.parametrize("members, devices, used, padded", [
+    (5, 4, 4, 8), (4, 4, 4, 4), (3, 4, 3, 3), (7, 8, 7, 7), (9, 8, 8, 16), (1, 8, 1, 1), (16, 1, 1, 16)])
+def test_every_device_gets_members(members, devices, used, padded):
+    from cfddem_jax.step import member_layout
+
+    assert member_layout(members, devices) == (used, padded)
 
 
 def test_sweep_replicas_and_refusals(tmp_path, capsys):
