@@ -4,13 +4,16 @@ Runs ``cfddem bench dem`` (N = 20,000 column, the whole settle of ``--dem-steps`
 included) and ``cfddem bench goldschmidt`` alternating with LIGGGHTS (``peers/liggghts/run_settle.sh``)
 and DPMFoam (``peers/openfoam/run_goldschmidt.sh``)
 where those are installed: A B A B ..., ``--rounds`` times, each in its own process, so both
-see the same machine. Then ``bench fluid``, ``bench grad``, and the DEM cost per particle-step
+see the same machine. The DEM column runs at equal resources, once per count in ``--cores``: ours
+under ``taskset`` on that many cores, LIGGGHTS with as many MPI ranks under the same ``taskset``;
+the figure compared is each process's whole wall time (start-up, compilation, the run). Then ``bench fluid``, ``bench grad``, and the DEM cost per particle-step
 from 5,000 to 160,000 spheres (a PNG). Medians and ratios go to the Markdown report with the
 machine (CPU, cores, jax version), between the current figures (``performance_current.md``) and
 the notes (``performance_notes.md``), both written by hand; the raw figures to a JSON file beside it.
 
-    python benchmarks/compare.py [--peers benchmarks/peers] [--rounds 3] [--out docs/performance.md]
+    python benchmarks/compare.py [--peers benchmarks/peers] [--rounds 3] [--cores 1,2] [--out docs/performance.md]
         [--scaling 5000,10000,20000,40000,80000,160000] [--from-json docs/performance.json]
+    python benchmarks/compare.py --only dem [--cores 1,2] [--rounds 3]   # the equal-cores DEM table alone
 """
 
 import argparse
@@ -36,18 +39,43 @@ def run(cmd, cwd=None, env=None):
     return p.stdout, time.perf_counter() - t0
 
 
-def ours(kind, *args):
-    out, _ = run([sys.executable, "-m", "cfddem_jax.cli", "bench", kind, "--json", *args], cwd=ROOT)
-    return json.loads(out.strip().splitlines()[-1])
+def pinned(cores):
+    """The command prefix that keeps a process (and its threads and children) on ``cores`` cores."""
+    return ["taskset", "-c", f"0-{cores - 1}"] if cores else []
 
 
-def liggghts(peers, n, steps):
-    out, _ = run(["bash", os.path.join(peers, "liggghts", "run_settle.sh"), str(n), str(steps), "1"])
+def ours(kind, *args, cores=None):
+    out, wall = run([*pinned(cores), sys.executable, "-m", "cfddem_jax.cli", "bench", kind, "--json", *args], cwd=ROOT)
+    return dict(json.loads(out.strip().splitlines()[-1]), process_wall_s=wall)
+
+
+def liggghts(peers, n, steps, cores=1):
+    out, _ = run([*pinned(cores), "bash", os.path.join(peers, "liggghts", "run_settle.sh"), str(n), str(steps),
+                  str(cores)])
     m = re.search(r"(\d+) spheres, (\d+) steps, (\d+) ranks, ([0-9.]+) s, ([0-9.e+]+) particle-steps/s", out)
     windows = re.search(r"windows of (\d+) steps: (.*)", out)
-    return dict(particles=int(m.group(1)), steps=int(m.group(2)), wall_s=float(m.group(4)),
+    process = re.search(r"process wall ([0-9.]+) s", out)
+    return dict(particles=int(m.group(1)), steps=int(m.group(2)), ranks=int(m.group(3)), cores=cores,
+                wall_s=float(m.group(4)), process_wall_s=float(process.group(1)),
                 particle_steps_per_s=float(m.group(5)), window_steps=int(windows.group(1)),
                 window_rates=[float(x) for x in windows.group(2).split()])
+
+
+def equal_cores_table(ours_rows, peer_rows):
+    """Markdown rows: per core count, the whole runs' wall times (medians) and LIGGGHTS' time over ours."""
+    lines = ["| cores (ours) / MPI ranks (LIGGGHTS) | whole run, cfddem-jax | whole run, LIGGGHTS 3.8 | speed, ours / "
+             "LIGGGHTS | loop rates, particle-steps/s (ours, LIGGGHTS) | goal |", "| --- | --- | --- | --- | --- | --- |"]
+    for cores in sorted({r["cores"] for r in ours_rows if r.get("cores")}):
+        mine = [r for r in ours_rows if r.get("cores") == cores]
+        theirs = [r for r in peer_rows if r.get("cores") == cores]
+        if not theirs:
+            continue
+        a, b = median(mine, "process_wall_s"), median(theirs, "process_wall_s")
+        each = ", ".join(f"{q['process_wall_s'] / p['process_wall_s']:.2f}" for p, q in zip(mine, theirs))
+        lines.append(f"| {cores} | {a:.1f} s | {b:.1f} s | **{b / a:.2f}** (rounds: {each}) | "
+                     f"{median(mine, 'particle_steps_per_s'):.3g}, {median(theirs, 'particle_steps_per_s'):.3g} "
+                     f"| >= 1.5 |")
+    return lines
 
 
 def dpmfoam(peers, t_end):
@@ -97,6 +125,12 @@ def parse(argv=None):
     ap.add_argument("--peers", default=os.environ.get("CFDDEM_PEERS") or os.path.join(HERE, "peers"),
                     help="the peers' scripts (default: $CFDDEM_PEERS, else benchmarks/peers beside this script)")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--cores", default="1,2", help="the DEM column's core counts, ours pinned and LIGGGHTS as many "
+                    "ranks (default 1,2)")
+    ap.add_argument("--only", choices=["dem"], default=None,
+                    help="dem: only the DEM column at equal cores; prints its table, writes --json (no report)")
+    ap.add_argument("--json", default=os.path.join(HERE, "dem_equal_cores.json"),
+                    help="where --only dem writes its figures (default benchmarks/dem_equal_cores.json)")
     ap.add_argument("--dem-n", type=int, default=20000)
     ap.add_argument("--dem-steps", type=int, default=20000,
                     help="DEM steps of each whole run (default 20000: the full settle, packing included)")
@@ -106,6 +140,13 @@ def parse(argv=None):
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "performance.md"))
     ap.add_argument("--from-json", default=None, help="re-write the report from a saved JSON (no runs)")
     args = ap.parse_args(argv)
+    text = args.cores
+    try:
+        args.cores = [int(c) for c in text.split(",")]
+    except ValueError:
+        ap.error(f"--cores {args.cores}: must be core counts separated by commas, e.g. 1,2")
+    if any(c < 1 or c > len(os.sched_getaffinity(0)) for c in args.cores):
+        ap.error(f"--cores {text}: each must be between 1 and the {len(os.sched_getaffinity(0))} cores here")
     if not args.from_json and not os.path.isfile(os.path.join(args.peers, "settle_data.py")):
         ap.error(f"--peers {args.peers}: not the peers' folder (it holds settle_data.py, liggghts/ and openfoam/; "
                  "give it or set CFDDEM_PEERS)")
@@ -129,20 +170,40 @@ def main(argv=None):
     data = settle_csv(peers, args.dem_n, work)
     rows = {"ours_dem": [], "liggghts": [], "ours_goldschmidt": [], "dpmfoam": []}
     for k in range(args.rounds):
-        print(f"round {k + 1}/{args.rounds}", file=sys.stderr, flush=True)
-        rows["ours_dem"].append(ours("dem", "--data", data, "--steps", str(args.dem_steps)))
-        if have_liggghts:
-            rows["liggghts"].append(liggghts(peers, args.dem_n, args.dem_steps))
+        for cores in args.cores:
+            print(f"round {k + 1}/{args.rounds}: DEM column on {cores} core(s)", file=sys.stderr, flush=True)
+            rows["ours_dem"].append(dict(ours("dem", "--data", data, "--steps", str(args.dem_steps), cores=cores),
+                                         cores=cores))
+            if have_liggghts:
+                rows["liggghts"].append(liggghts(peers, args.dem_n, args.dem_steps, cores))
+        if args.only == "dem":
+            continue
         rows["ours_goldschmidt"].append(ours("goldschmidt", "--t-end", str(args.t_end), "--repeats", "2"))
         if have_dpmfoam:
             rows["dpmfoam"].append(dpmfoam(peers, max(args.t_end, 0.004)))
+    if args.only == "dem":
+        shutil.rmtree(work, ignore_errors=True)
+        machine = {k: rows["ours_dem"][0].get(k) for k in ("cpu", "machine_cores", "jax", "device", "native_kernels")}
+        result = dict(rows={k: rows[k] for k in ("ours_dem", "liggghts")}, rounds=args.rounds, machine=machine,
+                      wall_s=time.time() - started, steps=args.dem_steps)
+        tmp = args.json + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(result, f, indent=1)
+        os.replace(tmp, args.json)
+        print(f"DEM column, {rows['ours_dem'][0]['particles']} spheres, {args.dem_steps} steps, whole runs "
+              f"(medians of {args.rounds} rounds): {machine['cpu']}, jax {machine['jax']}")
+        print("\n".join(equal_cores_table(rows["ours_dem"], rows["liggghts"]) if have_liggghts else
+                        ["LIGGGHTS not installed: no comparison"]))
+        print(args.json)
+        return
     print("fluid, grad, scaling", file=sys.stderr, flush=True)
     fluid = ours("fluid")
     grad = ours("grad")
     scaling = [ours("dem", "--data", settle_csv(peers, int(n), work), "--steps", str(args.scaling_steps),
                     "--repeats", "2") for n in args.scaling.split(",")]
     shutil.rmtree(work, ignore_errors=True)
-    machine = {k: rows["ours_dem"][0].get(k) for k in ("cpu", "cores", "jax", "device", "xla_flags", "native_kernels")}
+    machine = {k: rows["ours_dem"][0].get(k) for k in ("cpu", "machine_cores", "jax", "device", "xla_flags",
+                                                       "native_kernels")}
     results = dict(rows=rows, fluid=fluid, grad=grad, scaling=scaling, rounds=args.rounds, machine=machine,
                    wall_s=time.time() - started)
     base = os.path.splitext(args.out)[0]
@@ -169,10 +230,11 @@ def write_report(path, r, png, args):
     lines += [
         "## The last compare.py run", "",
         f"Measured by `python benchmarks/compare.py` in one session ({r['wall_s'] / 60:.0f} min): {m['cpu']}, "
-        f"{m['cores']} cores, jax {m['jax']}, device {m['device']}. Each figure is the median of "
+        f"{m.get('machine_cores', m.get('cores'))} cores, jax {m['jax']}, device {m['device']}. Each figure is the median of "
         f"{args.rounds} rounds run alternately with the peer (ours, peer, ours, peer, ...), each in its own process; "
         "compile time excluded (reported) except in the whole-run row, which is the run a user waits for. "
-        "The peers run with their defaults (LIGGGHTS 1 MPI rank; DPMFoam serial), "
+        "LIGGGHTS runs at as many MPI ranks as the cores ours is pinned to; DPMFoam serially against ours on "
+        "every core (the Goldschmidt case is not decomposed here), "
         "ours with XLA's default threading" + (f" and XLA_FLAGS `{m['xla_flags']}` (set by cfddem_jax/_xla.py)"
                                                 if m.get("xla_flags") else "") +
         (", with the compiled contact kernels (cfddem_jax/native.py)" if m.get("native_kernels")
@@ -180,30 +242,12 @@ def write_report(path, r, png, args):
         ". Ratios, not absolute times, are the comparable figures: the machine is shared and noisy.", "",
         "| problem | figure | cfddem-jax | peer | ours / peer | goal |", "| --- | --- | --- | --- | --- | --- |"]
     n = r["rows"]["ours_dem"][0]["particles"]
-    if r["rows"]["liggghts"]:
-        lig = median(r["rows"]["liggghts"], "particle_steps_per_s")
-        lines.append(f"| DEM column, N = {n} | particle-steps/s | {dem:.3g} | LIGGGHTS 3.8: {lig:.3g} | "
-                     f"{dem / lig:.3f} | >= 1 |")
-        if "total_s" in r["rows"]["ours_dem"][0]:
-            # The whole run as a user waits for it: ours with the first compilation, LIGGGHTS' loop time.
-            total = median(r["rows"]["ours_dem"], "total_s")
-            lig_s = n * r["rows"]["ours_dem"][0]["steps"] / lig
-            lines.append(f"| DEM column, whole run of {r['rows']['ours_dem'][0]['steps']} steps | wall s, compile "
-                         f"included | {total:.1f} | LIGGGHTS: {lig_s:.1f} | {lig_s / total:.2f} (speed) | >= 1.5 |")
-            if "window_rates" in r["rows"]["liggghts"][0]:
-                # Window by window, round by round (ours and LIGGGHTS' run of the same round).
-                ratios = window_ratios(r["rows"]["ours_dem"], r["rows"]["liggghts"])
-                worst = statistics.median(min(x) for x in ratios)
-                where = statistics.median(x.index(min(x)) + 1 for x in ratios)
-                lines.append(f"| DEM column, slowest window of {r['rows']['ours_dem'][0]['window_steps']} steps | "
-                             f"ours / LIGGGHTS in the same window | | | {worst:.2f} (window {where:.0f}) | >= 1 |")
-            else:
-                slowest = statistics.median(min(x["window_rates"]) for x in r["rows"]["ours_dem"])
-                lines.append(f"| DEM column, slowest window of {r['rows']['ours_dem'][0]['window_steps']} steps | "
-                             f"particle-steps/s | {slowest:.3g} | LIGGGHTS' whole-run rate: {lig:.3g} | "
-                             f"{slowest / lig:.2f} | >= 1 |")
+    if r["rows"]["liggghts"] and all("cores" in row for row in r["rows"]["ours_dem"]):
+        dem_table = equal_cores_table(r["rows"]["ours_dem"], r["rows"]["liggghts"])
     else:
-        lines.append(f"| DEM column, N = {n} | particle-steps/s | {dem:.3g} | LIGGGHTS not installed | | >= 1 |")
+        dem_table = ["LIGGGHTS not installed, or cores not recorded: no DEM comparison at equal cores."]
+    lines.append(f"| DEM column, N = {n}, all cores | particle-steps/s | {dem:.3g} | (at equal cores: the table "
+                 f"below) | | |")
     if r["rows"]["dpmfoam"]:
         dpm = median(r["rows"]["dpmfoam"], "wall_per_sim_second")
         lines.append(f"| Goldschmidt, {r['rows']['ours_goldschmidt'][0]['particles']} spheres | wall s per "
@@ -216,13 +260,18 @@ def write_report(path, r, png, args):
         f"| VANS step alone, 64^3 | cell-steps/s | {r['fluid']['cell_steps_per_s']:.3g} | | | |",
         f"| gradient, {r['grad']['substeps']} substeps, {r['grad']['particles']} spheres | value+grad / value | "
         f"{r['grad']['ratio']:.2f} ({r['grad']['value_and_grad_s']:.2f} s / {r['grad']['value_s']:.2f} s) | | | <= 4 |",
+        "", f"DEM column, N = {n}, the whole settle of {r['rows']['ours_dem'][0]['steps']} steps at equal resources "
+        "(each process's wall time: start-up, compilation and the run; ours pinned with `taskset`, LIGGGHTS "
+        "with as many MPI ranks under the same `taskset`):", "", *dem_table,
         "", "Every round:", ""]
     for key, rows in r["rows"].items():
         for row in rows:
             fig = row.get("particle_steps_per_s", row.get("wall_per_sim_second"))
             windows = (f"; per window (1e6): {', '.join(f'{x / 1e6:.2f}' for x in row['window_rates'])}"
                        if "window_rates" in row else "")
-            lines.append(f"- {key}: {fig:.4g}" + (f" (compile {row['compile_s']:.1f} s)" if "compile_s" in row else "")
+            lines.append(f"- {key}" + (f" on {row['cores']} core(s)" if "cores" in row else "") + f": {fig:.4g}"
+                         + (f", whole run {row['process_wall_s']:.1f} s" if "process_wall_s" in row else "")
+                         + (f" (compile {row['compile_s']:.1f} s)" if "compile_s" in row else "")
                          + windows)
     lines += ["", "### DEM scaling", "",
               f"The settling column from {r['scaling'][0]['particles']} to {r['scaling'][-1]['particles']} spheres, "

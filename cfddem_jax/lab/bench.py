@@ -52,7 +52,11 @@ def machine() -> dict:
     except (OSError, StopIteration):
         pass
     dev = jax.devices()[0]
-    return dict(cpu=cpu, cores=os.cpu_count(), jax=jax.__version__, device=f"{dev.platform}:{dev.device_kind}",
+    try:
+        cores = len(os.sched_getaffinity(0))  # the cores this process may use (taskset), not the machine's
+    except AttributeError:
+        cores = os.cpu_count()
+    return dict(cpu=cpu, cores=cores, machine_cores=os.cpu_count(), jax=jax.__version__, device=f"{dev.platform}:{dev.device_kind}",
                 xla_flags=os.environ.get("XLA_FLAGS", ""), native_kernels=native.enabled())
 
 

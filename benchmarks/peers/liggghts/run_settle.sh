@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # LIGGGHTS (Debian package liggghts) on the settling column of in.settle.
 # Usage: run_settle.sh [N=20000] [STEPS=2000] [RANKS=1] [WINDOW=2000]; prints particle-steps per
-# second over the run (the sum of the loop times) and in each window of WINDOW steps.
+# second over the run (the sum of the loop times), in each window of WINDOW steps, and the wall time
+# of the liggghts process (or of mpirun with its ranks).
 set -euo pipefail
 n=${1:-20000}
 steps=${2:-2000}
@@ -15,7 +16,10 @@ command -v liggghts >/dev/null || { echo "run_settle.sh: liggghts not found (apt
 python3 "$here/../settle_data.py" "$n" "$work/settle" >/dev/null
 cd "$work"
 if [ "$ranks" = 1 ]; then cmd=(liggghts); else cmd=(mpirun --allow-run-as-root -np "$ranks" liggghts); fi
+start=$(date +%s.%N)
 "${cmd[@]}" -in "$here/in.settle" -var data settle.data -var steps "$steps" -var window "$window" -log none >out.txt 2>&1
+wall=$(python3 -c "import sys; print(f'{float(sys.argv[2]) - float(sys.argv[1]):.2f}')" "$start" "$(date +%s.%N)")
+echo "process wall $wall s (start-up, reading the data and the loop)"
 python3 - "$(grep 'Loop time' out.txt)" <<'PY'
 import re, sys
 runs = re.findall(r"Loop time of ([0-9.e+-]+) on (\d+) procs for (\d+) steps with (\d+) atoms", sys.argv[1])
