@@ -38,7 +38,7 @@ def _parser():
                      help="override a config value, e.g. --set fluid.mu=0.01 (repeatable)")
     run.add_argument("--out", default=None, help="output file (default: output.path, cfddem-out.h5; without "
                      "--out a name that is taken becomes the next free one, cfddem-out-2.h5 ...)")
-    run.add_argument("--t-end", type=float, default=None, help="end time in seconds")
+    run.add_argument("--t-end", type=float, default=None, metavar="S", help="end time in seconds")
     run.add_argument("--restart", default=None, metavar="FILE.h5",
                      help="continue the run stored in FILE.h5 from its last frame (the file grows)")
     run.add_argument("--json", action="store_true", help="print the summary as JSON on the last stdout line")
@@ -75,7 +75,7 @@ def _parser():
                        help="R members per combination, with particles.seed = 0, 1, ..., R-1 (default 1)")
     sweep.add_argument("--out", default="cfddem-sweep", metavar="DIR",
                        help="folder for member-NNN.h5/.xdmf and summary.json (default: cfddem-sweep)")
-    sweep.add_argument("--t-end", type=float, default=None, help="end time in seconds")
+    sweep.add_argument("--t-end", type=float, default=None, metavar="S", help="end time in seconds")
     sweep.add_argument("--json", action="store_true", help="print the summaries as JSON on the last stdout line")
     sweep.add_argument("--force", action="store_true", help="replace earlier results in DIR")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -18,13 +18,16 @@ The JAX version in dem.py stays the definition of the laws, and runs instead:
   see ``contact_forces``);
 * when ``dt`` is traced.
 
-How it is built: on first use, with the system C++ compiler (``$CXX``, else ``c++``) against the
-XLA FFI headers that ship with jaxlib, into ``$CFDDEM_CACHE`` (default ``~/.cache/cfddem-jax``; if
-that cannot be written, a private folder under the temporary directory, used only if it is this
-user's alone) under a name keyed by the sources, the compiler, its flags and the jaxlib version,
-so it is built once per change of any of them (its time is in docs/user-guide.md). Nothing is
-built at install, so the package stays pure Python. If it fails there is one warning, and the
-JAX version runs. ``CFDDEM_NATIVE_THREADS`` caps the contact kernel's threads
+How it is built (``_kernel_recipe.py`` holds the sources, flags and names): at install, by
+``setup.py``, with the system C++ compiler against the XLA FFI headers of the build environment's
+jaxlib, into ``_native/`` under a name keyed by the sources, the flags and that jaxlib's version;
+``installed`` finds it when the running jaxlib and sources are the same. Otherwise (no compiler at
+install, another jaxlib, an edited source) on first use, with ``$CXX`` (else ``c++``) against the
+running jaxlib's headers, into ``$CFDDEM_CACHE`` (default ``~/.cache/cfddem-jax``; if that cannot
+be written, a private folder under the temporary directory, used only if it is this user's alone)
+under a name keyed by the same and the compiler, so it is built once per change of any of them
+(its time is in docs/user-guide.md). If that fails there is one warning, and the JAX version
+runs. ``CFDDEM_NATIVE_THREADS`` caps the contact kernel's threads
 (default: the cores this process may use; XLA's pool size caps it too).
 """
 
@@ -32,10 +35,9 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
 import os
-import shutil
 import subprocess
+import sys
 import tempfile
 import warnings
 from importlib import metadata
@@ -45,11 +47,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._kernel_recipe import FOLDER, LIBRARIES, command, compiler, installed_name, key
 from .paths import cache_root, writable_folder
 
-FOLDER = Path(__file__).with_name("_native")
-SOURCES = ("contact.cc", "neighbours.cc")  # and the header law.h
-FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-pthread")
 # (XLA target, symbol in the library) per kernel and precision
 TARGETS = {(kernel, np.dtype(dtype)): (f"cfddem_{kernel}_{bits}", f"Cfddem{symbol}F{bits[1:]}")
            for kernel, symbol in (("contact", "Contact"), ("contact_vjp", "ContactVjp"), ("update", "Update"))
@@ -89,9 +89,18 @@ def _build_folder() -> Path:
     return folder
 
 
-def build(sources=SOURCES, stem: str = "contact", ffi: bool = True) -> Path:
-    """Compile ``sources`` (the kernels by default) if they are not in the cache; returns the
-    shared library's path (``ffi``: against jaxlib's XLA FFI headers).
+def installed(stem: str = "contact"):
+    """The library ``stem`` compiled at install for this jaxlib and these sources (``setup.py``), or
+    None (not compiled then, or compiled for another jaxlib, or its sources edited since)."""
+    sources, ffi = LIBRARIES[stem]
+    name = installed_name(stem, key(sources, ffi, metadata.version("jaxlib")))
+    found = sorted(FOLDER.glob(f"{name}.*so")) + sorted(FOLDER.glob(f"{name}.so"))
+    return found[0] if found else None
+
+
+def build(stem: str = "contact") -> Path:
+    """The shared library ``stem`` of ``_kernel_recipe.LIBRARIES``: the one compiled at install if it
+    fits (``installed``), else one in the cache, compiled there first if need be.
 
     The cache is ``cache_root()``; where that cannot be written, the private folder of
     ``_build_folder``. A library already in ``cache_root()`` is used even if the folder is
@@ -99,26 +108,27 @@ def build(sources=SOURCES, stem: str = "contact", ffi: bool = True) -> Path:
     builds go to. Raises RuntimeError (with the compiler's message) when there is no compiler or
     it fails, or no folder can be used.
     """
-    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+    ready = installed(stem)
+    if ready is not None:
+        return ready
+    sources, ffi = LIBRARIES[stem]
+    cxx = compiler()
     if not cxx:
         raise RuntimeError("no C++ compiler found (set CXX)")
-    key = hashlib.sha256()
-    headers = [path for path in sorted(FOLDER.iterdir()) if path.suffix == ".h"] if ffi else []
-    for part in (*(path.read_bytes() for path in [*headers, *(FOLDER / source for source in sources)]),
-                 cxx.encode(), " ".join(FLAGS).encode(), metadata.version("jaxlib").encode()):
-        key.update(part)
-    name = f"{stem}-{key.hexdigest()[:16]}.so"
+    name = f"{stem}-{key(sources, ffi, metadata.version('jaxlib'), cxx)}.so"
     if (cache_root() / name).exists():
         return cache_root() / name
     folder = _build_folder()
     out = folder / name
     if out.exists():
         return out
+    if stem == "contact":  # the only long one: a first run would otherwise sit silent for its ~14 s
+        print(f"cfddem-jax: compiling the contact kernels for this machine (about 15 s, once; kept in {folder})",
+              file=sys.stderr, flush=True)
     # Compile beside the target and rename: concurrent processes never see half a file.
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
     os.close(fd)
-    include = [f"-I{jax.ffi.include_dir()}"] if ffi else []
-    cmd = [cxx, *FLAGS, *include, *(str(FOLDER / source) for source in sources), "-o", tmp]
+    cmd = command(cxx, sources, jax.ffi.include_dir() if ffi else None, tmp)
     try:
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         if res.returncode != 0:
@@ -153,7 +163,7 @@ def exit_note():
     ends from C (LIGGGHTS' exit on an input error) says so on stderr, with the last ERROR line of
     ``log_path``. None where it cannot be built (no compiler): the process then ends silently."""
     try:
-        lib = ctypes.cdll.LoadLibrary(str(build(("exit_note.cc",), stem="exit-note", ffi=False)))
+        lib = ctypes.cdll.LoadLibrary(str(build("exit-note")))
     except (OSError, RuntimeError, subprocess.SubprocessError):
         return None
     lib.cfddem_exit_note_arm.argtypes = [ctypes.c_char_p]

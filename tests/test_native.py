@@ -5,6 +5,7 @@ test_dem.py), their jax.vjp, finite differences, and an O(N^2) search of all pai
 give the same numbers (float64: round-off, 1e-12 of the largest value; float32: 1e-5).
 """
 
+import ctypes
 import dataclasses
 import os
 import shutil
@@ -19,7 +20,7 @@ import pytest
 from util import particles_only, require, run
 
 import cfddem_jax as cd
-from cfddem_jax import config, dem, native, simulation, step
+from cfddem_jax import _kernel_recipe, config, dem, native, simulation, step
 from cfddem_jax.step import chunk_fn
 
 HAVE_COMPILER = bool(os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++"))
@@ -363,6 +364,7 @@ _SCRIPT = """
 import warnings, jax, numpy as np
 import cfddem_jax as cd
 from cfddem_jax import dem, native
+native.installed = lambda stem="contact": None  # as where the install compiled nothing: it must build
 cfg = cd.with_updates(cd.cases.get("small-cloud"), {"particles.count": 40})
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
@@ -390,6 +392,7 @@ def test_kernels_are_built_under_the_temporary_directory_where_the_cache_cannot_
     # temporary directory. The compiler is a stand-in that copies the library already built (a
     # real build's command is what every other test here loads), so that no second build runs.
     built = native.build()
+    monkeypatch.setattr(native, "installed", lambda stem="contact": None)  # none from the install: it must build
     cxx = tmp_path / "cxx"
     cxx.write_text(f'#!/bin/sh\nwhile [ "$1" != "-o" ]; do shift; done\ncp "{built}" "$2"\n')
     cxx.chmod(0o755)
@@ -417,3 +420,47 @@ def test_thread_cap_must_be_a_whole_number(monkeypatch, value):
     monkeypatch.setenv("CFDDEM_NATIVE_THREADS", value)
     with pytest.raises(ValueError, match="CFDDEM_NATIVE_THREADS"):
         native.threads()
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _setup_build_ext(out, env=None):
+    """``setup.py build_ext`` (what pip's install runs) into ``out``: ``(status, stderr)``."""
+    res = subprocess.run([sys.executable, "setup.py", "-q", "build_ext", "-b", str(out)], cwd=ROOT, text=True,
+                         capture_output=True, env={**os.environ, **(env or {})}, timeout=600)
+    return res.returncode, res.stderr
+
+
+@needs_kernel
+def test_the_install_compiles_the_kernels_under_the_name_they_are_looked_for(tmp_path, monkeypatch):
+    # The install step compiles each library into _native/ under the name `installed` looks for, and
+    # a library found there is used without a compiler; an edited source no longer finds it.
+    status, err = _setup_build_ext(tmp_path)
+    assert status == 0, err[-3000:]
+    folder = tmp_path / "cfddem_jax" / "_native"
+    monkeypatch.setattr(native, "FOLDER", folder)
+    monkeypatch.setenv("CXX", "/bin/false")
+    monkeypatch.setenv("CFDDEM_CACHE", str(tmp_path / "empty-cache"))
+    for stem in ("contact", "exit-note"):
+        path = native.build(stem)
+        assert path.parent == folder and path.name.startswith(stem.replace("-", "_") + "_"), path
+        assert f"compiled {path.name}" in err
+    lib = ctypes.cdll.LoadLibrary(str(native.build("contact")))
+    assert all(hasattr(lib, symbol) for _, symbol in native.TARGETS.values())
+    assert not (tmp_path / "empty-cache").exists()  # nothing compiled at first use
+    # Sources edited since the install (an editable install's developer): the library is not theirs.
+    sources = tmp_path / "sources"
+    shutil.copytree(os.path.join(ROOT, "cfddem_jax", "_native"), sources, ignore=shutil.ignore_patterns("*.so"))
+    (sources / "law.h").write_text((sources / "law.h").read_text() + "\n// edited\n")
+    monkeypatch.setattr(_kernel_recipe, "FOLDER", sources)
+    assert native.installed("contact") is None and native.installed("exit-note") is not None
+
+
+def test_an_install_without_a_working_compiler_goes_on(tmp_path):
+    # A compiler that fails: the install step says so and succeeds, leaving no library behind (the
+    # kernels are then compiled at first use, or the JAX version runs: test_fallback_to_the_jax_version).
+    status, err = _setup_build_ext(tmp_path, {"CXX": "/bin/false"})
+    assert status == 0, err[-3000:]
+    assert "compiling contact failed; it is tried again at first use" in err
+    assert not list(tmp_path.rglob("*.so"))
