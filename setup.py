@@ -51,7 +51,7 @@ class BuildKernels(build_ext):
             return
         out.parent.mkdir(parents=True, exist_ok=True)
         cmd = recipe.command(cxx, sources, ext.include_dir if ffi else None, out)
-        _say(f"compiling {out.name} from {', '.join(sources)} (the contact kernels take about 15 s) ...")
+        _say(f"compiling {out.name} from {', '.join(sources)}" + (" (about 15 s)" if stem == "contact" else ""))
         t0 = time.perf_counter()
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:
