@@ -105,15 +105,14 @@ def check_result(path, force: bool = False, option: str = "--out") -> str:
 
 
 def write_text(path: str, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file beside it (no half-written file)."""
-    tmp = f"{path}.tmp"
-    try:
+    """Write ``text`` to ``path`` whole (:func:`write_file`: a temporary name of this process's own
+    beside it, renamed when complete, replacing whatever is there then)."""
+
+    def write(tmp):
         with open(tmp, "w") as f:
             f.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+
+    write_file(path, write)
 
 
 # ---------------------------------------------------------------------------

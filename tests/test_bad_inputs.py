@@ -164,7 +164,7 @@ def test_full_disk_keeps_the_frames_written(tmp_path, capsys, monkeypatch):
     code, err = _cfddem(_short("output.interval=0.004") + ["--out", str(out)], capsys)
     assert code == 1 and one_line(err) and "No space left on device" in err and "2 frames kept" in err
     assert len(output.read(str(out))["time"]) == 2
-    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp") or ".partial" in f]
 
 
 def test_interrupt_while_starting_is_one_line(tmp_path, capsys, monkeypatch):
