@@ -211,7 +211,7 @@ def _write_result(out: dict, path: str, found=None):
 
     text = json.dumps(out, indent=1)
     try:
-        return paths.write_file(path, lambda tmp: paths.write_text(tmp, text), found), None
+        return paths.write_text(path, text, found), None
     except OSError as err:
         error = err
     fallback = None

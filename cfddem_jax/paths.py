@@ -104,17 +104,6 @@ def check_result(path, force: bool = False, option: str = "--out") -> str:
     return path
 
 
-def write_text(path: str, text: str) -> None:
-    """Write ``text`` to ``path`` whole (:func:`write_file`: a temporary name of this process's own
-    beside it, renamed when complete, replacing whatever is there then)."""
-
-    def write(tmp):
-        with open(tmp, "w") as f:
-            f.write(text)
-
-    write_file(path, write)
-
-
 # ---------------------------------------------------------------------------
 # Files written whole: through a temporary name beside the target, renamed when complete, and
 # replacing only the file that was there when the job began (the rule output.Writer follows).
@@ -194,6 +183,17 @@ def write_file(path, write, found=ANY) -> str:
                 os.remove(tmp)
             except OSError:
                 pass
+
+
+def write_text(path, text: str, found=ANY) -> str:
+    """Write ``text`` to ``path`` whole (:func:`write_file`, with ``found`` as there: by default
+    whatever is at ``path`` then is replaced). Returns where the file is."""
+
+    def write(tmp):
+        with open(tmp, "w") as f:
+            f.write(text)
+
+    return write_file(path, write, found)
 
 
 def check_folder(path, option: str = "--out", probe: int = 1 << 16) -> str:

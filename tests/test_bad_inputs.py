@@ -103,7 +103,7 @@ def test_fit_that_cannot_write_its_result_keeps_it(tmp_path, capsys, monkeypatch
     out = tmp_path / "fit.json"
     monkeypatch.setattr(cal, "fit", _stub_fit(2))
 
-    def full_disk(path, text):
+    def full_disk(path, text, found=None):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(paths, "write_text", full_disk)
