@@ -127,7 +127,7 @@ class Writer:
             _open(self.path, "r").close()  # the file's own errors first (version, not HDF5)
             check_sidecar(self.path, force=True, option="--restart")  # a folder there: before computing
             self._found = identity(self.path)
-            self._write_path = f"{self.path}.{os.getpid()}-{next(_WRITERS)}.partial"
+            self._write_path = self._partial_path()
             try:
                 shutil.copyfile(self.path, self._write_path)
                 self._file = _open(self._write_path, "a")
@@ -158,7 +158,7 @@ class Writer:
                         raise OutputError(f"output file {self.path} was just created by another run; pass "
                                           f"--force to replace it or --out to write elsewhere") from None
             if self._file is None:
-                self._write_path = f"{self.path}.{os.getpid()}-{next(_WRITERS)}.partial"
+                self._write_path = self._partial_path()
                 self._file = self._new_file(self._write_path)
             self._create(cfg, state)
         except BaseException as err:
@@ -166,6 +166,10 @@ class Writer:
             if isinstance(err, (OSError, RuntimeError)) and not isinstance(err, OutputError):
                 raise _write_error(err, self.path) from None  # one line (h5py's text spans lines)
             raise
+
+    def _partial_path(self) -> str:
+        """``PATH.PID-N.partial``: where this writer grows its frames when PATH is not its own yet."""
+        return f"{self.path}.{os.getpid()}-{next(_WRITERS)}.partial"
 
     def _new_file(self, path: str) -> h5py.File:
         """Create ``path`` exclusively (FileExistsError if it is there) and open it for HDF5, noting
@@ -258,7 +262,7 @@ class Writer:
         self._wrote_sidecar = True
 
     def _sidecar(self, h5_path):
-        return _xdmf_path(h5_path) if h5_path == self.path else h5_path + ".xdmf"
+        return sidecar_path(h5_path) if h5_path == self.path else h5_path + ".xdmf"
 
     def update_config(self, cfg) -> None:
         """Record the configuration a restart continues with (its t_end may differ)."""
@@ -341,10 +345,6 @@ def _write_error(err: BaseException, path=None) -> OSError:
     code = errno.ENOSPC if "errno = 28" in text else errno.EIO
     return OSError(code, os.strerror(code) if code == errno.ENOSPC else (text.splitlines() or ["write failed"])[0],
                    path)
-
-
-def _xdmf_path(h5_path: str) -> str:
-    return sidecar_path(h5_path)
 
 
 def _open(path: str, mode: str = "r") -> h5py.File:
