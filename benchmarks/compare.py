@@ -27,6 +27,8 @@ import sys
 import tempfile
 import time
 
+from cfddem_jax.paths import write_text
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 
@@ -59,6 +61,12 @@ def liggghts(peers, n, steps, cores=1):
                 wall_s=float(m.group(4)), process_wall_s=float(process.group(1)),
                 particle_steps_per_s=float(m.group(5)), window_steps=int(windows.group(1)),
                 window_rates=[float(x) for x in windows.group(2).split()])
+
+
+def machine_of(rows):
+    """What the figures were measured on, from our first DEM row (``cfddem bench``'s machine facts)."""
+    return {k: rows["ours_dem"][0].get(k) for k in ("cpu", "machine_cores", "jax", "device", "xla_flags",
+                                                    "native_kernels")}
 
 
 def equal_cores_table(ours_rows, peer_rows):
@@ -172,8 +180,7 @@ def main(argv=None):
     for k in range(args.rounds):
         for cores in args.cores:
             print(f"round {k + 1}/{args.rounds}: DEM column on {cores} core(s)", file=sys.stderr, flush=True)
-            rows["ours_dem"].append(dict(ours("dem", "--data", data, "--steps", str(args.dem_steps), cores=cores),
-                                         cores=cores))
+            rows["ours_dem"].append(ours("dem", "--data", data, "--steps", str(args.dem_steps), cores=cores))
             if have_liggghts:
                 rows["liggghts"].append(liggghts(peers, args.dem_n, args.dem_steps, cores))
         if args.only == "dem":
@@ -183,13 +190,10 @@ def main(argv=None):
             rows["dpmfoam"].append(dpmfoam(peers, max(args.t_end, 0.004)))
     if args.only == "dem":
         shutil.rmtree(work, ignore_errors=True)
-        machine = {k: rows["ours_dem"][0].get(k) for k in ("cpu", "machine_cores", "jax", "device", "native_kernels")}
+        machine = machine_of(rows)
         result = dict(rows={k: rows[k] for k in ("ours_dem", "liggghts")}, rounds=args.rounds, machine=machine,
                       wall_s=time.time() - started, steps=args.dem_steps)
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(result, f, indent=1)
-        os.replace(tmp, args.json)
+        write_text(args.json, json.dumps(result, indent=1))
         print(f"DEM column, {rows['ours_dem'][0]['particles']} spheres, {args.dem_steps} steps, whole runs "
               f"(medians of {args.rounds} rounds): {machine['cpu']}, jax {machine['jax']}")
         print("\n".join(equal_cores_table(rows["ours_dem"], rows["liggghts"]) if have_liggghts else
@@ -202,18 +206,13 @@ def main(argv=None):
     scaling = [ours("dem", "--data", settle_csv(peers, int(n), work), "--steps", str(args.scaling_steps),
                     "--repeats", "2") for n in args.scaling.split(",")]
     shutil.rmtree(work, ignore_errors=True)
-    machine = {k: rows["ours_dem"][0].get(k) for k in ("cpu", "machine_cores", "jax", "device", "xla_flags",
-                                                       "native_kernels")}
-    results = dict(rows=rows, fluid=fluid, grad=grad, scaling=scaling, rounds=args.rounds, machine=machine,
+    results = dict(rows=rows, fluid=fluid, grad=grad, scaling=scaling, rounds=args.rounds, machine=machine_of(rows),
                    wall_s=time.time() - started)
     base = os.path.splitext(args.out)[0]
     png = base + "_scaling.png"
     scaling_plot(scaling, png)
     write_report(args.out, results, os.path.basename(png), args)
-    tmp = base + ".json.tmp"
-    with open(tmp, "w") as f:
-        json.dump(results, f, indent=1)
-    os.replace(tmp, base + ".json")
+    write_text(base + ".json", json.dumps(results, indent=1))
     print(args.out)
 
 
