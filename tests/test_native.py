@@ -23,7 +23,7 @@ import cfddem_jax as cd
 from cfddem_jax import _kernel_recipe, config, dem, native, simulation, step
 from cfddem_jax.step import chunk_fn
 
-HAVE_COMPILER = bool(os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++"))
+HAVE_COMPILER = _kernel_recipe.compiler() is not None
 COMPILER = ("a C++ compiler (c++, g++ or $CXX)", "install g++; without one the JAX version runs, which "
             "test_fallback_* covers")
 
