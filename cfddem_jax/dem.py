@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import native
+from . import native, neighbours
 from ._jax_md import load
 from ._pytree import pytree_dataclass
 from ._safe import safe_norm, safe_pow
@@ -255,8 +255,18 @@ def _allocate(box: Box, position, extra_capacity: int = 0, capacity_multiplier: 
         # jax-md's dense list writes int64 indices into its int32 array under x64 (a FutureWarning
         # every float64 run would print; the values fit, the list is the same).
         warnings.filterwarnings("ignore", "scatter inputs have incompatible types", FutureWarning)
-        allocated = nf.allocate(position, extra_capacity=extra_capacity)
-    return _shared_cell_list_fn(allocated)
+        allocated = nf.allocate(position)
+    return _shared_cell_list_fn(_with_slots(allocated, extra_capacity))
+
+
+def _with_slots(nbrs, extra: int):
+    """The list with ``extra`` more (empty) slots a row. jax-md's own ``extra_capacity`` adds them
+    to each cell of its cell list too, which ``neighbours.build`` pays for in every rebuild."""
+    if extra <= 0:
+        return nbrs
+    n = nbrs.idx.shape[0]
+    idx = jnp.pad(nbrs.idx, ((0, 0), (0, extra)), constant_values=n)
+    return dataclasses.replace(nbrs, idx=idx, max_occupancy=nbrs.max_occupancy + extra)
 
 
 def densest_positions(box: Box, count: int, radius: float) -> np.ndarray:
@@ -305,7 +315,7 @@ def allocate_for_packing(box: Box, position, radius: float, capacity_multiplier:
 
 def reallocate_neighbours(nbrs, position, extra_capacity: int):
     """A new list from an existing one's own settings (outside jit), ``extra_capacity`` more slots."""
-    return _shared_cell_list_fn(nbrs.update_fn(position, None, extra_capacity=extra_capacity))
+    return _shared_cell_list_fn(_with_slots(nbrs.update_fn(position, None), extra_capacity))
 
 
 def neighbour_capacity(nbrs) -> int:
@@ -524,11 +534,27 @@ def _in_place_update_bwd(box, residuals, cotangents):
 _in_place_update.defvjp(_in_place_update_fwd, _in_place_update_bwd)
 
 
-def _jax_md_update(nbrs, position, history):
-    new = nbrs.update(position)
-    history = jax.lax.cond(jnp.any(new.idx != nbrs.idx),
-                           lambda h: remap_history(nbrs.idx, new.idx, h, position.shape[0]), lambda h: h, history)
-    return new, history
+def _update_in_jax(box: Box, nbrs, position, history):
+    """The same rule as the compiled update's, in JAX (``neighbours.build``): rebuild when a particle
+    has moved more than skin / 2 since the last build, the histories remapped to the new slots."""
+    (partition,) = load("partition")
+    n, k = nbrs.idx.shape
+    moved = _min_image(position - nbrs.reference_position, box)
+    stale = jnp.max(jnp.sum(moved * moved, axis=-1)) > (0.5 * box.skin) ** 2
+
+    def rebuild(x, h):
+        idx, occupancy, cell_overflow = neighbours.build(box.sides(), box.reach, nbrs.cell_list_capacity,
+                                                         lambda dr: _min_image(dr, box), x, k)
+        idx = idx.astype(nbrs.idx.dtype)
+        return idx, jax.lax.stop_gradient(x), remap_history(nbrs.idx, idx, h, n), occupancy > k, cell_overflow
+
+    def keep(x, h):
+        return nbrs.idx, nbrs.reference_position, h, jnp.asarray(False), jnp.asarray(False)
+
+    idx, reference, history, over, cell_over = jax.lax.cond(stale, rebuild, keep, position, history)
+    codes = partition.PartitionErrorCode
+    error = nbrs.error.update(codes.NEIGHBOR_LIST_OVERFLOW, over).update(codes.CELL_LIST_OVERFLOW, cell_over)
+    return dataclasses.replace(nbrs, idx=idx, reference_position=reference, error=error), history
 
 
 def update_neighbours(box: Box, nbrs, position, history):
@@ -537,8 +563,8 @@ def update_neighbours(box: Box, nbrs, position, history):
         return nbrs, history
     if native.usable(position.dtype, 0.0):
         return jax.lax.platform_dependent(position, history, cpu=lambda x, h: _update_on_cpu(box, nbrs, x, h),
-                                          default=lambda x, h: _jax_md_update(nbrs, x, h))
-    return _jax_md_update(nbrs, position, history)
+                                          default=lambda x, h: _update_in_jax(box, nbrs, x, h))
+    return _update_in_jax(box, nbrs, position, history)
 
 
 def substep(box: Box, law, ps: ParticleState, nbrs, dt, constant_force, drag_coefficient, u_fluid,

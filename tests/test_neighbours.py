@@ -1,0 +1,108 @@
+"""The neighbour list's rebuild in JAX (cfddem_jax.neighbours, the GPU's path) against a search of
+all pairs: every j != i within reach, nothing else, rows filled from the front, and overflows of
+the rows and of the cells reported."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cfddem_jax import dem
+
+jax.config.update("jax_enable_x64", True)
+
+
+def _all_pairs(x, box: dem.Box):
+    d = x[None, :, :] - x[:, None, :]
+    size = np.asarray(box.size)
+    d = np.where(np.asarray(box.periodic), d - size * np.round(d / size), d)
+    return (np.sum(d * d, -1) < box.reach**2) & ~np.eye(len(x), dtype=bool)
+
+
+def _found(idx, n):
+    found = np.zeros((n, n + 1), bool)
+    np.put_along_axis(found, np.asarray(idx), True, axis=1)
+    return found[:, :n]
+
+
+def _update(box, nbrs, x, history):
+    return jax.jit(lambda nb, x, h: dem._update_in_jax(box, nb, x, h))(nbrs, x, history)
+
+
+@pytest.mark.parametrize("periodic,size", [((False, False, False), (0.05, 0.04, 0.03)),
+                                           ((True, True, False), (0.05, 0.04, 0.03)),
+                                           ((True, True, True), (0.05, 0.04, 0.03)),
+                                           ((True, False, True), (0.011, 0.05, 0.012))])  # 2 cells: no cell list
+def test_rebuild_finds_every_pair_within_reach(periodic, size):
+    rng = np.random.default_rng(1)
+    n, r = 400, 0.0022
+    box = dem.Box(size=size, periodic=periodic, cutoff=2 * r, skin=0.5 * r)
+    x0 = rng.uniform(0.0, 1.0, (n, 3)) * np.asarray(size)
+    nbrs = dem._allocate(box, jnp.asarray(x0))
+    assert (nbrs.cell_list_capacity is None) == (size[0] < 3 * box.reach)
+    x1 = np.asarray(dem.wrap_positions(box, jnp.asarray(x0 + rng.normal(scale=0.4 * box.skin, size=(n, 3)))))
+    new, _ = _update(box, nbrs, jnp.asarray(x1), jnp.zeros(nbrs.idx.shape + (3,)))
+    assert not bool(new.did_buffer_overflow)
+    np.testing.assert_array_equal(_found(new.idx, n), _all_pairs(x1, box))
+    np.testing.assert_array_equal(np.asarray(new.reference_position), x1)
+    filled = np.asarray(new.idx) < n
+    assert np.all(filled[:, 1:] <= filled[:, :-1])  # each row's partners first (the kernels rely on it)
+
+
+def test_no_rebuild_within_half_the_skin_and_histories_follow_their_pairs():
+    rng = np.random.default_rng(2)
+    n, r = 300, 0.0022
+    box = dem.Box(size=(0.04, 0.04, 0.04), periodic=(True, False, False), cutoff=2 * r, skin=0.5 * r)
+    x0 = jnp.asarray(rng.uniform(0.0, 0.04, (n, 3)))
+    nbrs = dem._allocate(box, x0)
+    hist = jnp.asarray(rng.normal(size=nbrs.idx.shape + (3,))) * (nbrs.idx < n)[..., None]
+    still = x0.at[5, 1].add(0.45 * box.skin)
+    same, h = _update(box, nbrs, still, hist)
+    np.testing.assert_array_equal(np.asarray(same.idx), np.asarray(nbrs.idx))
+    np.testing.assert_array_equal(np.asarray(h), np.asarray(hist))
+    np.testing.assert_array_equal(np.asarray(same.reference_position), np.asarray(x0))
+    moved = still.at[5, 1].add(0.1 * box.skin)  # one particle past skin / 2: a rebuild
+    new, h = _update(box, nbrs, moved, hist)
+    assert np.any(np.asarray(new.idx) != np.asarray(nbrs.idx))
+    np.testing.assert_array_equal(np.asarray(h), np.asarray(dem.remap_history(nbrs.idx, new.idx, hist, n)))
+    # Every pair of the old list still within reach carries its history.
+    old, idx = np.asarray(nbrs.idx), np.asarray(new.idx)
+    for i in range(n):
+        for s, j in enumerate(old[i]):
+            if j < n and j in idx[i]:
+                np.testing.assert_array_equal(np.asarray(h)[i, list(idx[i]).index(j)], np.asarray(hist)[i, s])
+
+
+def test_overflows_of_the_rows_and_of_the_cells_are_reported():
+    rng = np.random.default_rng(3)
+    n, r = 400, 0.0022
+    box = dem.Box(size=(0.05, 0.04, 0.03), periodic=(False, False, False), cutoff=2 * r, skin=0.5 * r)
+    x0 = jnp.asarray(rng.uniform(0.0, 1.0, (n, 3)) * np.asarray(box.size))
+    nbrs = dem._allocate(box, x0)
+    # Too few slots a row: a rebuild that needs more says so.
+    short = dataclasses.replace(nbrs, idx=nbrs.idx[:, :2], max_occupancy=2)
+    new, _ = _update(box, short, x0 + 0.01 * box.skin + 0.5 * box.skin, jnp.zeros((n, 2, 3)))
+    assert bool(new.did_buffer_overflow)
+    # A cell holding more particles than the cell list's capacity: some candidates would be missed.
+    crammed = x0.at[: nbrs.cell_list_capacity + 1].set(jnp.asarray(box.size) * 0.5)
+    new, _ = _update(box, nbrs, crammed, jnp.zeros(nbrs.idx.shape + (3,)))
+    assert bool(new.did_buffer_overflow)
+    # The same move without the crowding: no overflow.
+    new, _ = _update(box, nbrs, x0 + 0.6 * box.skin, jnp.zeros(nbrs.idx.shape + (3,)))
+    assert not bool(new.did_buffer_overflow)
+
+
+def test_extra_slots_do_not_enlarge_the_cells():
+    rng = np.random.default_rng(4)
+    n, r = 400, 0.0022
+    box = dem.Box(size=(0.05, 0.04, 0.03), periodic=(False, False, False), cutoff=2 * r, skin=0.5 * r)
+    x0 = jnp.asarray(rng.uniform(0.0, 1.0, (n, 3)) * np.asarray(box.size))
+    plain, wide = dem._allocate(box, x0), dem._allocate(box, x0, extra_capacity=10)
+    assert wide.idx.shape[1] == plain.idx.shape[1] + 10 == wide.max_occupancy
+    assert wide.cell_list_capacity == plain.cell_list_capacity
+    np.testing.assert_array_equal(np.asarray(wide.idx[:, : plain.idx.shape[1]]), np.asarray(plain.idx))
+    assert np.all(np.asarray(wide.idx[:, plain.idx.shape[1]:]) == n)
+    # jax-md's own rebuild of the widened list keeps its width.
+    assert wide.update(x0 + 0.6 * box.skin).idx.shape == wide.idx.shape
