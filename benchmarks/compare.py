@@ -8,8 +8,9 @@ see the same machine. The DEM column runs at equal resources, once per count in 
 under ``taskset`` on that many cores, LIGGGHTS with as many MPI ranks under the same ``taskset``;
 the figure compared is each process's whole wall time (start-up, compilation, the run). Then ``bench fluid``, ``bench grad``, and the DEM cost per particle-step
 from 5,000 to 160,000 spheres (a PNG). Medians and ratios go to the Markdown report with the
-machine (CPU, cores, jax version), between the current figures (``performance_current.md``) and
-the notes (``performance_notes.md``), both written by hand; the raw figures to a JSON file beside it.
+machine (CPU, cores, jax version), between the current figures (``performance_current.md``, its
+table generated from the benchmarks' JSON records by ``current_table.py``, run again at the end)
+and the notes (``performance_notes.md``, written by hand); the raw figures to a JSON file beside it.
 
     python benchmarks/compare.py [--peers benchmarks/peers] [--rounds 3] [--cores 1,2] [--out docs/performance.md]
         [--scaling 5000,10000,20000,40000,80000,160000] [--from-json docs/performance.json]
@@ -17,6 +18,7 @@ the notes (``performance_notes.md``), both written by hand; the raw figures to a
 """
 
 import argparse
+import datetime
 import json
 import os
 import re
@@ -26,6 +28,8 @@ import subprocess
 import sys
 import tempfile
 import time
+
+import current_table  # a sibling script
 
 from cfddem_jax.paths import write_text
 
@@ -192,12 +196,15 @@ def main(argv=None):
         shutil.rmtree(work, ignore_errors=True)
         machine = machine_of(rows)
         result = dict(rows={k: rows[k] for k in ("ours_dem", "liggghts")}, rounds=args.rounds, machine=machine,
+                      date=datetime.date.today().isoformat(),
                       wall_s=time.time() - started, steps=args.dem_steps)
         write_text(args.json, json.dumps(result, indent=1))
         print(f"DEM column, {rows['ours_dem'][0]['particles']} spheres, {args.dem_steps} steps, whole runs "
               f"(medians of {args.rounds} rounds): {machine['cpu']}, jax {machine['jax']}")
         print("\n".join(equal_cores_table(rows["ours_dem"], rows["liggghts"]) if have_liggghts else
                         ["LIGGGHTS not installed: no comparison"]))
+        if os.path.abspath(args.json) == os.path.join(HERE, "dem_equal_cores.json"):
+            current_table.main([])  # its first rows read this record
         print(args.json)
         return
     print("fluid, grad, scaling", file=sys.stderr, flush=True)
@@ -207,12 +214,15 @@ def main(argv=None):
                     "--repeats", "2") for n in args.scaling.split(",")]
     shutil.rmtree(work, ignore_errors=True)
     results = dict(rows=rows, fluid=fluid, grad=grad, scaling=scaling, rounds=args.rounds, machine=machine_of(rows),
+                   date=datetime.date.today().isoformat(),
                    wall_s=time.time() - started)
     base = os.path.splitext(args.out)[0]
     png = base + "_scaling.png"
     scaling_plot(scaling, png)
     write_report(args.out, results, os.path.basename(png), args)
     write_text(base + ".json", json.dumps(results, indent=1))
+    if os.path.abspath(args.out) == current_table.DOC:  # the current table reads this run's record
+        current_table.main([])
     print(args.out)
 
 
@@ -223,7 +233,7 @@ def write_report(path, r, png, args):
     gold_pf = median(r["rows"]["ours_goldschmidt"], "particle_fluid_steps_per_s")
     lines = ["# Performance", ""]
     current = os.path.join(HERE, "performance_current.md")
-    if os.path.exists(current):  # the latest figure of every benchmark, this script's among them, kept by hand
+    if os.path.exists(current):  # the latest figure of every benchmark, this script's among them
         with open(current) as f:
             lines += [f.read().rstrip(), ""]
     lines += [

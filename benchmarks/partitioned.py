@@ -25,6 +25,7 @@ lag error included.
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
 import subprocess
@@ -122,8 +123,11 @@ def main(argv=None):
             print(f"  {results[-1]['wall_s']:.1f} s", file=sys.stderr, flush=True)
     print(table(results))
     if a.out:
+        from cfddem_jax.lab import bench  # this process's machine facts (its children ran on the same)
+
         with open(a.out, "w") as f:
-            json.dump(dict(goldschmidt_time=a.goldschmidt_time, results=results), f, indent=1)
+            json.dump(dict(goldschmidt_time=a.goldschmidt_time, results=results, date=datetime.date.today().isoformat(),
+                           machine=bench.machine()), f, indent=1)
 
 
 if __name__ == "__main__":
