@@ -215,33 +215,27 @@ def _shared_cell_list_fn(nbrs):
 _LAST_LISTS: dict = {}
 
 
-@jax.jit
-def _rebuilt(nbrs, position):
-    return nbrs.update(position)
-
-
-def _from_last(key, position):
-    """The last list allocated under ``key`` rebuilt for ``position``; None if none was, or if the
-    new positions overflow it."""
+def _from_last(key, box: Box, position, capacity_multiplier: float):
+    """A list for ``position`` with the capacities of the last list allocated under ``key`` (so that
+    the step compiled for it is used again); None if none was, or if the new positions overflow it."""
     last = _LAST_LISTS.get(key)
     if last is None:
         return None
-    nbrs = _rebuilt(last, position)
+    nbrs = _allocate(box, position, 0, capacity_multiplier, (last.max_occupancy, last.cell_list_capacity))
     return None if bool(nbrs.did_buffer_overflow) else nbrs
 
 
 def allocate_neighbours(box: Box, position, extra_capacity: int = 0, capacity_multiplier: float = 1.5):
     """A jax-md dense neighbour list (outside jit); None for fewer than two particles.
 
-    The last list of the same settings and particle count is rebuilt for the new positions by its
-    jitted update where its capacity suffices (members of an ensemble, the rows of a calibration):
-    jax-md's allocation runs eagerly, op by op, which costs far more than the compiled update.
+    Where the last list of the same settings and particle count has room for the new positions
+    (members of an ensemble, the rows of a calibration), the new list keeps its capacities.
     """
     if position.shape[0] < 2:
         return None
     key = (box.sides(), box.cutoff, box.skin, capacity_multiplier, position.shape, str(position.dtype),
            extra_capacity)
-    nbrs = _from_last(key, position)
+    nbrs = _from_last(key, box, position, capacity_multiplier)
     if nbrs is not None:
         return nbrs
     nbrs = _allocate(box, position, extra_capacity, capacity_multiplier)
@@ -249,14 +243,11 @@ def allocate_neighbours(box: Box, position, extra_capacity: int = 0, capacity_mu
     return nbrs
 
 
-def _allocate(box: Box, position, extra_capacity: int = 0, capacity_multiplier: float = 1.5):
+def _allocate(box: Box, position, extra_capacity: int = 0, capacity_multiplier: float = 1.5, capacities=None):
+    """jax-md's allocation of the list, made on the host (``neighbours.allocate``)."""
     nf = _neighbour_fn(box.sides(), box.cutoff, box.skin, capacity_multiplier)
-    with warnings.catch_warnings():
-        # jax-md's dense list writes int64 indices into its int32 array under x64 (a FutureWarning
-        # every float64 run would print; the values fit, the list is the same).
-        warnings.filterwarnings("ignore", "scatter inputs have incompatible types", FutureWarning)
-        allocated = nf.allocate(position)
-    return _shared_cell_list_fn(_with_slots(allocated, extra_capacity))
+    return _shared_cell_list_fn(neighbours.allocate(box.sides(), box.reach, capacity_multiplier, nf.update, position,
+                                                    extra_capacity, capacities))
 
 
 def _with_slots(nbrs, extra: int):
@@ -296,7 +287,7 @@ def allocate_for_packing(box: Box, position, radius: float, capacity_multiplier:
         return None
     key = ("packing", box.sides(), box.cutoff, box.skin, capacity_multiplier, position.shape, str(position.dtype),
            float(radius))
-    nbrs = _from_last(key, position)  # the same capacities fit a new start of the same settings
+    nbrs = _from_last(key, box, position, capacity_multiplier)  # the same capacities fit a new start
     if nbrs is not None:
         return nbrs
     template = jnp.asarray(densest_positions(box, position.shape[0], radius), position.dtype)
@@ -304,18 +295,21 @@ def allocate_for_packing(box: Box, position, radius: float, capacity_multiplier:
     now = _allocate(box, position, 0, capacity_multiplier)
     # The larger of each capacity: the cells of the start can be fuller than the lattice's where a
     # cell's alignment catches more sites of the starting arrangement.
-    extra = max(0, neighbour_capacity(dense) - neighbour_capacity(now))
-    if extra:
-        now = _allocate(box, position, extra, capacity_multiplier)
+    slots = max(neighbour_capacity(dense), neighbour_capacity(now))
     cells = max(dense.cell_list_capacity or 0, now.cell_list_capacity or 0) or None
-    nbrs = _rebuilt(dataclasses.replace(now, cell_list_capacity=cells), position)
+    nbrs = _allocate(box, position, 0, capacity_multiplier, (slots, cells))
     _LAST_LISTS[key] = nbrs
     return nbrs
 
 
 def reallocate_neighbours(nbrs, position, extra_capacity: int):
     """A new list from an existing one's own settings (outside jit), ``extra_capacity`` more slots."""
-    return _shared_cell_list_fn(_with_slots(nbrs.update_fn(position, None), extra_capacity))
+    with warnings.catch_warnings():
+        # jax-md's dense list writes int64 indices into its int32 array under x64 (a FutureWarning
+        # every float64 run would print; the values fit, the list is the same).
+        warnings.filterwarnings("ignore", "scatter inputs have incompatible types", FutureWarning)
+        allocated = nbrs.update_fn(position, None)
+    return _shared_cell_list_fn(_with_slots(allocated, extra_capacity))
 
 
 def neighbour_capacity(nbrs) -> int:

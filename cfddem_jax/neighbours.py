@@ -1,6 +1,7 @@
-"""The dense neighbour list's rebuild in JAX: what a GPU runs (and a CPU without the compiled kernels).
+"""The dense neighbour list: its allocation on the host, and its rebuild in JAX (what a GPU runs, and
+a CPU without the compiled kernels).
 
-The list is jax-md's ``Dense`` one, allocated by jax-md (``dem.allocate_neighbours``): ``idx`` (N, K),
+The list is jax-md's ``Dense`` one (``dem.allocate_neighbours``): ``idx`` (N, K),
 each row the j != i within ``reach`` (cutoff + skin, m) of i from the front, empty slots = N. Its
 ``cell_list_capacity`` C (static) bounds the particles of one cell of jax-md's grid (cells at least
 ``reach`` wide over ``Box.sides()``), or is None where that grid has fewer than three cells a side
@@ -10,15 +11,24 @@ jax-md's own rebuild gathers the 27 cells' C slots, measures every candidate twi
 each row by a scatter as wide as its candidates; here each candidate is measured once and the
 scatter writes the K slots. Same set per row, another order within it (the histories follow
 their partners, not their slots), so forces agree to round-off.
+
+``allocate`` makes the list jax-md's allocation makes, with the same capacities (K and C from the
+largest row and the fullest cell, times the capacity multiplier), from a k-d tree on the host:
+jax-md's allocation runs eagerly, op by op, compiling dozens of small programs in every process
+(docs/design.md, "Neighbour lists", has the times).
 """
 
 from __future__ import annotations
 
 import itertools
 
+import numpy as np
+from scipy.spatial import cKDTree
+
 import jax
 import jax.numpy as jnp
-import numpy as np
+
+from ._jax_md import load
 
 
 def _grid(sides, reach: float):
@@ -71,3 +81,69 @@ def build(sides, reach: float, cell_capacity, min_image, position, k: int):
     slot = jnp.where(near & (rank <= k), rank - 1, k)  # slot k: the discarded column
     idx = jnp.full((n, k + 1), n, jnp.int32).at[own, slot].set(found.astype(jnp.int32), mode="drop")[:, :k]
     return idx, rank[:, -1].max(), cell_overflow
+
+
+def uses_cells(sides, reach: float) -> bool:
+    """Whether jax-md's list has a cell list for this box: at least three cells a side."""
+    return bool(np.all(reach < np.asarray(sides, float) / 3.0))
+
+
+def _fullest_cell(sides, reach: float, x: np.ndarray) -> int:
+    per_side, size = _grid(sides, reach)
+    cell = np.mod((x / size.astype(x.dtype)).astype(np.int32), per_side)  # jax-md's truncation
+    flat = cell[:, 0] + per_side[0] * (cell[:, 1] + per_side[1] * cell[:, 2])
+    return int(np.bincount(flat).max()) if len(x) else 0
+
+
+def _pairs(sides, reach: float, x: np.ndarray):
+    """Every pair i < j closer than ``reach`` (m) on jax-md's periodic space (bounded axes are padded
+    in ``sides``): candidates from a k-d tree, kept by the squared distance in ``x``'s precision
+    as jax-md's build measures it (so the same pairs at the edge)."""
+    sides = np.asarray(sides, float)
+    # The tree wants coordinates in [0, side): the second mod takes a value that rounded up to the
+    # side itself back to 0.
+    tree = cKDTree(np.mod(x.astype(float), sides) % sides, boxsize=sides)
+    ij = tree.query_pairs(reach * (1.0 + 1e-4), output_type="ndarray")
+    d = x[ij[:, 1]] - x[ij[:, 0]]
+    half = (0.5 * sides).astype(x.dtype)
+    d = np.mod(d + half, sides.astype(x.dtype)) - half  # jax-md's periodic displacement
+    near = np.sum(d * d, axis=1) < np.asarray(reach * reach, x.dtype)
+    return ij[near, 0], ij[near, 1]
+
+
+def allocate(sides, reach: float, capacity_multiplier: float, update_fn, position, extra_capacity: int = 0,
+             capacities=None):
+    """The list for ``position`` (m) as jax-md's ``allocate`` makes it, built on the host.
+
+    ``update_fn``: the list's rebuild (jax-md's ``neighbor_list(...).update``); ``extra_capacity``
+    more (empty) slots a row. ``capacities`` (K, C): keep those slots a row and that cell capacity
+    instead of sizing them from ``position``; the list then says whether they overflow.
+    """
+    partition = load("partition")[0]
+    x = np.asarray(position)
+    n = x.shape[0]
+    cells = uses_cells(sides, reach)
+    i, j = _pairs(sides, reach, x)
+    rows, cols = np.concatenate([i, j]), np.concatenate([j, i])
+    order = np.lexsort((cols, rows))
+    rows, cols = rows[order], cols[order]
+    count = np.bincount(rows, minlength=n)
+    occupancy = int(count.max()) if n else 0
+    fullest = _fullest_cell(sides, reach, x) if cells else 0
+    if capacities is None:
+        cell_capacity = int(fullest * capacity_multiplier) if cells else None
+        width = 27 * cell_capacity if cells else n  # jax-md keeps no more slots than it has candidates
+        k = min(int(occupancy * capacity_multiplier), width, n - 1) + extra_capacity
+    else:
+        k, cell_capacity = capacities
+    slot = np.arange(len(rows)) - (np.cumsum(count) - count)[rows]
+    keep = slot < k
+    idx = np.full((n, k), n, np.int32)
+    idx[rows[keep], slot[keep]] = cols[keep]
+    error = partition.PartitionError(jnp.zeros((), jnp.uint8))
+    error = error.update(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW, jnp.asarray(occupancy > k))
+    if cells:
+        error = error.update(partition.PartitionErrorCode.CELL_LIST_OVERFLOW, jnp.asarray(fullest > cell_capacity))
+    cell_list_fn = partition.cell_list(jnp.asarray(sides), reach, capacity_multiplier) if cells else None
+    return partition.NeighborList(jnp.asarray(idx), jnp.asarray(position), error, cell_capacity, k,
+                                  partition.NeighborListFormat.Dense, reach, cell_list_fn, update_fn)

@@ -106,3 +106,26 @@ def test_extra_slots_do_not_enlarge_the_cells():
     assert np.all(np.asarray(wide.idx[:, plain.idx.shape[1]:]) == n)
     # jax-md's own rebuild of the widened list keeps its width.
     assert wide.update(x0 + 0.6 * box.skin).idx.shape == wide.idx.shape
+
+
+@pytest.mark.parametrize("periodic,size,precision", [((False, False, False), (0.05, 0.04, 0.03), "float64"),
+                                                     ((True, True, False), (0.05, 0.04, 0.03), "float32"),
+                                                     ((True, False, True), (0.011, 0.05, 0.012), "float64")])
+def test_allocation_on_the_host_is_jax_mds(periodic, size, precision):
+    # The same rows and the same capacities (slots a row, cell capacity) as jax-md's own allocation.
+    rng = np.random.default_rng(5)
+    n, r = 600, 0.0022
+    box = dem.Box(size=size, periodic=periodic, cutoff=2 * r, skin=0.5 * r)
+    x = jnp.asarray(rng.uniform(0.0, 1.0, (n, 3)) * np.asarray(size), precision)
+    ours = dem._allocate(box, x)
+    theirs = dem._neighbour_fn(box.sides(), box.cutoff, box.skin, 1.5).allocate(x)
+    assert (ours.max_occupancy, ours.cell_list_capacity) == (theirs.max_occupancy, theirs.cell_list_capacity)
+    assert ours.idx.shape == theirs.idx.shape and ours.cell_size == theirs.cell_size
+    np.testing.assert_array_equal(_found(ours.idx, n), _found(theirs.idx, n))
+    np.testing.assert_array_equal(_found(ours.idx, n), _all_pairs(np.asarray(x, float), box))
+    assert not bool(ours.did_buffer_overflow)
+    # jax-md's rebuild of our list is its own rebuild.
+    moved = dem.wrap_positions(box, x + jnp.asarray(rng.normal(scale=box.skin, size=(n, 3)), precision))
+    np.testing.assert_array_equal(_found(ours.update(moved).idx, n), _found(theirs.update(moved).idx, n))
+    # Given capacities that are too small, the list says it overflows.
+    assert bool(dem._allocate(box, x, capacities=(2, ours.cell_list_capacity)).did_buffer_overflow)
