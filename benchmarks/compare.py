@@ -73,6 +73,17 @@ def machine_of(rows):
                                                     "native_kernels")}
 
 
+def goldschmidt_table(ours_rows, peer_rows):
+    """Markdown rows: per core count, wall s per simulated s of each code (medians) and their ratio."""
+    lines = ["| cores (ours) / MPI ranks (DPMFoam) | cfddem-jax, wall s per simulated s | DPMFoam | ours / DPMFoam |",
+             "| --- | --- | --- | --- |"]
+    for cores in sorted({row["cores"] for row in ours_rows}):
+        a = median([r for r in ours_rows if r["cores"] == cores], "wall_per_sim_second")
+        b = median([r for r in peer_rows if r["cores"] == cores], "wall_per_sim_second")
+        lines.append(f"| {cores} | {a:.4g} | {b:.4g} | {a / b:.3f} |")
+    return lines
+
+
 def equal_cores_table(ours_rows, peer_rows):
     """Markdown rows: per core count, the whole runs' wall times (medians) and LIGGGHTS' time over ours."""
     lines = ["| cores (ours) / MPI ranks (LIGGGHTS) | whole run, cfddem-jax | whole run, LIGGGHTS 3.8 | speed, ours / "
@@ -90,11 +101,13 @@ def equal_cores_table(ours_rows, peer_rows):
     return lines
 
 
-def dpmfoam(peers, t_end):
-    out, _ = run(["bash", os.path.join(peers, "openfoam", "run_goldschmidt.sh"), str(t_end)])
+def dpmfoam(peers, t_end, cores=1):
+    """DPMFoam's Goldschmidt tutorial on ``cores`` MPI ranks (decomposed along y), under ``taskset``."""
+    out, _ = run([*pinned(cores), "bash", os.path.join(peers, "openfoam", "run_goldschmidt.sh"), str(t_end), "0",
+                  str(cores)])
     m = re.search(r"([0-9.]+) s wall, ([0-9.]+) wall-s per simulated s, ([0-9.e+]+) particle-fluid-steps/s", out)
     return dict(wall_s=float(m.group(1)), wall_per_sim_second=float(m.group(2)),
-                particle_fluid_steps_per_s=float(m.group(3)))
+                particle_fluid_steps_per_s=float(m.group(3)), ranks=cores, cores=cores)
 
 
 def window_ratios(ours_rows, peer_rows):
@@ -139,10 +152,11 @@ def parse(argv=None):
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--cores", default="1,2", help="the DEM column's core counts, ours pinned and LIGGGHTS as many "
                     "ranks (default 1,2)")
-    ap.add_argument("--only", choices=["dem"], default=None,
-                    help="dem: only the DEM column at equal cores; prints its table, writes --json (no report)")
-    ap.add_argument("--json", default=os.path.join(HERE, "dem_equal_cores.json"),
-                    help="where --only dem writes its figures (default benchmarks/dem_equal_cores.json)")
+    ap.add_argument("--only", choices=["dem", "goldschmidt"], default=None,
+                    help="dem: only the DEM column at equal cores; goldschmidt: only the Goldschmidt column against "
+                    "DPMFoam at equal cores; prints its table, writes --json (no report)")
+    ap.add_argument("--json", default=None, help="where --only writes its figures (default "
+                    "benchmarks/dem_equal_cores.json or benchmarks/goldschmidt_equal_cores.json)")
     ap.add_argument("--dem-n", type=int, default=20000)
     ap.add_argument("--dem-steps", type=int, default=20000,
                     help="DEM steps of each whole run (default 20000: the full settle, packing included)")
@@ -152,6 +166,8 @@ def parse(argv=None):
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "performance.md"))
     ap.add_argument("--from-json", default=None, help="re-write the report from a saved JSON (no runs)")
     args = ap.parse_args(argv)
+    if args.only and not args.json:
+        args.json = os.path.join(HERE, f"{args.only}_equal_cores.json")
     text = args.cores
     try:
         args.cores = [int(c) for c in text.split(",")]
@@ -182,16 +198,32 @@ def main(argv=None):
     data = settle_csv(peers, args.dem_n, work)
     rows = {"ours_dem": [], "liggghts": [], "ours_goldschmidt": [], "dpmfoam": []}
     for k in range(args.rounds):
-        for cores in args.cores:
+        for cores in args.cores if args.only != "goldschmidt" else ():
             print(f"round {k + 1}/{args.rounds}: DEM column on {cores} core(s)", file=sys.stderr, flush=True)
             rows["ours_dem"].append(ours("dem", "--data", data, "--steps", str(args.dem_steps), cores=cores))
             if have_liggghts:
                 rows["liggghts"].append(liggghts(peers, args.dem_n, args.dem_steps, cores))
-        if args.only == "dem":
-            continue
-        rows["ours_goldschmidt"].append(ours("goldschmidt", "--t-end", str(args.t_end), "--repeats", "2"))
-        if have_dpmfoam:
-            rows["dpmfoam"].append(dpmfoam(peers, max(args.t_end, 0.004)))
+        for cores in args.cores if args.only != "dem" else ():
+            print(f"round {k + 1}/{args.rounds}: Goldschmidt on {cores} core(s)", file=sys.stderr, flush=True)
+            rows["ours_goldschmidt"].append(ours("goldschmidt", "--t-end", str(args.t_end), "--repeats", "2",
+                                                 cores=cores))
+            if have_dpmfoam:
+                rows["dpmfoam"].append(dpmfoam(peers, max(args.t_end, 0.004), cores))
+    if args.only == "goldschmidt":
+        shutil.rmtree(work, ignore_errors=True)
+        first = rows["ours_goldschmidt"][0]
+        machine = {k: first.get(k) for k in ("cpu", "jax", "device", "xla_flags", "native_kernels")}
+        machine["machine_cores"] = os.cpu_count()
+        result = dict(rows={k: rows[k] for k in ("ours_goldschmidt", "dpmfoam")}, rounds=args.rounds,
+                      machine=machine, date=datetime.date.today().isoformat(), wall_s=time.time() - started,
+                      t_end=args.t_end, dpmfoam_t_end=max(args.t_end, 0.004))
+        write_text(args.json, json.dumps(result, indent=1))
+        print("\n".join(goldschmidt_table(rows["ours_goldschmidt"], rows["dpmfoam"]) if have_dpmfoam else
+                        ["DPMFoam not installed: no comparison"]))
+        if os.path.abspath(args.json) == os.path.join(HERE, "goldschmidt_equal_cores.json"):
+            current_table.main([])
+        print(args.json)
+        return
     if args.only == "dem":
         shutil.rmtree(work, ignore_errors=True)
         machine = machine_of(rows)
@@ -242,8 +274,8 @@ def write_report(path, r, png, args):
         f"{m.get('machine_cores', m.get('cores'))} cores, jax {m['jax']}, device {m['device']}. Each figure is the median of "
         f"{args.rounds} rounds run alternately with the peer (ours, peer, ours, peer, ...), each in its own process; "
         "compile time excluded (reported) except in the whole-run row, which is the run a user waits for. "
-        "LIGGGHTS runs at as many MPI ranks as the cores ours is pinned to; DPMFoam serially against ours on "
-        "every core (the Goldschmidt case is not decomposed here), "
+        "LIGGGHTS and DPMFoam run at as many MPI ranks as the cores ours is pinned to (DPMFoam's mesh cut "
+        "along y by decomposePar where ranks > 1), "
         "ours with XLA's default threading" + (f" and XLA_FLAGS `{m['xla_flags']}` (set by cfddem_jax/_xla.py)"
                                                 if m.get("xla_flags") else "") +
         (", with the compiled contact kernels (cfddem_jax/native.py)" if m.get("native_kernels")
@@ -258,9 +290,11 @@ def write_report(path, r, png, args):
     lines.append(f"| DEM column, N = {n}, all cores | particle-steps/s | {dem:.3g} | (at equal cores: the table "
                  f"below) | | |")
     if r["rows"]["dpmfoam"]:
-        dpm = median(r["rows"]["dpmfoam"], "wall_per_sim_second")
-        lines.append(f"| Goldschmidt, {r['rows']['ours_goldschmidt'][0]['particles']} spheres | wall s per "
-                     f"simulated s | {gold:.4g} | DPMFoam: {dpm:.4g} | {gold / dpm:.2f} | <= 0.2 |")
+        for cores in sorted({row.get("cores", 0) for row in r["rows"]["ours_goldschmidt"]}):
+            a = median([x for x in r["rows"]["ours_goldschmidt"] if x.get("cores", 0) == cores], "wall_per_sim_second")
+            b = median([x for x in r["rows"]["dpmfoam"] if x.get("cores", 0) == cores], "wall_per_sim_second")
+            lines.append(f"| Goldschmidt, {r['rows']['ours_goldschmidt'][0]['particles']} spheres, {cores} core(s) "
+                         f"/ rank(s) | wall s per simulated s | {a:.4g} | DPMFoam: {b:.4g} | {a / b:.3f} | <= 0.2 |")
     else:
         lines.append(f"| Goldschmidt, {r['rows']['ours_goldschmidt'][0]['particles']} spheres | wall s per simulated "
                      f"s | {gold:.4g} | DPMFoam not installed | | <= 0.2 |")
@@ -268,7 +302,7 @@ def write_report(path, r, png, args):
         f"| Goldschmidt | particle x fluid-steps/s | {gold_pf:.3g} | | | |",
         f"| VANS step alone, 64^3 | cell-steps/s | {r['fluid']['cell_steps_per_s']:.3g} | | | |",
         f"| gradient, {r['grad']['substeps']} substeps, {r['grad']['particles']} spheres | value+grad / value | "
-        f"{r['grad']['ratio']:.2f} ({r['grad']['value_and_grad_s']:.2f} s / {r['grad']['value_s']:.2f} s) | | | <= 4 |",
+        f"{r['grad']['ratio']:.2f} ({r['grad']['value_and_grad_s']:.2f} s / {r['grad']['value_s']:.2f} s) | | | <= 3 |",
         "", f"DEM column, N = {n}, the whole settle of {r['rows']['ours_dem'][0]['steps']} steps at equal resources "
         "(each process's wall time: start-up, compilation and the run; ours pinned with `taskset`, LIGGGHTS "
         "with as many MPI ranks under the same `taskset`):", "", *dem_table,
