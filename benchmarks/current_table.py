@@ -6,7 +6,8 @@ Each row reads the JSON a benchmark wrote (its command is in the row) and format
 each record holds the day it was measured. The table replaces what
 lies between the two markers in docs/performance.md and goes to benchmarks/performance_current.md,
 which compare.py puts at the top of the report it writes. A figure without a JSON record is not
-in the table: it is listed beneath it, with the history section that holds it. ``--check`` exits
+in the table: it is listed beneath it (a row whose record is missing as well), with the history
+section that holds it. ``--check`` exits
 1 if docs/performance.md's table is not the one the records give (nothing is written).
 """
 
@@ -90,13 +91,6 @@ def compare_run(path="docs/performance.json"):
     where = f"{m}, all cores, {when}"
     command = f"`python benchmarks/compare.py` (`{path}`)"
     rows = []
-    gold = r["rows"]["ours_goldschmidt"]
-    if r["rows"]["dpmfoam"]:
-        a, b = med(gold, "wall_per_sim_second"), med(r["rows"]["dpmfoam"], "wall_per_sim_second")
-        rows.append((f"Goldschmidt column, {gold[0]['particles']:,} spheres, wall time per simulated second",
-                     f"{a / b:.2f} of DPMFoam's ({a:,.0f} s against {b:,.0f} s); goal <= 0.2",
-                     f"{where}; DPMFoam serial against our cores (its case is not decomposed here)",
-                     command + "; ours alone: `cfddem bench goldschmidt`"))
     costs = [1e9 / s["particle_steps_per_s"] for s in r["scaling"]]
     sizes = [s["particles"] for s in r["scaling"]]
     rows.append((f"DEM cost per particle-step, {min(sizes):,} to {max(sizes):,} spheres",
@@ -111,6 +105,23 @@ def compare_run(path="docs/performance.json"):
                  f"{g['value_s']:.2f} s, medians of {g['repeats']}); goal <= 3", where,
                  command + "; alone: `cfddem bench grad`"))
     return rows
+
+
+def goldschmidt_equal_cores(path="benchmarks/goldschmidt_equal_cores.json"):
+    r = load(path)
+    ours, peer = r["rows"]["ours_goldschmidt"], r["rows"]["dpmfoam"]
+    parts = []
+    for cores in sorted({row["cores"] for row in ours}):
+        a = med([x for x in ours if x["cores"] == cores], "wall_per_sim_second")
+        b = med([x for x in peer if x["cores"] == cores], "wall_per_sim_second")
+        parts.append(f"{count(cores, 'core')} against {count(cores, 'MPI rank')}: **{a / b:.3f}** of DPMFoam's "
+                     f"({a:,.0f} s against {b:,.0f} s)")
+    return [(f"Goldschmidt column, {ours[0]['particles']:,} spheres, wall time per simulated second at equal cores "
+             f"(ours over {r['t_end']} s, compilation excluded; DPMFoam over {r['dpmfoam_t_end']} s, its solver "
+             "alone)", "; ".join(parts) + "; goal <= 0.2",
+             f"{machine(r['machine'])}, DPMFoam (OpenFOAM v1912) decomposed along y by decomposePar, {r['rounds']} "
+             f"rounds alternating under the same `taskset`, {dated(path, r)}",
+             f"`python benchmarks/compare.py --only goldschmidt --rounds {r['rounds']}` (`{path}`)")]
 
 
 def partitioned(path="benchmarks/partitioned.json"):
@@ -141,30 +152,62 @@ def first_run(path="benchmarks/first_run.json"):
              where, command)]
 
 
-ROWS = (dem_equal_cores, jax_path, compare_run, partitioned, first_run)
+def gradient_memory(path="benchmarks/gradient_memory.json"):
+    """gradient memory through 10,080 substeps of 24,750 spheres: `python benchmarks/gradient_memory.py --out
+    benchmarks/gradient_memory.json`"""
+    r = load(path)
+    return [(f"gradient memory, {r['fluid_steps'] * r['substeps']:,} substeps of {r['particles']:,} spheres, w.r.t. "
+             "the five drag constants", f"{r['peak_rss_gib']:.2f} GiB peak, {r['value_and_grad_s']:.0f} s for the first "
+             "value + gradient, compilation included; goal <= 4 GB", f"{machine(r['machine'])}, {dated(path, r)}",
+             f"`python benchmarks/gradient_memory.py --out {path}`")]
+
+
+def pressure_solver(path="benchmarks/pressure_solver.json"):
+    r = load(path)
+    solve = {(x["problem"], x["preconditioner"]): x for x in r["solves"]}
+    parts = []
+    for problem in dict.fromkeys(p for p, _ in solve):
+        j, m = solve.get((problem, "jacobi")), solve.get((problem, "multigrid"))
+        if j and m:
+            parts.append(f"{problem}: multigrid {j['solve_ms'] / m['solve_ms']:.1f}x faster ({m['solve_ms']:.2f} ms, "
+                         f"{m['iterations']} iterations; Jacobi {j['iterations']})")
+    steps = {x["preconditioner"]: x["ms_per_step"] for x in r["steps"]}
+    if {"jacobi", "multigrid"} <= set(steps):
+        parts.append(f"the coupled Goldschmidt step {steps['multigrid']:.1f} against {steps['jacobi']:.1f} ms")
+    return [("pressure solve, multigrid against Jacobi", "; ".join(parts), f"{machine(r['machine'])}, {dated(path, r)}",
+             f"`python benchmarks/pressure_solver.py --out {path}`")]
+
+
+def sweep(path="benchmarks/sweep.json"):
+    r = load(path)
+    return [(f"{r['members']}-member sweep of the small cloud to t = {r['t_end']} s, whole commands",
+             f"{r['sweep_1dev_s']:.1f} s as one batched command on 1 device ({r['sweep_4dev_s']:.1f} s on 4 virtual "
+             f"devices of the same cores), against {r['separate_s']:.1f} s as {r['members']} runs "
+             f"({r['ratio_1dev']:.3f}x)", f"{machine(r['machine'])}, {dated(path, r)}",
+             f"`python benchmarks/sweep.py --members {r['members']} --t-end {r['t_end']} --out {path}`")]
+
+
+ROWS = (dem_equal_cores, jax_path, goldschmidt_equal_cores, compare_run, gradient_memory, pressure_solver, sweep,
+        partitioned, first_run)
 HAND_KEPT = "the-current-figures-as-kept-by-hand-until-2026-12-25"
 WITHOUT_JSON = [
-    ("gradient memory through 10,080 substeps of 24,750 spheres", "python benchmarks/gradient_memory.py",
-     HAND_KEPT),
-    ("pressure solve, multigrid against Jacobi", "python benchmarks/pressure_solver.py",
-     HAND_KEPT),
-    ("16-member sweep of the small cloud", "python benchmarks/sweep.py --members 16 --t-end 0.05",
-     HAND_KEPT),
-    ("Goldschmidt over 0.1 s beside DPMFoam, start-up and compilation included",
-     "python benchmarks/goldschmidt_peer.py --variants jacobi --peer-json benchmarks/goldschmidt_peer.json",
-     HAND_KEPT),
+    ("Goldschmidt over 0.1 s beside DPMFoam, start-up and compilation included (its script writes only the "
+     "peer's record)", "python benchmarks/goldschmidt_peer.py --variants jacobi --peer-json benchmarks/goldschmidt_peer.json"),
 ]
 
 
 def table() -> str:
     lines = [BEGIN, "", "| what | figure | machine, date | command (record) |", "| --- | --- | --- | --- |"]
+    unrecorded = [(what, f"`{cmd}`") for what, cmd in WITHOUT_JSON]
     for row in ROWS:
         try:
             lines += [f"| {' | '.join(cells)} |" for cells in row()]
-        except FileNotFoundError as err:
-            lines.append(f"| {row.__name__} | no record: {err.filename} | | |")
-    lines += ["", "Figures whose benchmarks write no JSON record yet (their latest measurement is in the history):", ""]
-    lines += [f"- {what}: `{cmd}` ([history](#{anchor}))" for what, cmd, anchor in WITHOUT_JSON]
+        except FileNotFoundError:  # a benchmark that writes a record, not run since it could
+            what, cmd = " ".join(row.__doc__.split()).split(": ", 1)
+            unrecorded.append((what, cmd))
+    lines += ["", "Figures without a JSON record (their latest measurement is in the [history](#" + HAND_KEPT + ")):",
+              ""]
+    lines += [f"- {what}: {cmd}" for what, cmd in unrecorded]
     return "\n".join(lines + ["", END])
 
 

@@ -11,9 +11,12 @@ device memory too).
 
     python benchmarks/gradient_memory.py                       # 840 fluid steps = 10,080 substeps
     python benchmarks/gradient_memory.py --fluid-steps 56      # a quick look (same chunk length)
+    python benchmarks/gradient_memory.py --out benchmarks/gradient_memory.json   # the record of the figures
 """
 
 import argparse
+import datetime
+import json
 import resource
 import time
 
@@ -22,6 +25,7 @@ import jax.numpy as jnp
 
 import cfddem_jax as cd
 from cfddem_jax.lab import bench
+from cfddem_jax.paths import write_text
 
 
 def main():
@@ -29,6 +33,7 @@ def main():
     ap.add_argument("--fluid-steps", type=int, default=840)
     ap.add_argument("--save-every", type=int, default=28)
     ap.add_argument("--positions", default=None, help="centres CSV (default: the tutorial's lattice)")
+    ap.add_argument("--out", default=None, help="also write the figures as JSON")
     args = ap.parse_args()
     cfg = bench.goldschmidt_config(args.positions)
     cfg = cd.with_updates(cfg, {"drag.law": "di_felice", "time.t_end": args.fluid_steps * cfg.time.dt})
@@ -47,10 +52,16 @@ def main():
     t0 = time.perf_counter()
     value, grad = jax.block_until_ready(jax.jit(jax.value_and_grad(height))(params))
     wall = time.perf_counter() - t0
-    g = {k: float(v) for k, v in vars(grad.drag).items()}
+    g = {k: float(v) for k, v in vars(grad.drag).items() if not isinstance(v, str)}  # the law's static fields are not
     print(f"value {float(value):.6g} m, gradient {g}")
     print(f"value + gradient {wall:.0f} s (compilation included)")
-    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2:.2f} GiB")
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    print(f"peak RSS {peak:.2f} GiB")
+    if args.out:
+        write_text(args.out, json.dumps(dict(particles=n, fluid_steps=args.fluid_steps, substeps=cfg.coupling.substeps,
+                                             save_every=args.save_every, value_and_grad_s=wall, peak_rss_gib=peak,
+                                             gradient=g, date=datetime.date.today().isoformat(),
+                                             machine=bench.machine()), indent=1))
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """The pressure CG with each preconditioner, on Goldschmidt's column and on a 64^3 bed.
 
-    python benchmarks/pressure_solver.py [--problems goldschmidt,bed64,beds,cases] [--step-steps 600]
+    python benchmarks/pressure_solver.py [--problems goldschmidt,bed64,beds,cases] [--step-steps 600] [--out F.json]
 
 For each problem and preconditioner (``fluid.preconditioner``: jacobi, multigrid) it prints the CG
 iterations to the solver's tolerance (1e-6 of the right-hand side), the median wall time of the
@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
+import json
 import statistics
 import time
 
@@ -35,6 +37,7 @@ from cfddem_jax import fluid, multigrid
 from cfddem_jax.config import (Config, CouplingConfig, DomainConfig, OutputConfig, ParticlesConfig, TimeConfig,
                                validate, with_updates)
 from cfddem_jax.lab import bench
+from cfddem_jax.paths import write_text
 from cfddem_jax.simulation import init, layout, make_step
 from cfddem_jax.step import advance_chunk
 
@@ -146,6 +149,7 @@ def main(argv=None):
     ap.add_argument("--problems", default="goldschmidt,bed64")
     ap.add_argument("--step-steps", type=int, default=600,
                     help="coupled Goldschmidt steps per preconditioner (0: the solve alone)")
+    ap.add_argument("--out", default=None, help="also write the figures as JSON")
     args = ap.parse_args(argv)
     print(f"# {bench.machine()}")
     rows, steps = [], []
@@ -170,6 +174,12 @@ def main(argv=None):
         print("| --- | --- | --- | --- |")
         for name, first, ms, vz in steps:
             print(f"| {name} | {first:.1f} | {ms:.1f} | {vz:.5f} |")
+    if args.out:
+        keys = ("problem", "preconditioner", "iterations", "solve_ms", "ms_per_iteration", "compile_s")
+        write_text(args.out, json.dumps(dict(
+            solves=[dict(zip(keys, r)) for r in rows],
+            steps=[dict(preconditioner=a, first_100_s=b, ms_per_step=c, mean_vz=d) for a, b, c, d in steps],
+            step_steps=args.step_steps, date=datetime.date.today().isoformat(), machine=bench.machine()), indent=1))
     if coupled:
         print()
         print("| case, cells | preconditioner | compile s (50 steps' chunk) | ms per fluid step |")

@@ -1,6 +1,6 @@
 """A 16-member sweep of the small cloud as one ensemble against 16 separate runs.
 
-    python benchmarks/sweep.py [--members 16] [--t-end 0.1]
+    python benchmarks/sweep.py [--members 16] [--t-end 0.1] [--out benchmarks/sweep.json]
 
 Prints wall seconds of ``cfddem sweep small-cloud --set fluid.mu=...`` on 1 and on 4 (virtual, the
 same cores) devices, of the same members as separate ``cfddem run`` processes (what a user ran
@@ -11,12 +11,15 @@ compilation included. The last line is JSON.
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
 import subprocess
 import sys
 import tempfile
 import time
+
+from cfddem_jax.paths import write_text
 
 
 def _cli(args, devices=None):
@@ -34,6 +37,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--members", type=int, default=16)
     p.add_argument("--t-end", type=float, default=0.1)
+    p.add_argument("--out", default=None, help="also write the figures as JSON")
     args = p.parse_args(argv)
     values = [f"{1e-3 * (1 + 0.25 * k):.6g}" for k in range(args.members)]
     common = ["--t-end", str(args.t_end), "--json", "--quiet"]
@@ -55,6 +59,11 @@ def main(argv=None):
           f"{out['sweep_4dev_s']:.1f} s on 4; separate runs {out['separate_s']:.1f} s; "
           f"ratio {out['ratio_1dev']:.3f} (1 device), {out['ratio_4dev']:.3f} (4)")
     print(json.dumps(out))
+    if args.out:
+        from cfddem_jax.lab import bench
+
+        write_text(args.out, json.dumps(dict(out, date=datetime.date.today().isoformat(), machine=bench.machine()),
+                                        indent=1))
 
 
 if __name__ == "__main__":

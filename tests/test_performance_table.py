@@ -19,8 +19,11 @@ def test_the_current_table_is_the_records():
     assert p.returncode == 0, p.stderr
 
 
-def test_every_row_has_its_record_and_a_figure():
+def test_every_recorded_row_has_a_figure_and_a_date():
     for row in current_table.ROWS:
+        if not (ROOT / row.__defaults__[0]).exists():
+            assert row.__doc__ and ": `python benchmarks/" in row.__doc__  # listed beneath the table instead
+            continue
         for what, figure, where, command in row():
             assert what and figure and "no record" not in figure
             assert any(ch.isdigit() for ch in figure) and "20" in where  # a number, and a date
@@ -34,3 +37,13 @@ def test_a_record_without_its_date_is_refused(tmp_path, monkeypatch):
     monkeypatch.setattr(current_table, "ROOT", str(tmp_path))
     with pytest.raises(KeyError, match="date"):
         current_table.jax_path()
+
+
+def test_the_document_is_what_compare_py_writes_around_its_run():
+    # compare.py writes docs/performance.md as performance_current.md, its run, performance_notes.md:
+    # a paragraph edited in the document alone would be lost at its next run.
+    doc = (ROOT / "docs" / "performance.md").read_text()
+    current = (ROOT / "benchmarks" / "performance_current.md").read_text().strip()
+    notes = (ROOT / "benchmarks" / "performance_notes.md").read_text().strip()
+    assert doc.startswith("# Performance\n\n" + current + "\n")
+    assert doc.rstrip().endswith(notes)
