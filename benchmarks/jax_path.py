@@ -18,7 +18,7 @@ import os
 import statistics
 import sys
 
-from compare import ROOT, ours  # noqa: E402 (a sibling script)
+from compare import ROOT, ours  # a sibling script
 
 from cfddem_jax.paths import write_text
 

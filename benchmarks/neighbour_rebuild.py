@@ -11,21 +11,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import time
 
-import jax
+from dem_profile import ms_per_iteration  # a sibling script: the same timing as the substep's profile
 
 from cfddem_jax import dem
 from cfddem_jax.lab import bench
 from cfddem_jax.simulation import init, make_step
-
-
-def ms_per_iteration(body, carry, iterations=5):
-    loop = jax.jit(lambda c: jax.lax.fori_loop(0, iterations, lambda _, c: body(c), c))
-    jax.block_until_ready(loop(carry))
-    t0 = time.perf_counter()
-    jax.block_until_ready(loop(carry))
-    return 1e3 * (time.perf_counter() - t0) / iterations
 
 
 def main(argv=None):
@@ -48,8 +39,9 @@ def main(argv=None):
         new = stale(nb).update(x)
         return new, dem.remap_history(nb.idx, new.idx, h, n)
 
-    ours = ms_per_iteration(lambda c: dem._update_in_jax(box, stale(c[0]), x, c[1]), (nbrs, state.particles.history))
-    theirs = ms_per_iteration(jax_md, (nbrs, state.particles.history))
+    ours = ms_per_iteration(lambda c: dem._update_in_jax(box, stale(c[0]), x, c[1]), (nbrs, state.particles.history),
+                            iterations=5)
+    theirs = ms_per_iteration(jax_md, (nbrs, state.particles.history), iterations=5)
     print(f"rebuild + history remap: neighbours.build {ours:.1f} ms, jax-md's {theirs:.1f} ms ({theirs / ours:.2f}x)")
 
 
