@@ -6,7 +6,9 @@ and DPMFoam (``peers/openfoam/run_goldschmidt.sh``)
 where those are installed: A B A B ..., ``--rounds`` times, each in its own process, so both
 see the same machine. The DEM column runs at equal resources, once per count in ``--cores``: ours
 under ``taskset`` on that many cores, LIGGGHTS with as many MPI ranks under the same ``taskset``;
-the figure compared is each process's whole wall time (start-up, compilation, the run). Then ``bench fluid``, ``bench grad``, and the DEM cost per particle-step
+the figure compared is each process's whole wall time (start-up, compilation, the run). The
+Goldschmidt column likewise, DPMFoam with as many MPI ranks (its mesh decomposed along y), wall
+time per simulated second of the loop. Then ``bench fluid``, ``bench grad``, and the DEM cost per particle-step
 from 5,000 to 160,000 spheres (a PNG). Medians and ratios go to the Markdown report with the
 machine (CPU, cores, jax version), between the current figures (``performance_current.md``, its
 table generated from the benchmarks' JSON records by ``current_table.py``, run again at the end)
@@ -15,6 +17,7 @@ and the notes (``performance_notes.md``, written by hand); the raw figures to a 
     python benchmarks/compare.py [--peers benchmarks/peers] [--rounds 3] [--cores 1,2] [--out docs/performance.md]
         [--scaling 5000,10000,20000,40000,80000,160000] [--from-json docs/performance.json]
     python benchmarks/compare.py --only dem [--cores 1,2] [--rounds 3]   # the equal-cores DEM table alone
+    python benchmarks/compare.py --only goldschmidt [--cores 1,2] [--rounds 3]   # Goldschmidt beside DPMFoam alone
 """
 
 import argparse
@@ -150,8 +153,8 @@ def parse(argv=None):
     ap.add_argument("--peers", default=os.environ.get("CFDDEM_PEERS") or os.path.join(HERE, "peers"),
                     help="the peers' scripts (default: $CFDDEM_PEERS, else benchmarks/peers beside this script)")
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--cores", default="1,2", help="the DEM column's core counts, ours pinned and LIGGGHTS as many "
-                    "ranks (default 1,2)")
+    ap.add_argument("--cores", default="1,2", help="the core counts of the DEM and Goldschmidt comparisons, ours "
+                    "pinned and LIGGGHTS or DPMFoam as many ranks (default 1,2)")
     ap.add_argument("--only", choices=["dem", "goldschmidt"], default=None,
                     help="dem: only the DEM column at equal cores; goldschmidt: only the Goldschmidt column against "
                     "DPMFoam at equal cores; prints its table, writes --json (no report)")
