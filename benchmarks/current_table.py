@@ -79,7 +79,7 @@ def jax_path(path="benchmarks/jax_path.json"):
     k, j = med(r["rows"]["kernels"], "particle_steps_per_s"), med(r["rows"]["jax"], "particle_steps_per_s")
     n = r["rows"]["jax"][0]["particles"]
     return [(f"the DEM's JAX contact path (a GPU's, or a CPU's without a compiler) against the compiled kernels, "
-             f"{n:,} spheres, {r['steps']:,} steps from the start, compilation included",
+             f"{n:,} spheres, {r['steps']:,} steps from the start, loop rates (compilation excluded)",
              f"the kernels **{r['ratio']:.1f}x** faster ({k:.3g} against {j:.3g} particle-steps/s); goal <= 4x",
              f"{machine(r['machine'], count(r['cores'], 'core'))}, {r['rounds']} round(s), {dated(path, r)}",
              f"`python benchmarks/jax_path.py --cores {r['cores']} --rounds {r['rounds']}` (`{path}`)")]
@@ -134,7 +134,7 @@ def partitioned(path="benchmarks/partitioned.json"):
              f"{runs['liggghts-parallel']['wall_s'] / mono:.2f}x the monolithic run's wall time ({mono:.1f} s); "
              f"the exchange {100 * min(shares):.0f}-{100 * max(shares):.0f}% of a partitioned run's wall time",
              (machine(r["machine"]) if "machine" in r else "machine not in the record") +
-             f"; LIGGGHTS 3.8 (1 rank), {dated(path, r)}", f"`python benchmarks/partitioned.py --out {path}`")]
+             f"; LIGGGHTS 3.8 (1 rank), {dated(path, r)}", f"`python benchmarks/partitioned.py --out {path} --force`")]
 
 
 def first_run(path="benchmarks/first_run.json"):
@@ -191,8 +191,8 @@ ROWS = (dem_equal_cores, jax_path, goldschmidt_equal_cores, compare_run, gradien
         partitioned, first_run)
 HAND_KEPT = "the-current-figures-as-kept-by-hand-until-2026-12-25"
 WITHOUT_JSON = [
-    ("Goldschmidt over 0.1 s beside DPMFoam, start-up and compilation included (its script writes only the "
-     "peer's record)", "python benchmarks/goldschmidt_peer.py --variants jacobi --peer-json benchmarks/goldschmidt_peer.json"),
+    ("Goldschmidt over 0.1 s beside DPMFoam, start-up and compilation included (the script prints ours and "
+     "keeps a JSON of DPMFoam's run only)", "python benchmarks/goldschmidt_peer.py --variants jacobi --peer-json benchmarks/goldschmidt_peer.json"),
 ]
 
 

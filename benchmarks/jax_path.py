@@ -3,10 +3,10 @@ GPU runs, and a CPU without a compiler).
 
     python benchmarks/jax_path.py [--cores 1] [--steps 2000] [--rounds 1] [--out benchmarks/jax_path.json]
 
-Runs ``cfddem bench dem`` on the 20,216-sphere settling column (whole runs of ``--steps`` DEM steps
-from the start, compilation included) with the kernels and with ``CFDDEM_NATIVE=0``, each in its
-own process under ``taskset`` on ``--cores`` cores, alternating. Writes the rows and the ratio of the
-medians' loop rates to ``--out``. About 2 minutes a round on one core.
+Runs ``cfddem bench dem`` on the 20,216-sphere settling column (``--steps`` DEM steps from the
+start) with the kernels and with ``CFDDEM_NATIVE=0``, each in its own process under ``taskset`` on
+``--cores`` cores, alternating. Writes the rows (loop rates, compilation excluded; each row also
+has its process's whole wall time) and the ratio of the medians' loop rates to ``--out``. About 2 minutes a round on one core.
 """
 
 from __future__ import annotations

@@ -108,6 +108,8 @@ def test_extra_slots_do_not_enlarge_the_cells():
     assert wide.update(x0 + 0.6 * box.skin).idx.shape == wide.idx.shape
 
 
+# jax-md's own allocation writes int64 indices into its int32 list under x64 (the values fit).
+@pytest.mark.filterwarnings("ignore:scatter inputs have incompatible types:FutureWarning")
 @pytest.mark.parametrize("periodic,size,precision", [((False, False, False), (0.05, 0.04, 0.03), "float64"),
                                                      ((True, True, False), (0.05, 0.04, 0.03), "float32"),
                                                      ((True, False, True), (0.011, 0.05, 0.012), "float64")])
