@@ -26,13 +26,13 @@ import json
 import os
 import re
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
 import time
 
 import current_table  # a sibling script
+from current_table import by_cores, median
 
 from cfddem_jax.paths import write_text
 
@@ -80,9 +80,8 @@ def goldschmidt_table(ours_rows, peer_rows):
     """Markdown rows: per core count, wall s per simulated s of each code (medians) and their ratio."""
     lines = ["| cores (ours) / MPI ranks (DPMFoam) | cfddem-jax, wall s per simulated s | DPMFoam | ours / DPMFoam |",
              "| --- | --- | --- | --- |"]
-    for cores in sorted({row["cores"] for row in ours_rows}):
-        a = median([r for r in ours_rows if r["cores"] == cores], "wall_per_sim_second")
-        b = median([r for r in peer_rows if r["cores"] == cores], "wall_per_sim_second")
+    for cores, mine, theirs in by_cores(ours_rows, peer_rows):
+        a, b = median(mine, "wall_per_sim_second"), median(theirs, "wall_per_sim_second")
         lines.append(f"| {cores} | {a:.4g} | {b:.4g} | {a / b:.3f} |")
     return lines
 
@@ -91,11 +90,7 @@ def equal_cores_table(ours_rows, peer_rows):
     """Markdown rows: per core count, the whole runs' wall times (medians) and LIGGGHTS' time over ours."""
     lines = ["| cores (ours) / MPI ranks (LIGGGHTS) | whole run, cfddem-jax | whole run, LIGGGHTS 3.8 | speed, ours / "
              "LIGGGHTS | loop rates, particle-steps/s (ours, LIGGGHTS) | goal |", "| --- | --- | --- | --- | --- | --- |"]
-    for cores in sorted({r["cores"] for r in ours_rows if r.get("cores")}):
-        mine = [r for r in ours_rows if r.get("cores") == cores]
-        theirs = [r for r in peer_rows if r.get("cores") == cores]
-        if not theirs:
-            continue
+    for cores, mine, theirs in by_cores(ours_rows, peer_rows):
         a, b = median(mine, "process_wall_s"), median(theirs, "process_wall_s")
         each = ", ".join(f"{q['process_wall_s'] / p['process_wall_s']:.2f}" for p, q in zip(mine, theirs))
         lines.append(f"| {cores} | {a:.1f} s | {b:.1f} s | **{b / a:.2f}** (rounds: {each}) | "
@@ -116,10 +111,6 @@ def dpmfoam(peers, t_end, cores=1):
 def window_ratios(ours_rows, peer_rows):
     """Per round, ours / the peer's rate in each window (the windows both runs have)."""
     return [[a / b for a, b in zip(o["window_rates"], p["window_rates"])] for o, p in zip(ours_rows, peer_rows)]
-
-
-def median(rows, key):
-    return statistics.median(r[key] for r in rows)
 
 
 def settle_csv(peers, n, folder):
@@ -292,15 +283,14 @@ def write_report(path, r, png, args):
         dem_table = ["LIGGGHTS not installed, or cores not recorded: no DEM comparison at equal cores."]
     lines.append(f"| DEM column, N = {n}, all cores | particle-steps/s | {dem:.3g} | (at equal cores: the table "
                  f"below) | | |")
-    if r["rows"]["dpmfoam"]:
-        for cores in sorted({row.get("cores", 0) for row in r["rows"]["ours_goldschmidt"]}):
-            a = median([x for x in r["rows"]["ours_goldschmidt"] if x.get("cores", 0) == cores], "wall_per_sim_second")
-            b = median([x for x in r["rows"]["dpmfoam"] if x.get("cores", 0) == cores], "wall_per_sim_second")
-            lines.append(f"| Goldschmidt, {r['rows']['ours_goldschmidt'][0]['particles']} spheres, {cores} core(s) "
-                         f"/ rank(s) | wall s per simulated s | {a:.4g} | DPMFoam: {b:.4g} | {a / b:.3f} | <= 0.2 |")
-    else:
+    gold_rows = list(by_cores(r["rows"]["ours_goldschmidt"], r["rows"]["dpmfoam"]))
+    for cores, mine, theirs in gold_rows:
+        a, b = median(mine, "wall_per_sim_second"), median(theirs, "wall_per_sim_second")
+        lines.append(f"| Goldschmidt, {r['rows']['ours_goldschmidt'][0]['particles']} spheres, {cores} core(s) "
+                     f"/ rank(s) | wall s per simulated s | {a:.4g} | DPMFoam: {b:.4g} | {a / b:.3f} | <= 0.2 |")
+    if not gold_rows:  # DPMFoam not installed, or a record from before the runs at equal cores
         lines.append(f"| Goldschmidt, {r['rows']['ours_goldschmidt'][0]['particles']} spheres | wall s per simulated "
-                     f"s | {gold:.4g} | DPMFoam not installed | | <= 0.2 |")
+                     f"s | {gold:.4g} | no DPMFoam run at equal cores | | <= 0.2 |")
     lines += [
         f"| Goldschmidt | particle x fluid-steps/s | {gold_pf:.3g} | | | |",
         f"| VANS step alone, 64^3 | cell-steps/s | {r['fluid']['cell_steps_per_s']:.3g} | | | |",

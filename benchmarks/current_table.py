@@ -49,23 +49,29 @@ def count(n, noun):
     return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
-def med(rows, key):
+def median(rows, key):
     return statistics.median(r[key] for r in rows)
+
+
+def by_cores(ours, peer):
+    """``(cores, our rows, the peer's rows)`` for each core count both sides ran at, in order."""
+    for cores in sorted({row["cores"] for row in ours if row.get("cores")}):
+        theirs = [row for row in peer if row.get("cores") == cores]
+        if theirs:
+            yield cores, [row for row in ours if row.get("cores") == cores], theirs
 
 
 def dem_equal_cores(path="benchmarks/dem_equal_cores.json"):
     r = load(path)
     ours, peer = r["rows"]["ours_dem"], r["rows"]["liggghts"]
     whole, loops = [], []
-    for cores in sorted({row["cores"] for row in ours}):
-        a = [row for row in ours if row["cores"] == cores]
-        b = [row for row in peer if row["cores"] == cores]
+    for cores, a, b in by_cores(ours, peer):
         rounds = ", ".join(f"{y['process_wall_s'] / x['process_wall_s']:.2f}" for x, y in zip(a, b))
-        t_a, t_b = med(a, "process_wall_s"), med(b, "process_wall_s")
+        t_a, t_b = median(a, "process_wall_s"), median(b, "process_wall_s")
         whole.append(f"{count(cores, 'core')} against {count(cores, 'MPI rank')}: **{t_b / t_a:.2f}x** LIGGGHTS' speed "
                      f"({t_a:.1f} s against {t_b:.1f} s; rounds {rounds})")
-        loops.append(f"{count(cores, 'core')}: ours {med(a, 'particle_steps_per_s'):.3g}, LIGGGHTS "
-                     f"{med(b, 'particle_steps_per_s'):.3g}")
+        loops.append(f"{count(cores, 'core')}: ours {median(a, 'particle_steps_per_s'):.3g}, LIGGGHTS "
+                     f"{median(b, 'particle_steps_per_s'):.3g}")
     n, steps = ours[0]["particles"], r["steps"]
     where = f"{machine(r['machine'])}, {r['rounds']} rounds alternating, both under the same `taskset`, {dated(path, r)}"
     command = f"`python benchmarks/compare.py --only dem --rounds {r['rounds']} --cores 1,2` (`{path}`)"
@@ -76,7 +82,7 @@ def dem_equal_cores(path="benchmarks/dem_equal_cores.json"):
 
 def jax_path(path="benchmarks/jax_path.json"):
     r = load(path)
-    k, j = med(r["rows"]["kernels"], "particle_steps_per_s"), med(r["rows"]["jax"], "particle_steps_per_s")
+    k, j = median(r["rows"]["kernels"], "particle_steps_per_s"), median(r["rows"]["jax"], "particle_steps_per_s")
     n = r["rows"]["jax"][0]["particles"]
     return [(f"the DEM's JAX contact path (a GPU's, or a CPU's without a compiler) against the compiled kernels, "
              f"{n:,} spheres, {r['steps']:,} steps from the start, loop rates (compilation excluded)",
@@ -111,9 +117,8 @@ def goldschmidt_equal_cores(path="benchmarks/goldschmidt_equal_cores.json"):
     r = load(path)
     ours, peer = r["rows"]["ours_goldschmidt"], r["rows"]["dpmfoam"]
     parts = []
-    for cores in sorted({row["cores"] for row in ours}):
-        a = med([x for x in ours if x["cores"] == cores], "wall_per_sim_second")
-        b = med([x for x in peer if x["cores"] == cores], "wall_per_sim_second")
+    for cores, mine, theirs in by_cores(ours, peer):
+        a, b = median(mine, "wall_per_sim_second"), median(theirs, "wall_per_sim_second")
         parts.append(f"{count(cores, 'core')} against {count(cores, 'MPI rank')}: **{a / b:.3f}** of DPMFoam's "
                      f"({a:,.0f} s against {b:,.0f} s)")
     return [(f"Goldschmidt column, {ours[0]['particles']:,} spheres, wall time per simulated second at equal cores "

@@ -15,10 +15,9 @@ import argparse
 import datetime
 import json
 import os
-import statistics
 import sys
 
-from compare import ROOT, ours  # a sibling script
+from compare import ROOT, median, ours  # a sibling script
 
 from cfddem_jax.paths import write_text
 
@@ -37,7 +36,7 @@ def main(argv=None):
             os.environ["CFDDEM_NATIVE"] = value
             rows[path].append(ours("dem", "--particles", "20000", "--steps", str(args.steps), cores=args.cores))
     os.environ.pop("CFDDEM_NATIVE")
-    rate = {path: statistics.median(r["particle_steps_per_s"] for r in rs) for path, rs in rows.items()}
+    rate = {path: median(rs, "particle_steps_per_s") for path, rs in rows.items()}
     result = dict(rows=rows, cores=args.cores, steps=args.steps, rounds=args.rounds,
                   date=datetime.date.today().isoformat(), ratio=rate["kernels"] / rate["jax"],
                   machine={k: rows["jax"][0].get(k) for k in ("cpu", "machine_cores", "jax", "device")})
