@@ -251,8 +251,8 @@ def _allocate(box: Box, position, extra_capacity: int = 0, capacity_multiplier: 
 
 
 def _with_slots(nbrs, extra: int):
-    """The list with ``extra`` more (empty) slots a row. jax-md's own ``extra_capacity`` adds them
-    to each cell of its cell list too, which ``neighbours.build`` pays for in every rebuild."""
+    """The list with ``extra`` more (empty) slots a row. (jax-md's own ``extra_capacity`` adds them
+    to each cell of its cell list too, which ``neighbours.build`` would pay for in every rebuild.)"""
     if extra <= 0:
         return nbrs
     n = nbrs.idx.shape[0]
@@ -295,9 +295,10 @@ def allocate_for_packing(box: Box, position, radius: float, capacity_multiplier:
     now = _allocate(box, position, 0, capacity_multiplier)
     # The larger of each capacity: the cells of the start can be fuller than the lattice's where a
     # cell's alignment catches more sites of the starting arrangement.
+    # Both are at least the start's own, so the start's list, widened, is the list of these capacities.
     slots = max(neighbour_capacity(dense), neighbour_capacity(now))
     cells = max(dense.cell_list_capacity or 0, now.cell_list_capacity or 0) or None
-    nbrs = _allocate(box, position, 0, capacity_multiplier, (slots, cells))
+    nbrs = dataclasses.replace(_with_slots(now, slots - neighbour_capacity(now)), cell_list_capacity=cells)
     _LAST_LISTS[key] = nbrs
     return nbrs
 

@@ -38,6 +38,16 @@ def _grid(sides, reach: float):
     return per_side, sides / per_side
 
 
+def _cells(xp, sides, reach: float, position):
+    """Each particle's cell of jax-md's grid as jax-md assigns it (truncated, wrapped): its three
+    indices and its flat index (x fastest), with the cells per side; ``xp`` numpy or jax.numpy, so
+    that the host's capacity and the JAX build count the same cells."""
+    per_side, size = _grid(sides, reach)
+    cell = xp.mod((position / xp.asarray(size, position.dtype)).astype(xp.int32), xp.asarray(per_side, xp.int32))
+    stride = xp.asarray([1, per_side[0], per_side[0] * per_side[1]], xp.int32)
+    return cell, xp.sum(cell * stride, axis=1), per_side, stride
+
+
 _SHIFTS = np.array(list(itertools.product((-1, 0, 1), repeat=3)), np.int64)  # (27, 3)
 
 
@@ -47,18 +57,14 @@ def candidates(sides, reach: float, cell_capacity, position):
     n = position.shape[0]
     if cell_capacity is None:
         return jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None], (n, n)), jnp.asarray(False)
-    per_side, size = _grid(sides, reach)
-    cell = jnp.floor(jnp.mod(position, jnp.asarray(sides, position.dtype)) / jnp.asarray(size, position.dtype))
-    cell = jnp.clip(cell.astype(jnp.int32), 0, jnp.asarray(per_side - 1, jnp.int32))
-    stride = np.array([1, per_side[0], per_side[0] * per_side[1]], np.int64)
-    flat = jnp.sum(cell * jnp.asarray(stride, jnp.int32), axis=1)
+    cell, flat, per_side, stride = _cells(jnp, sides, reach, position)
     order = jnp.argsort(flat).astype(jnp.int32)
     count = jnp.zeros(int(np.prod(per_side)), jnp.int32).at[flat].add(1)
     start = jnp.cumsum(count) - count
     # jax-md's grid wraps every axis (bounded ones are padded by 2 reach, so nothing is found across
     # them); at three or more cells a side the 27 shifted cells are distinct.
     around = jnp.mod(cell[:, None, :] + jnp.asarray(_SHIFTS, jnp.int32), jnp.asarray(per_side, jnp.int32))
-    around = jnp.sum(around * jnp.asarray(stride, jnp.int32), axis=-1)  # (N, 27)
+    around = jnp.sum(around * stride, axis=-1)  # (N, 27)
     slot = jnp.arange(cell_capacity, dtype=jnp.int32)
     held = slot < count[around][..., None]  # (N, 27, C)
     where = jnp.minimum(start[around][..., None] + slot, n - 1)
@@ -89,10 +95,7 @@ def uses_cells(sides, reach: float) -> bool:
 
 
 def _fullest_cell(sides, reach: float, x: np.ndarray) -> int:
-    per_side, size = _grid(sides, reach)
-    cell = np.mod((x / size.astype(x.dtype)).astype(np.int32), per_side)  # jax-md's truncation
-    flat = cell[:, 0] + per_side[0] * (cell[:, 1] + per_side[1] * cell[:, 2])
-    return int(np.bincount(flat).max()) if len(x) else 0
+    return int(np.bincount(_cells(np, sides, reach, x)[1]).max()) if len(x) else 0
 
 
 def _pairs(sides, reach: float, x: np.ndarray):
