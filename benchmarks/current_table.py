@@ -83,10 +83,13 @@ def dem_equal_cores(path="benchmarks/dem_equal_cores.json"):
 def jax_path(path="benchmarks/jax_path.json"):
     r = load(path)
     k, j = median(r["rows"]["kernels"], "particle_steps_per_s"), median(r["rows"]["jax"], "particle_steps_per_s")
+    t_k, t_j = median(r["rows"]["kernels"], "process_wall_s"), median(r["rows"]["jax"], "process_wall_s")
     n = r["rows"]["jax"][0]["particles"]
     return [(f"the DEM's JAX contact path (a GPU's, or a CPU's without a compiler) against the compiled kernels, "
-             f"{n:,} spheres, {r['steps']:,} steps from the start, loop rates (compilation excluded)",
-             f"the kernels **{r['ratio']:.1f}x** faster ({k:.3g} against {j:.3g} particle-steps/s); goal <= 4x",
+             f"{n:,} spheres, {r['steps']:,} steps from the start",
+             f"whole processes (start-up and compilation included) {t_j:.1f} s against {t_k:.1f} s, "
+             f"**{t_j / t_k:.1f}x**; loop rates (compilation excluded) {j:.3g} against {k:.3g} particle-steps/s, "
+             f"the kernels **{r['ratio']:.1f}x** faster; goal <= 4x",
              f"{machine(r['machine'], count(r['cores'], 'core'))}, {r['rounds']} round(s), {dated(path, r)}",
              f"`python benchmarks/jax_path.py --cores {r['cores']} --rounds {r['rounds']}` (`{path}`)")]
 
