@@ -512,17 +512,22 @@ def _in_place_update_fwd(box, position, reference, idx, history):
     return out, (idx, out[1], out[3])
 
 
-def _in_place_update_bwd(box, residuals, cotangents):
-    """The history's cotangent back through the remap (where the list was rebuilt); the list and
-    the reference positions carry none (they only decide when to rebuild)."""
-    old_idx, new_idx, rebuilt = residuals
-    history_bar = cotangents[2]
+def _history_bar(old_idx, new_idx, rebuilt, history_bar):
+    """The history's cotangent back through the remap from ``old_idx`` to ``new_idx`` (where the
+    list was rebuilt; otherwise the slots did not move)."""
     n = old_idx.shape[0]
 
     def through_remap(h):
         return jax.vjp(lambda x: remap_history(old_idx, new_idx, x, n), h)[1](h)[0]
 
-    history_bar = jax.lax.cond(rebuilt > 0, through_remap, lambda h: h, history_bar)
+    return jax.lax.cond(rebuilt, through_remap, lambda h: h, history_bar)
+
+
+def _in_place_update_bwd(box, residuals, cotangents):
+    """The history's cotangent back through the remap; the list and the reference positions carry
+    none (they only decide when to rebuild)."""
+    old_idx, new_idx, rebuilt = residuals
+    history_bar = _history_bar(old_idx, new_idx, rebuilt > 0, cotangents[2])
     return (jnp.zeros_like(cotangents[0]), jnp.zeros_like(cotangents[0]), None, history_bar)
 
 
@@ -533,23 +538,47 @@ def _update_in_jax(box: Box, nbrs, position, history):
     """The same rule as the compiled update's, in JAX (``neighbours.build``): rebuild when a particle
     has moved more than skin / 2 since the last build, the histories remapped to the new slots."""
     (partition,) = load("partition")
-    n, k = nbrs.idx.shape
-    moved = _min_image(position - nbrs.reference_position, box)
-    stale = jnp.max(jnp.sum(moved * moved, axis=-1)) > (0.5 * box.skin) ** 2
-
-    def rebuild(x, h):
-        idx, occupancy, cell_overflow = neighbours.build(box.sides(), box.reach, nbrs.cell_list_capacity,
-                                                         lambda dr: _min_image(dr, box), x, k)
-        idx = idx.astype(nbrs.idx.dtype)
-        return idx, jax.lax.stop_gradient(x), remap_history(nbrs.idx, idx, h, n), occupancy > k, cell_overflow
-
-    def keep(x, h):
-        return nbrs.idx, nbrs.reference_position, h, jnp.asarray(False), jnp.asarray(False)
-
-    idx, reference, history, over, cell_over = jax.lax.cond(stale, rebuild, keep, position, history)
+    idx, reference, history, over, cell_over, _ = _rebuilt_in_jax(box, nbrs.cell_list_capacity, position,
+                                                                  nbrs.reference_position, nbrs.idx, history)
     codes = partition.PartitionErrorCode
     error = nbrs.error.update(codes.NEIGHBOR_LIST_OVERFLOW, over).update(codes.CELL_LIST_OVERFLOW, cell_over)
     return dataclasses.replace(nbrs, idx=idx, reference_position=reference, error=error), history
+
+
+# The remap's derivative by hand, as the compiled update's: reverse mode then keeps the two lists
+# and the flag per substep, not the remap's gather indices and masks. Under
+# ``lax.platform_dependent`` the branches' residuals share slots by type, so this one's would
+# otherwise be kept beside the compiled branch's on the CPU too.
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _rebuilt_in_jax(box: Box, cell_capacity, position, reference, idx, history):
+    n, k = idx.shape
+    moved = _min_image(position - reference, box)
+    stale = jnp.max(jnp.sum(moved * moved, axis=-1)) > (0.5 * box.skin) ** 2
+
+    def rebuild(x, h):
+        new, occupancy, cell_overflow = neighbours.build(box.sides(), box.reach, cell_capacity,
+                                                         lambda dr: _min_image(dr, box), x, k)
+        new = new.astype(idx.dtype)
+        return new, x, remap_history(idx, new, h, n), occupancy > k, cell_overflow, jnp.asarray(True)
+
+    def keep(x, h):
+        return idx, reference, h, jnp.asarray(False), jnp.asarray(False), jnp.asarray(False)
+
+    return jax.lax.cond(stale, rebuild, keep, position, history)
+
+
+def _rebuilt_in_jax_fwd(box, cell_capacity, position, reference, idx, history):
+    out = _rebuilt_in_jax(box, cell_capacity, position, reference, idx, history)
+    return out, (idx, out[0], out[5])
+
+
+def _rebuilt_in_jax_bwd(box, cell_capacity, residuals, cotangents):
+    old_idx, new_idx, rebuilt = residuals
+    zero = jnp.zeros_like(cotangents[1])
+    return zero, zero, None, _history_bar(old_idx, new_idx, rebuilt, cotangents[2])
+
+
+_rebuilt_in_jax.defvjp(_rebuilt_in_jax_fwd, _rebuilt_in_jax_bwd)
 
 
 def update_neighbours(box: Box, nbrs, position, history):

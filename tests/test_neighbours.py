@@ -131,3 +131,30 @@ def test_allocation_on_the_host_is_jax_mds(periodic, size, precision):
     np.testing.assert_array_equal(_found(ours.update(moved).idx, n), _found(theirs.update(moved).idx, n))
     # Given capacities that are too small, the list says it overflows.
     assert bool(dem._allocate(box, x, capacities=(2, ours.cell_list_capacity)).did_buffer_overflow)
+
+
+def test_history_cotangent_goes_back_through_the_remap():
+    # The JAX update's derivative is by hand (it keeps the two lists, not the remap's gathers):
+    # through a rebuild that moved slots, the transpose of remap_history; without one, the
+    # cotangent itself.
+    rng = np.random.default_rng(3)
+    n, r = 300, 0.0022
+    box = dem.Box(size=(0.04, 0.04, 0.04), periodic=(True, False, True), cutoff=2 * r, skin=0.5 * r)
+    x0 = jnp.asarray(rng.uniform(0.0, 0.04, (n, 3)))
+    nbrs = dem._allocate(box, x0)
+    h = jnp.asarray(rng.normal(size=nbrs.idx.shape + (3,)))
+    w = jnp.asarray(rng.normal(size=nbrs.idx.shape + (3,)))
+
+    def loss(h, x):
+        return jnp.sum(dem._update_in_jax(box, nbrs, x, h)[1] * w)
+
+    grad = jax.jit(jax.grad(loss))
+    np.testing.assert_array_equal(np.asarray(grad(h, x0.at[7, 0].add(0.45 * box.skin))), np.asarray(w))
+    moved = dem.wrap_positions(box, x0 + jnp.asarray(rng.normal(scale=0.5 * box.skin, size=(n, 3))))
+    new = _update(box, nbrs, moved, h)[0].idx
+    assert np.any(np.asarray(new) != np.asarray(nbrs.idx))
+    expected = jax.grad(lambda h: jnp.sum(dem.remap_history(nbrs.idx, new, h, n) * w))(h)
+    np.testing.assert_array_equal(np.asarray(grad(h, moved)), np.asarray(expected))
+    assert np.abs(np.asarray(expected) - np.asarray(w)).max() > 0.1
+    # The positions get no cotangent from the update (they only decide when to rebuild).
+    assert not np.any(np.asarray(jax.grad(loss, argnums=1)(h, moved)))
