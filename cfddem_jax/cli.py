@@ -123,6 +123,8 @@ def _parser():
     b.add_argument("--steps", type=int, default=10)
     b = kinds.add_parser("grad", parents=[common], help="value+gradient over value of a coupled rollout")
     b.add_argument("--substeps", type=int, default=1000, help="DEM substeps of the rollout (default 1000)")
+    b.add_argument("--particles", type=int, default=None, help="spheres of the cloud (default 150, the small-cloud "
+                   "case's; another count scales its radii to keep its solid fraction)")
     b.add_argument("--wrt", default="drag", choices=("drag", "all"),
                    help="differentiate with respect to the drag constants (default) or every constant")
     return p
@@ -816,7 +818,12 @@ def cmd_bench(args) -> int:
             r = bench.fluid(cells=args.cells, steps=args.steps, repeats=args.repeats, precision=args.precision)
             line = f"fluid {args.cells}^3: {r['cell_steps_per_s']:.3g} cell-steps/s (compile {r['compile_s']:.1f} s)"
         else:
-            r = bench.grad(substeps=args.substeps, repeats=args.repeats, precision=args.precision, wrt=args.wrt)
+            if args.particles is not None and not args.particles >= 1:
+                return _fail(f"--particles {args.particles}: must be at least 1")
+            if not args.substeps >= 1:
+                return _fail(f"--substeps {args.substeps}: must be at least 1")
+            r = bench.grad(substeps=args.substeps, particles=args.particles, repeats=args.repeats,
+                           precision=args.precision, wrt=args.wrt)
             line = (f"gradient: {r['substeps']} substeps, {r['particles']} spheres: value {r['value_s']:.3f} s, "
                     f"value+grad {r['value_and_grad_s']:.3f} s, ratio {r['ratio']:.2f}")
     except (ConfigError, ValueError) as exc:

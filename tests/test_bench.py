@@ -11,6 +11,8 @@ import os
 import numpy as np
 import pytest
 
+import cfddem_jax as cd
+
 from cfddem_jax import cli
 from cfddem_jax.config import contact_time
 from cfddem_jax.lab import bench
@@ -134,6 +136,22 @@ def test_bench_fluid_and_grad_report_their_keys(capsys):
     r = bench.grad(substeps=50, particles=8, repeats=1)
     assert r["substeps"] == 50 and r["particles"] == 8
     assert r["ratio"] == pytest.approx(r["value_and_grad_s"] / r["value_s"])
+
+
+def test_gradient_cloud_of_more_spheres_keeps_its_solid_fraction_and_contact_time():
+    # bench grad --particles 20000: radii scaled by s = (150 / 20000)^(1/3), the stiffness by s^3, so
+    # the solid volume in the region and the contact time (pi sqrt(m* / k) for the linear law) stay
+    # the case's; fewer spheres than 150 keep their radii.
+    base, big = bench.gradient_cloud(), bench.gradient_cloud(20000)
+    s = (150 / 20000) ** (1 / 3)
+    np.testing.assert_allclose(big.particles.radius_range, np.asarray(base.particles.radius_range) * s, rtol=1e-12)
+    assert contact_time(big) == pytest.approx(contact_time(base), rel=1e-12)
+    r_lo, r_hi = base.particles.radius_range
+    expected = 150 * 4 / 3 * math.pi * (r_hi**4 - r_lo**4) / (4 * (r_hi - r_lo))  # 150 E[V], r uniform
+    radius = np.asarray(cd.init(big)[0].particles.radius)
+    assert radius.shape == (20000,)
+    assert 4 / 3 * math.pi * np.sum(radius.astype(float) ** 3) == pytest.approx(expected, rel=0.01)  # 20,000 draws
+    assert bench.gradient_cloud(8).particles.radius_range == base.particles.radius_range
 
 
 def test_neighbour_occupancy_counts_entries_and_touching_pairs():

@@ -273,21 +273,37 @@ def value_and_grad_times(fn, arg, repeats: int):
     return compile_s, {k: statistics.median(v) for k, v in times.items()}
 
 
-def grad(substeps: int = 1000, particles: Optional[int] = None, repeats: int = 3, precision: str = "float32",
-         wrt: str = "drag") -> dict:
-    """Time of value + gradient over value for a coupled rollout of ``substeps`` DEM substeps.
+def gradient_cloud(particles: Optional[int] = None, precision: str = "float32") -> Config:
+    """The ``small-cloud`` case with ``particles`` spheres instead of 150 (None: as it is).
 
-    The rollout: the ``small-cloud`` case (150 spheres settling in water, two-way coupled),
-    ``substeps // 50`` fluid steps of 50 DEM substeps; the value is the cloud's mean height at
-    the end, the gradient is with respect to the five drag constants (``wrt="drag"``, what the
-    calibration needs) or every constant of the params (``wrt="all"``: the contact constants'
-    derivative then also runs the JAX version of the contact law backwards, see native.py).
+    More spheres keep the cloud's region, solid fraction and contact dynamics: the radii (5-10 mm)
+    scale by s = (150 / particles)^(1/3) and the linear stiffness by s^3, the masses' factor, so a
+    contact lasts the same number of substeps. Fewer keep their radii (a sparser cloud: larger
+    spheres would not fit the cells). The fluid grid is the case's (8 x 8 x 16 cells).
     """
     cfg = cases.get("small-cloud")
     updates = {"precision": precision, "coupling.substeps": 50}
     if particles is not None:
-        updates["particles.count"] = particles
-    cfg = with_updates(cfg, updates)
+        base = cfg.particles
+        s = min(1.0, (base.count / particles) ** (1.0 / 3.0))
+        r_min, r_max = base.radius_range
+        updates.update({"particles.count": particles, "particles.radius_range": (r_min * s, r_max * s),
+                        "contact.stiffness": cfg.contact.stiffness * s**3})
+    return with_updates(cfg, updates)
+
+
+def grad(substeps: int = 1000, particles: Optional[int] = None, repeats: int = 3, precision: str = "float32",
+         wrt: str = "drag") -> dict:
+    """Time of value + gradient over value for a coupled rollout of ``substeps`` DEM substeps.
+
+    The rollout: the ``small-cloud`` case (150 spheres settling in water, two-way coupled; another
+    ``particles`` count scales the cloud, ``gradient_cloud``), ``substeps // 50`` fluid steps of
+    50 DEM substeps; the value is the cloud's mean height at the end, the gradient is with respect
+    to the five drag constants (``wrt="drag"``, what the calibration needs) or every constant of
+    the params (``wrt="all"``: the contact constants' derivative then also runs the JAX version of
+    the contact law backwards, see native.py).
+    """
+    cfg = gradient_cloud(particles, precision)
     n_steps = max(1, substeps // cfg.coupling.substeps)
     state, params = init(cfg)
     step = make_step(cfg)
