@@ -52,6 +52,7 @@ ADVECTION_SCHEMES = ("upwind", "central")
 PRECONDITIONERS = ("auto", "multigrid", "jacobi")
 PRECISIONS = ("float32", "float64")
 PACKINGS = ("random", "rsa", "bcc", "relaxed")
+SHAPES = ("box", "cylinder")
 ON_EPS_FLOOR = ("warn", "error")
 MAX_STEPS = 1e9  # fluid steps of one run: beyond, a t_end is a typo (1e9 steps of a tiny case take weeks)
 MAX_OVERLAP = 0.05  # of the smaller diameter, between given positions
@@ -276,6 +277,11 @@ class DomainConfig:
     pressure_difference: float = constant(0.0, unit="Pa", range=Range(-1e12, 1e12),
                                           doc="mean pressure drop over the box's length along z",
                                           note="needs periodic z faces")
+    shape: str = key("box", choices=SHAPES, doc="the column's shape: the box, or a cylinder inside it",
+                     note="cylinder: axis along z through the box's centre; particles only so far "
+                          "(coupling.fluid_forces = false)")
+    diameter: Optional[float] = key(None, unit="m", range=_POSITIVE, doc="the cylinder's inner diameter",
+                                    note="shape = cylinder; at most the box's x and y sides")
 
     def face(self, axis: int, side: int) -> str:
         return getattr(self, FACE_NAMES[2 * axis + side])
@@ -767,6 +773,40 @@ def particle_count(cfg: Config) -> int:
     return len(p.positions) if p.positions is not None else p.count
 
 
+def _check_cylinder(cfg: Config) -> None:
+    """The rules of ``domain.shape = cylinder`` (the DEM wall is built; the fluid's closed cells
+    outside it are not, so the fluid may not act on the particles yet)."""
+    d = cfg.domain
+    if d.shape != "cylinder":
+        if d.diameter is not None:
+            raise ConfigError("domain.diameter", d.diameter, "needs domain.shape = cylinder (leave it out for a box)")
+        return
+    if d.diameter is None:
+        raise ConfigError("domain.diameter", None, "domain.shape = cylinder needs the cylinder's diameter in m")
+    if d.diameter > min(d.size[0], d.size[1]) * (1 + 1e-12):
+        raise ConfigError("domain.diameter", d.diameter,
+                          f"must be at most the box's x and y sides ({d.size[0]:g} m, {d.size[1]:g} m)")
+    for name in FACE_NAMES[:4]:
+        if getattr(d, name) != "wall":
+            raise ConfigError(f"domain.{name}", getattr(d, name), "must be wall around a cylinder (domain.shape = "
+                              "cylinder: its x and y faces lie outside the column)")
+    if cfg.coupling.fluid_forces:
+        raise ConfigError("domain.shape", d.shape, "cylinder runs particles only so far: set coupling.fluid_forces "
+                          "= false (the fluid's cells outside the cylinder are not closed off yet)")
+    p = cfg.particles
+    if p.positions is None and p.packing in ("rsa", "relaxed"):
+        raise ConfigError("particles.packing", p.packing, "must be random or bcc in a cylinder (or give "
+                          "particles.positions)")
+    r_max = particle_radii_bounds(cfg)[1]
+    if 2 * r_max >= d.diameter:
+        raise ConfigError("particles.radius", r_max, f"diameter must be < the cylinder's diameter {d.diameter} m")
+    for i, x in enumerate(p.positions or ()):
+        if math.hypot(x[0] - 0.5 * d.size[0], x[1] - 0.5 * d.size[1]) > 0.5 * d.diameter:
+            raise ConfigError("particles.positions", f"particle {i} at {tuple(x)}",
+                              f"must lie inside the cylinder of diameter {d.diameter} m around the box's centre "
+                              f"({0.5 * d.size[0]:g}, {0.5 * d.size[1]:g})")
+
+
 def validate(cfg: Config) -> Config:
     """Check every field once; raise :class:`ConfigError` naming the first bad key.
 
@@ -818,6 +858,7 @@ def validate(cfg: Config) -> Config:
                           f"out, or use particles.packing = random or rsa")
     if p.positions is not None:
         _check_overlaps(cfg)
+    _check_cylinder(cfg)
     if p.packing == "bcc":
         Range(0.0, BCC_MAX_SOLID_FRACTION, lo_open=True).check("particles.solid_fraction", p.solid_fraction)
     if p.packing == "relaxed":

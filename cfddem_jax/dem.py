@@ -31,7 +31,7 @@ import dataclasses
 import functools
 import math
 import warnings
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -55,7 +55,7 @@ class ParticleState:
     drag: jax.Array  # (N, 3) N, the drag part of ``force``
     torque: jax.Array  # (N, 3) N m
     history: jax.Array  # (N, K, 3) m, tangential spring per neighbour slot
-    wall_history: jax.Array  # (N, A, 3) m, tangential spring per bounded axis (its nearer wall)
+    wall_history: jax.Array  # (N, A, 3) m, tangential spring per plane-wall axis (its nearer wall), then the cylinder's
     radius: jax.Array  # (N,) m
     mass: jax.Array  # (N,) kg, rho_p V: derived from the params, refreshed at the start of every step
 
@@ -166,16 +166,26 @@ def bcc_lattice_constant(radius: float, solid_fraction: float) -> float:
 @dataclasses.dataclass(frozen=True)
 class Box:
     """The DEM's static geometry: the box [0, size] (m), which axes are periodic, and the neighbour
-    list's cutoff (2 r_max, m) and skin (m; rebuilt when a particle has moved skin / 2)."""
+    list's cutoff (2 r_max, m) and skin (m; rebuilt when a particle has moved skin / 2).
+    ``cylinder``: the radius (m) of a cylindrical wall inside the box, its axis along z through
+    the box's centre (None: the box alone)."""
 
     size: tuple
     periodic: tuple
     cutoff: float
     skin: float
+    cylinder: Optional[float] = None
 
     @property
     def reach(self) -> float:
         return self.cutoff + self.skin
+
+    @property
+    def plane_axes(self) -> tuple:
+        """The axes whose two faces are plane DEM walls: the bounded ones, less x and y around a
+        cylinder (the box's x and y faces lie outside it; where the cylinder touches them a sphere
+        would feel two walls)."""
+        return tuple(a for a in bounded_axes(self.periodic) if self.cylinder is None or a == 2)
 
     @property
     def wall_axes_sides(self) -> tuple:
@@ -412,12 +422,35 @@ def pair_forces(box: Box, c: LawConstants, ps: ParticleState, idx, v, omega, dt)
 
 
 def bounded_axes(periodic) -> tuple:
-    """The axes with walls (not periodic); ``ParticleState.wall_history`` has a slot for each."""
+    """The axes that are not periodic."""
     return tuple(axis for axis in range(3) if not periodic[axis])
 
 
+def wall_slots(box: Box) -> int:
+    """``ParticleState.wall_history``'s slots: one per plane-wall axis, then one for the cylinder."""
+    return len(box.plane_axes) + (box.cylinder is not None)
+
+
+def _wall_law(c: LawConstants, ps: ParticleState, v, omega, dt, n, gap, history):
+    """Forces from walls at distance ``gap`` (N, A) m along unit normals ``n`` (N, A, 3) towards
+    them (fixed walls of infinite mass, each touched as a plane at its contact point): the sum over
+    the A slots of the force (N) and torque (N m) on each sphere, and the slots' new histories."""
+    r = ps.radius[:, None]
+    overlap = r - gap
+    lever = r - 0.5 * jnp.maximum(overlap, 0.0)  # contact point at lever * n from the centre
+    v_rel = v[:, None, :] + lever[..., None] * jnp.cross(omega[:, None, :], n)
+    v_n = jnp.sum(v_rel * n, axis=-1)
+    v_t = v_rel - v_n[..., None] * n
+    xi = _tangent_update(history, n, v_t, dt)
+    f_n, f_t, xi = _pair_law(c, overlap, v_n, v_t, xi, ps.mass[:, None], r, c.wall_friction)
+    force = jnp.sum(-f_n[..., None] * n + f_t, axis=1)
+    torque = jnp.sum(lever[..., None] * jnp.cross(n, f_t), axis=1)
+    return force, torque, xi
+
+
 def wall_forces(box: Box, c: LawConstants, ps: ParticleState, v, omega, dt):
-    """Forces from the plane walls of the bounded box faces (walls do not move).
+    """Forces from the plane walls of the bounded box faces (``box.plane_axes``; walls do not
+    move); ``ps.wall_history`` holds their slots only.
 
     A sphere is narrower than the box (validated), so it touches at most one of the two walls of
     an axis: the nearer one. All bounded axes go through the contact law at once, as (N, A)
@@ -425,7 +458,7 @@ def wall_forces(box: Box, c: LawConstants, ps: ParticleState, v, omega, dt):
     That is one pass over A <= 3 slots instead of one pass per face, which would run six copies
     of every kernel (docs/design.md, "Speed on the CPU").
     """
-    axes = bounded_axes(box.periodic)
+    axes = box.plane_axes
     if not axes:
         return jnp.zeros_like(v), jnp.zeros_like(v), ps.wall_history
     sel = np.asarray(axes)
@@ -434,17 +467,24 @@ def wall_forces(box: Box, c: LawConstants, ps: ParticleState, v, omega, dt):
     high = x > 0.5 * size
     gap = jnp.where(high, size - x, x)
     n = jnp.where(high, 1.0, -1.0)[..., None] * jnp.eye(3, dtype=x.dtype)[sel]  # (N, A, 3), towards the wall
-    r = ps.radius[:, None]
-    overlap = r - gap
-    lever = r - 0.5 * jnp.maximum(overlap, 0.0)  # contact point at lever * n from the centre
-    v_rel = v[:, None, :] + lever[..., None] * jnp.cross(omega[:, None, :], n)
-    v_n = jnp.sum(v_rel * n, axis=-1)
-    v_t = v_rel - v_n[..., None] * n
-    xi = _tangent_update(ps.wall_history, n, v_t, dt)
-    f_n, f_t, xi = _pair_law(c, overlap, v_n, v_t, xi, ps.mass[:, None], r, c.wall_friction)
-    force = jnp.sum(-f_n[..., None] * n + f_t, axis=1)
-    torque = jnp.sum(lever[..., None] * jnp.cross(n, f_t), axis=1)
-    return force, torque, xi
+    return _wall_law(c, ps, v, omega, dt, n, gap, ps.wall_history)
+
+
+def cylinder_forces(box: Box, c: LawConstants, ps: ParticleState, v, omega, dt, history):
+    """Forces from the inside of the cylindrical wall of radius ``box.cylinder`` (m), axis along z
+    through the box's centre; ``history`` (N, 1, 3) is its slot.
+
+    The wall is touched as the plane tangent at the contact point (R* = r, as LIGGGHTS treats a
+    mesh wall): its concave curvature, which would widen the Hertz contact by a factor
+    (1 - r / R)^(-1/2) in one direction, is left out.
+    """
+    centre = jnp.asarray([0.5 * box.size[0], 0.5 * box.size[1]], ps.position.dtype)
+    d = ps.position[:, :2] - centre
+    rho = safe_norm(d, keepdims=True)  # (N, 1), zero on the axis
+    on_axis = rho > 0
+    radial = jnp.where(on_axis, d / jnp.where(on_axis, rho, 1.0), jnp.asarray([1.0, 0.0], d.dtype))
+    n = jnp.concatenate([radial, jnp.zeros_like(rho)], axis=-1)[:, None, :]  # outwards, towards the wall
+    return _wall_law(c, ps, v, omega, dt, n, box.cylinder - rho, history)
 
 
 def wrap_positions(box: Box, x):
@@ -466,6 +506,17 @@ def contact_forces(box: Box, law, ps: ParticleState, nbrs, v, omega, dt, use_nat
     ``use_native=False``, from the JAX laws above, which define them.
     """
     c = law.constants()
+    if box.cylinder is None:
+        return _box_contact_forces(box, c, ps, nbrs, v, omega, dt, use_native)
+    planes = len(box.plane_axes)
+    f, t, hist, whist = _box_contact_forces(box, c, dataclasses.replace(ps, wall_history=ps.wall_history[:, :planes]),
+                                            nbrs, v, omega, dt, use_native)
+    f_c, t_c, chist = cylinder_forces(box, c, ps, v, omega, dt, ps.wall_history[:, planes:])
+    return f + f_c, t + t_c, hist, jnp.concatenate([whist, chist], axis=1)
+
+
+def _box_contact_forces(box: Box, c: LawConstants, ps: ParticleState, nbrs, v, omega, dt, use_native: bool):
+    """The pairs' and the plane walls' forces (``ps.wall_history``: the planes' slots)."""
     if nbrs is None:
         f_w, t_w, whist = wall_forces(box, c, ps, v, omega, dt)
         return f_w, t_w, ps.history, whist

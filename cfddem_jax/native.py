@@ -187,7 +187,8 @@ def _attributes(box, hertz: bool, dt: float) -> dict:
     """The kernels' static settings as attributes (64-bit: XLA passes them as typed scalars). The
     law's constants are an input array, so that new constants reuse the compiled program."""
     return dict(hertz=np.int64(hertz), dt=np.float64(dt), size_x=np.float64(box.size[0]),
-                size_y=np.float64(box.size[1]), size_z=np.float64(box.size[2]), periodic=periodic_mask(box.periodic))
+                size_y=np.float64(box.size[1]), size_z=np.float64(box.size[2]), periodic=periodic_mask(box.periodic),
+                walls=axis_mask(box.plane_axes))
 
 
 def _like(*arrays):
@@ -263,7 +264,11 @@ def contact_forces(box, hertz: bool, dt: float, reference, position, velocity, o
 
 
 def periodic_mask(periodic) -> np.int64:
-    return np.int64(sum(1 << a for a in range(3) if periodic[a]))
+    return axis_mask([a for a in range(3) if periodic[a]])
+
+
+def axis_mask(axes) -> np.int64:
+    return np.int64(sum(1 << a for a in axes))
 
 
 def update_neighbours(position, reference, idx, history, reach: float, skin: float, size, periodic):

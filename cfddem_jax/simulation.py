@@ -59,8 +59,9 @@ def neighbour_settings(cfg: Config):
 
 def box(cfg: Config) -> dem.Box:
     cutoff, skin = neighbour_settings(cfg)
-    return dem.Box(size=tuple(float(s) for s in cfg.domain.size), periodic=tuple(cfg.domain.periodic), cutoff=cutoff,
-                   skin=skin)
+    d = cfg.domain
+    return dem.Box(size=tuple(float(s) for s in d.size), periodic=tuple(d.periodic), cutoff=cutoff, skin=skin,
+                   cylinder=0.5 * float(d.diameter) if d.shape == "cylinder" else None)
 
 
 def static_of(cfg: Config) -> Static:
@@ -206,20 +207,43 @@ def initial_particles(cfg: Config):
         a_hi = min(hi[a], size[a] - r_max * 1.01) if not cfg.domain.periodic[a] else hi[a] - gap
         m = int(math.floor((a_hi - a_lo) / gap)) + 1 if a_hi >= a_lo else 0
         axes.append(a_lo + gap * np.arange(max(m, 0)) + 0.5 * ((a_hi - a_lo) - gap * (max(m, 1) - 1)))
+    slack = 0.5 * (gap - 2.0 * rad) * 0.9  # each site's jitter, per axis
+    if cfg.domain.shape == "cylinder":
+        return _in_cylinder(cfg, axes, rad, slack, rng, lo, hi)
     counts = [len(x) for x in axes]
     total = int(np.prod(counts)) if all(counts) else 0
     if total < n:
-        region = tuple(tuple(float(f"{v:.6g}") for v in corner) for corner in (lo, hi))
-        raise ConfigError("particles.count", n,
-                          f"at most {total} spheres of radius {r_max:g} m fit in particles.region {region} "
-                          f"without overlap")
+        _too_many(n, total, r_max, lo, hi)
     # Draw site numbers without building the whole lattice (it can be huge for small spheres).
     flat = rng.choice(total, size=n, replace=False) if n else np.zeros(0, int)
     ijk = np.stack(np.unravel_index(flat, counts), -1) if n else np.zeros((0, 3), int)
     chosen = np.stack([axes[a][ijk[:, a]] for a in range(3)], -1) if n else np.zeros((0, 3))
     # Jitter inside each site's slack so the packing is not a perfect lattice.
-    slack = 0.5 * (gap - 2.0 * rad)[:, None] * 0.9
-    chosen = chosen + rng.uniform(-1.0, 1.0, size=(n, 3)) * slack
+    chosen = chosen + rng.uniform(-1.0, 1.0, size=(n, 3)) * slack[:, None]
+    return chosen, np.zeros((n, 3)), rad
+
+
+def _too_many(n, total, r_max, lo, hi, where="particles.region"):
+    region = tuple(tuple(float(f"{v:.6g}") for v in corner) for corner in (lo, hi))
+    raise ConfigError("particles.count", n, f"at most {total} spheres of radius {r_max:g} m fit in {where} {region} "
+                                            f"without overlap")
+
+
+def _in_cylinder(cfg: Config, axes, rad, slack, rng, lo, hi):
+    """``initial_particles``' lattice sites kept to those whose spheres, jittered, stay inside the
+    cylinder (the x-y sites are few enough to list; the z axis is drawn as in the box)."""
+    n, d = len(rad), cfg.domain
+    x, y = np.meshgrid(axes[0], axes[1], indexing="ij")
+    reach = 0.5 * d.diameter - (float(rad.max()) + math.sqrt(2.0) * float(slack.max()) if n else 0.0) * 1.01
+    inside = np.flatnonzero(np.hypot(x - 0.5 * d.size[0], y - 0.5 * d.size[1]).ravel() <= reach)
+    total = len(inside) * len(axes[2])
+    if total < n:
+        _too_many(n, total, float(rad.max()), lo, hi, f"the cylinder of diameter {d.diameter:g} m within "
+                                                      f"particles.region")
+    flat = rng.choice(total, size=n, replace=False)
+    site, k = inside[flat // len(axes[2])], flat % len(axes[2])
+    chosen = np.stack([x.ravel()[site], y.ravel()[site], axes[2][k]], -1).reshape(n, 3)
+    chosen = chosen + rng.uniform(-1.0, 1.0, size=(n, 3)) * slack[:, None]
     return chosen, np.zeros((n, 3)), rad
 
 
@@ -263,7 +287,12 @@ def bcc_sites(cfg: Config):
     m = np.floor((hi - lo) / a + 1e-9).astype(int)
     grid = np.stack(np.meshgrid(*(np.arange(k) for k in m), indexing="ij"), -1).reshape(-1, 3)
     corners = lo + a * (grid + 0.25)
-    return np.concatenate([corners, corners + 0.5 * a])
+    sites = np.concatenate([corners, corners + 0.5 * a])
+    d = cfg.domain
+    if d.shape == "cylinder":  # the sites whose spheres lie inside the cylinder
+        rho = np.hypot(sites[:, 0] - 0.5 * d.size[0], sites[:, 1] - 0.5 * d.size[1])
+        sites = sites[rho <= 0.5 * d.diameter - p.radius]
+    return sites
 
 
 
@@ -341,7 +370,7 @@ def initial_particles_state(cfg: Config, dtype, capacity: Optional[int] = None, 
     ps = ParticleState(
         position=position, velocity=jnp.asarray(vel, dtype), omega=zeros, force=zeros, drag=zeros, torque=zeros,
         history=jnp.zeros((n, k, 3), dtype),
-        wall_history=jnp.zeros((n, len(dem.bounded_axes(cfg.domain.periodic)), 3), dtype),
+        wall_history=jnp.zeros((n, dem.wall_slots(box(cfg)), 3), dtype),
         radius=radius, mass=jnp.asarray(cfg.particles.rho * sphere_volume(rad), dtype))
     return ps, nbrs
 

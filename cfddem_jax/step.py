@@ -193,11 +193,15 @@ class Static:
 
 
 def escaped(box: dem.Box, position):
-    """Whether a centre of ``position`` (N, 3), m, lies outside a bounded side of ``box``."""
+    """Whether a centre of ``position`` (N, 3), m, lies outside a bounded side of ``box`` or its
+    cylinder."""
     outside = jnp.zeros((), bool)
     for axis, side in box.wall_axes_sides:
         coordinate = position[:, axis]
         outside = outside | jnp.any((coordinate < 0.0) if side == 0 else (coordinate > box.size[axis]))
+    if box.cylinder is not None:
+        d = position[:, :2] - jnp.asarray([0.5 * box.size[0], 0.5 * box.size[1]], position.dtype)
+        outside = outside | jnp.any(jnp.sum(d * d, axis=-1) > box.cylinder**2)
     return outside
 
 

@@ -9,7 +9,7 @@
 // law for one contact and its derivative.
 //
 // Forward.  Inputs: position, velocity, omega (N, 3); radius, mass (N); history (N, K, 3);
-//   wall_history (N, A, 3); idx (N, K) int32, the dense neighbour list, each row's partners first
+//   wall_history (N, A, 3), a slot per plane-wall axis; idx (N, K) int32, the dense neighbour list, each row's partners first
 //   and then its empty slots (idx >= N), whose histories hold zero; the law's
 //   constants (7: k_n, k_t, damping factor, E*, G*, friction, wall friction), an input so that new
 //   constants need no new compilation.
@@ -47,7 +47,7 @@ struct Problem {
   T mu, mu_wall;
   T size[3];
   bool periodic[3];
-  int axes[3];  // the bounded axes, in order (wall_history's slots)
+  int axes[3];  // the axes with plane walls (the walls attribute), in order (wall_history's slots)
 };
 
 // The slot of i in row j, or -1; the search ends at the row's first empty slot.
@@ -365,7 +365,7 @@ template <ffi::DataType D>
 ffi::Error setup(Problem<ffi::NativeType<D>>& p, ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w,
                  ffi::Buffer<D> radius, ffi::Buffer<D> mass, ffi::Buffer<D> hist, ffi::Buffer<D> whist,
                  ffi::Buffer<ffi::S32> idx, ffi::Buffer<D> constants, int64_t hertz, double dt, double size_x,
-                 double size_y, double size_z, int64_t periodic) {
+                 double size_y, double size_z, int64_t periodic, int64_t walls) {
   using T = ffi::NativeType<D>;
   if (constants.element_count() != 7)
     return ffi::Error::InvalidArgument("contact: expected 7 law constants (k_n, k_t, damp, E*, G*, mu, mu_wall)");
@@ -396,9 +396,12 @@ ffi::Error setup(Problem<ffi::NativeType<D>>& p, ffi::Buffer<D> x, ffi::Buffer<D
   int a = 0;
   for (int ax = 0; ax < 3; ++ax) {
     p.periodic[ax] = (periodic >> ax) & 1;
-    if (!p.periodic[ax]) p.axes[a++] = ax;
+    if ((walls >> ax) & 1) {
+      if (p.periodic[ax]) return ffi::Error::InvalidArgument("contact: a plane wall on a periodic axis");
+      p.axes[a++] = ax;
+    }
   }
-  if (a != p.a) return ffi::Error::InvalidArgument("contact: wall_history needs one slot per bounded axis");
+  if (a != p.a) return ffi::Error::InvalidArgument("contact: wall_history needs one slot per plane-wall axis");
   return ffi::Error::Success();
 }
 
@@ -407,11 +410,11 @@ ffi::Error Contact(ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w, ffi::Bu
                    ffi::Buffer<D> mass, ffi::Buffer<D> hist, ffi::Buffer<D> whist, ffi::Buffer<ffi::S32> idx,
                    ffi::Buffer<D> constants, ffi::ResultBuffer<D> force, ffi::ResultBuffer<D> torque,
                    ffi::ResultBuffer<D> hist_out, ffi::ResultBuffer<D> whist_out, int64_t hertz, double dt,
-                   double size_x, double size_y, double size_z, int64_t periodic, int64_t threads,
-                   ffi::ThreadPool pool) {
+                   double size_x, double size_y, double size_z, int64_t periodic, int64_t walls,
+                   int64_t threads, ffi::ThreadPool pool) {
   Problem<ffi::NativeType<D>> p;
   ffi::Error err = setup<D>(p, x, v, w, radius, mass, hist, whist, idx, constants, hertz, dt, size_x, size_y, size_z,
-                            periodic);
+                            periodic, walls);
   if (err.failure()) return err;
   p.force = force->typed_data();
   p.torque = torque->typed_data();
@@ -428,11 +431,12 @@ ffi::Error ContactVjp(ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w, ffi:
                       ffi::Buffer<D> hist_out_b, ffi::Buffer<D> whist_out_b, ffi::ResultBuffer<D> x_b,
                       ffi::ResultBuffer<D> v_b, ffi::ResultBuffer<D> w_b, ffi::ResultBuffer<D> hist_b,
                       ffi::ResultBuffer<D> whist_b, ffi::ResultBuffer<D> radius_b, ffi::ResultBuffer<D> mass_b,
-                      int64_t hertz, double dt, double size_x, double size_y, double size_z, int64_t periodic) {
+                      int64_t hertz, double dt, double size_x, double size_y, double size_z, int64_t periodic,
+                      int64_t walls) {
   using T = ffi::NativeType<D>;
   Problem<T> p;
   ffi::Error err = setup<D>(p, x, v, w, radius, mass, hist, whist, idx, constants, hertz, dt, size_x, size_y, size_z,
-                            periodic);
+                            periodic, walls);
   if (err.failure()) return err;
   Adjoint<T> g{force_b.typed_data(), torque_b.typed_data(), hist_out_b.typed_data(), whist_out_b.typed_data(),
                x_b->typed_data(), v_b->typed_data(), w_b->typed_data(), hist_b->typed_data(),
@@ -467,7 +471,8 @@ ffi::Error ContactVjp(ffi::Buffer<D> x, ffi::Buffer<D> v, ffi::Buffer<D> w, ffi:
       .Attr<double>("size_x")  \
       .Attr<double>("size_y")  \
       .Attr<double>("size_z")  \
-      .Attr<int64_t>("periodic")
+      .Attr<int64_t>("periodic")  \
+      .Attr<int64_t>("walls")
 
 #define CFDDEM_CONTACT_BINDING(D) \
   CFDDEM_CONTACT_INPUTS(D) CFDDEM_FOUR(D) CFDDEM_LAW_ATTRS.Attr<int64_t>("threads").Ctx<ffi::ThreadPool>()
