@@ -108,11 +108,6 @@ def compare_run(path="docs/performance.json"):
     f = r["fluid"]
     rows.append((f"VANS step alone, {round(f['cells'] ** (1 / 3))}^3 periodic box",
                  f"{f['cell_steps_per_s']:.3g} cell-steps/s", where, command + "; alone: `cfddem bench fluid`"))
-    g = r["grad"]
-    rows.append((f"gradient, {g['particles']} spheres, {g['substeps']:,} substeps, w.r.t. the {g['wrt']} constants",
-                 f"value + gradient {g['ratio']:.2f}x the value ({g['value_and_grad_s']:.2f} s / "
-                 f"{g['value_s']:.2f} s, medians of {g['repeats']}); goal <= 3", where,
-                 command + "; alone: `cfddem bench grad`"))
     return rows
 
 
@@ -170,6 +165,19 @@ def gradient_memory(path="benchmarks/gradient_memory.json"):
              f"`python benchmarks/gradient_memory.py --out {path}`")]
 
 
+def gradient_ratio(path="benchmarks/gradient_ratio.json"):
+    """value + gradient over value at 150 and 20,000 spheres, w.r.t. the drag constants and every constant:
+    `python benchmarks/gradient_ratio.py --out benchmarks/gradient_ratio.json`"""
+    r = load(path)
+    goal = {"drag": 3, "all": 4}
+    parts = [f"{g['particles']:,} spheres w.r.t. {'the drag constants' if g['wrt'] == 'drag' else 'every constant'}: "
+             f"{g['ratio']:.2f}x ({g['value_and_grad_s']:.2f} s / {g['value_s']:.2f} s; goal <= {goal[g['wrt']]})"
+             for g in r["rows"]]
+    return [(f"gradient, {r['substeps']:,} substeps of the small cloud, value + gradient over the value (medians of "
+             f"{r['repeats']})", "; ".join(parts), f"{machine(r['machine'])}, all cores, {dated(path, r)}",
+             f"`python benchmarks/gradient_ratio.py --out {path}`")]
+
+
 def pressure_solver(path="benchmarks/pressure_solver.json"):
     r = load(path)
     solve = {(x["problem"], x["preconditioner"]): x for x in r["solves"]}
@@ -195,8 +203,8 @@ def sweep(path="benchmarks/sweep.json"):
              f"`python benchmarks/sweep.py --members {r['members']} --t-end {r['t_end']} --out {path}`")]
 
 
-ROWS = (dem_equal_cores, jax_path, goldschmidt_equal_cores, compare_run, gradient_memory, pressure_solver, sweep,
-        partitioned, first_run)
+ROWS = (dem_equal_cores, jax_path, goldschmidt_equal_cores, compare_run, gradient_ratio, gradient_memory,
+        pressure_solver, sweep, partitioned, first_run)
 HAND_KEPT = "the-current-figures-as-kept-by-hand-until-2026-12-25"
 WITHOUT_JSON = [
     ("Goldschmidt over 0.1 s beside DPMFoam, start-up and compilation included (the script prints ours and "
