@@ -278,8 +278,8 @@ class DomainConfig:
                                           doc="mean pressure drop over the box's length along z",
                                           note="needs periodic z faces")
     shape: str = key("box", choices=SHAPES, doc="the column's shape: the box, or a cylinder inside it",
-                     note="cylinder: axis along z through the box's centre; particles only so far "
-                          "(coupling.fluid_forces = false)")
+                     note="cylinder: axis along z through the box's centre, the fluid in the cells whose centre "
+                          "lies inside it")
     diameter: Optional[float] = key(None, unit="m", range=_POSITIVE, doc="the cylinder's inner diameter",
                                     note="shape = cylinder; at most the box's x and y sides")
 
@@ -790,9 +790,9 @@ def _check_cylinder(cfg: Config) -> None:
         if getattr(d, name) != "wall":
             raise ConfigError(f"domain.{name}", getattr(d, name), "must be wall around a cylinder (domain.shape = "
                               "cylinder: its x and y faces lie outside the column)")
-    if cfg.coupling.fluid_forces:
-        raise ConfigError("domain.shape", d.shape, "cylinder runs particles only so far: set coupling.fluid_forces "
-                          "= false (the fluid's cells outside the cylinder are not closed off yet)")
+    if cfg.coupling.kernel != "trilinear":
+        raise ConfigError("coupling.kernel", cfg.coupling.kernel, "must be trilinear in a cylinder (its weights move "
+                          "off the cells outside it; a centroid cell there would lose the particle)")
     p = cfg.particles
     if p.positions is None and p.packing in ("rsa", "relaxed"):
         raise ConfigError("particles.packing", p.packing, "must be random or bcc in a cylinder (or give "

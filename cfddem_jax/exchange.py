@@ -41,8 +41,10 @@ class Stencil(NamedTuple):
     weight: jax.Array
 
 
-def stencil(position, shape, spacing, periodic, kernel="trilinear") -> Stencil:
-    """Kernel of each particle at ``position`` (N, 3), m."""
+def stencil(position, shape, spacing, periodic, kernel="trilinear", open_cells=None) -> Stencil:
+    """Kernel of each particle at ``position`` (N, 3), m. ``open_cells`` (cells, bool; the fluid's
+    cells inside a cylinder): the trilinear weights on the others are moved onto the open ones in
+    proportion (still summing to 1), so no particle volume or force lands outside the fluid."""
     n = jnp.asarray(shape)
     h = jnp.asarray(spacing, position.dtype)
     per = jnp.asarray(periodic)
@@ -65,7 +67,12 @@ def stencil(position, shape, spacing, periodic, kernel="trilinear") -> Stencil:
         w = jnp.prod(jnp.where(off == 1, f, 1.0 - f), axis=-1)
         idx.append(cell)
         wts.append(w)
-    return Stencil(jnp.stack(idx, axis=1), jnp.stack(wts, axis=1))
+    index, weight = jnp.stack(idx, axis=1), jnp.stack(wts, axis=1)
+    if open_cells is not None:
+        weight = weight * jnp.asarray(open_cells)[index[..., 0], index[..., 1], index[..., 2]]
+        total = jnp.sum(weight, axis=1, keepdims=True)
+        weight = weight / jnp.where(total > 0, total, 1.0)
+    return Stencil(index, weight)
 
 
 def deposit(st: Stencil, values, shape):

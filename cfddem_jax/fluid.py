@@ -34,11 +34,13 @@ advection (see docs/design.md).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-from typing import Tuple
+from typing import Optional, Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from . import multigrid
@@ -81,16 +83,52 @@ class Layout:
     spacing: Tuple[float, float, float]
     periodic: Tuple[bool, bool, bool]
     kinds: Tuple[Tuple[str, str], Tuple[str, str], Tuple[str, str]]
+    cylinder: Optional[float] = None  # radius (m) of a column along z through the box's centre
 
     @property
     def has_outlet(self) -> bool:
         return any("outlet" in k for k in self.kinds)
+
+    def open_cells(self) -> Optional[np.ndarray]:
+        """Which cells hold fluid (cells, bool): around a cylinder those whose centre lies inside it
+        (a stair-stepped wall); None in the box (all of them)."""
+        return None if self.cylinder is None else _open_cells(self.shape, self.spacing, self.cylinder)
+
+    def open_faces(self, d: int) -> Optional[np.ndarray]:
+        """Which faces of axis d carry flow (face shape, 0/1): both cells beside them open (a
+        boundary face: its one cell); None in the box."""
+        cells = self.open_cells()
+        if cells is None:
+            return None
+        if self.periodic[d]:
+            return (cells & np.roll(cells, 1, d)).astype(np.float64)
+        lo, hi = np.take(cells, [0], d), np.take(cells, [cells.shape[d] - 1], d)
+        inner = np.take(cells, range(1, cells.shape[d]), d) & np.take(cells, range(cells.shape[d] - 1), d)
+        return np.concatenate([lo, inner, hi], axis=d).astype(np.float64)
 
     def face_shape(self, d: int) -> Tuple[int, ...]:
         shape = list(self.shape)
         if not self.periodic[d]:
             shape[d] += 1
         return tuple(shape)
+
+
+@functools.lru_cache(maxsize=16)
+def _open_cells(shape, spacing, radius) -> np.ndarray:
+    centres = [(np.arange(n) + 0.5) * h for n, h in zip(shape[:2], spacing[:2])]
+    x, y = np.meshgrid(centres[0] - 0.5 * shape[0] * spacing[0], centres[1] - 0.5 * shape[1] * spacing[1],
+                       indexing="ij")
+    inside = np.hypot(x, y) < radius
+    cells = np.broadcast_to(inside[:, :, None], tuple(shape)).copy()
+    cells.flags.writeable = False
+    return cells
+
+
+def masked(lay: Layout, faces):
+    """A face vector field with the closed faces (outside a cylinder) set to zero."""
+    if lay.cylinder is None:
+        return tuple(faces)
+    return tuple(f * jnp.asarray(lay.open_faces(d), f.dtype) for d, f in enumerate(faces))
 
 
 def viscous_time_step_limit(nu: float, spacing, eps_floor: float) -> float:
@@ -299,6 +337,7 @@ def momentum_tendency(lay: Layout, u, eps, eps_f, nu, scheme="upwind"):
         tendency = -_diff_c2f(flux, d, periodic_d) / spacing_d
 
         u_inner = interior_faces(u_d, d, lay)
+        open_inner = None if lay.cylinder is None else interior_faces(jnp.asarray(lay.open_faces(d), u_d.dtype), d, lay)
         eps_inner = _c2f_interior(eps, d, periodic_d)
         for j in range(3):
             if j == d:
@@ -307,6 +346,12 @@ def momentum_tendency(lay: Layout, u, eps, eps_f, nu, scheme="upwind"):
             spacing_j = lay.spacing[j]
             edge_flux = _c2f_interior(eps_f[j] * u[j], d, periodic_d)
             left, right = _edge_pairs(u_inner, j, lay, _tangential_ghost)
+            if open_inner is not None:
+                # No slip on the stair-stepped wall between an open face and a closed one: the
+                # closed side's value is the mirror of the open one (zero midway, as at a box wall).
+                open_left, open_right = _edge_pairs(open_inner, j, lay, lambda kind: (lambda v: v))
+                left, right = (jnp.where((open_left == 0) & (open_right == 1), -right, left),
+                               jnp.where((open_right == 0) & (open_left == 1), -left, right))
             central = 0.5 * (left + right)
             if scheme == "central":
                 edge_value = central
@@ -340,8 +385,9 @@ def _poisson_operator(lay: Layout, eps_f):
 
 def face_conductances(lay: Layout, eps_f):
     """The projection's face conductances, eps_f / h^2 (1/m^2 per unit weight), on the faces of each
-    axis: 0 on wall and inlet faces (no gradient there), doubled on outlet faces (half a cell from
-    phi = 0). div(eps_f grad phi) = -L phi for the operator L of :mod:`cfddem_jax.multigrid`."""
+    axis: 0 on wall and inlet faces (no gradient there) and on the closed faces outside a cylinder,
+    doubled on outlet faces (half a cell from phi = 0). div(eps_f grad phi) = -L phi for the
+    operator L of :mod:`cfddem_jax.multigrid`."""
     conductances = []
     for d in range(3):
         conductance = eps_f[d] / lay.spacing[d] ** 2
@@ -352,7 +398,7 @@ def face_conductances(lay: Layout, eps_f):
             scale = jnp.where(face == 0, lo_scale, jnp.where(face == n_cells, hi_scale, 1.0))
             conductance = conductance * scale.astype(conductance.dtype)
         conductances.append(conductance)
-    return tuple(conductances)
+    return masked(lay, conductances)
 
 
 # From this many cells "auto" picks the V-cycle: from there the time its solves save pays for its
@@ -384,25 +430,48 @@ def pressure_preconditioner(lay: Layout, eps_f, name="auto"):
     if name != "multigrid":
         raise ValueError(f"preconditioner = {name!r}: must be 'auto', 'multigrid' or 'jacobi'")
     levels = multigrid.hierarchy(conductances, lay.shape, lay.periodic)
+    cells = lay.open_cells()
+    if cells is not None:
+        # The coarse corrections reach the closed cells outside a cylinder, which the operator does
+        # not couple: kept at zero there, the preconditioner and CG stay on the open cells.
+        keep = jnp.asarray(cells)
+
+        def cycle(r):
+            return jnp.where(keep, multigrid.v_cycle(levels, r, lay.periodic), 0.0)
+    else:
+        def cycle(r):
+            return multigrid.v_cycle(levels, r, lay.periodic)
     if lay.has_outlet:
-        return lambda r: multigrid.v_cycle(levels, r, lay.periodic)
+        return cycle
 
     def projected(r):
         # All-Neumann: the residual keeps the round-off of the mean removal, a constant the
         # operator cannot reduce. Passed through the V-cycle it enters the search directions and
         # their curvature p.Ap falls to round-off (0/0 in float32); projected out on both sides,
         # the preconditioner stays symmetric.
-        z = multigrid.v_cycle(levels, r - jnp.mean(r), lay.periodic)
-        return z - jnp.mean(z)
+        return _without_mean(lay, cycle(_without_mean(lay, r)))
 
     return projected
 
 
+def _without_mean(lay: Layout, x):
+    """``x`` less its mean over the open cells (all of them in the box; zero on the closed ones)."""
+    cells = lay.open_cells()
+    if cells is None:
+        return x - jnp.mean(x)
+    keep = jnp.asarray(cells)
+    return jnp.where(keep, x - jnp.sum(jnp.where(keep, x, 0.0)) / int(cells.sum()), 0.0)
+
+
 def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter, preconditioner="auto"):
     """Solve div(eps_f grad phi) = rhs by CG (phi = 0 on outlets), preconditioned as
-    :func:`pressure_preconditioner` ``preconditioner`` says."""
+    :func:`pressure_preconditioner` ``preconditioner`` says. Around a cylinder the closed cells
+    keep phi = 0 and carry no flux (``rhs`` must be 0 on them)."""
+    eps_f = masked(lay, eps_f)
+    if lay.cylinder is not None:
+        rhs = jnp.where(jnp.asarray(lay.open_cells()), rhs, 0.0)
     if not lay.has_outlet:
-        rhs = rhs - jnp.mean(rhs)  # the all-Neumann problem is solvable for zero-mean rhs only
+        rhs = _without_mean(lay, rhs)  # the all-Neumann problem is solvable for zero-mean rhs only
     operator = _poisson_operator(lay, eps_f)
     precondition = pressure_preconditioner(lay, eps_f, preconditioner)
 
@@ -422,7 +491,7 @@ def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter, preconditioner="auto")
 
     phi = jax.lax.custom_linear_solve(positive, -rhs, solve=cg, symmetric=True)
     if not lay.has_outlet:
-        phi = phi - jnp.mean(phi)
+        phi = _without_mean(lay, phi)
     return phi
 
 
@@ -477,10 +546,11 @@ def advance(lay: Layout, state: FluidState, eps_new, force, dt, fp: FluidParams,
                  + dt * (tendency[d] + weight_inner * (gravity[d] - interior_faces(grad_p[d], d, lay) / rho)
                          + interior_faces(force[d], d, lay) / rho))
         predicted.append(_boundary_momentum(lay, d, inner, eps_f_new[d], dp.inlet_velocity))
+    predicted = masked(lay, predicted)  # no flow through the closed faces outside a cylinder
     rhs = (divergence(lay, predicted) + (eps_new - state.eps) / dt) / dt
     phi = solve_pressure(lay, weight_new, rhs, cg_tol, cg_maxiter, preconditioner)
     grad_phi = gradient(lay, phi, 0.0)
-    u_new = tuple((predicted[d] - dt * weight_new[d] * grad_phi[d]) / eps_f_new[d] for d in range(3))
+    u_new = masked(lay, tuple((predicted[d] - dt * weight_new[d] * grad_phi[d]) / eps_f_new[d] for d in range(3)))
     return FluidState(u=u_new, p=state.p + rho * phi, eps=eps_new), phi
 
 

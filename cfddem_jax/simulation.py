@@ -46,7 +46,8 @@ def dtype_of(cfg: Config):
 def layout(cfg: Config) -> fluid.Layout:
     dom = cfg.domain
     return fluid.Layout(shape=tuple(dom.cells), spacing=tuple(float(h) for h in dom.spacing), periodic=dom.periodic,
-                        kinds=tuple((dom.face(a, 0), dom.face(a, 1)) for a in range(3)))
+                        kinds=tuple((dom.face(a, 0), dom.face(a, 1)) for a in range(3)),
+                        cylinder=0.5 * float(dom.diameter) if dom.shape == "cylinder" else None)
 
 
 def neighbour_settings(cfg: Config):

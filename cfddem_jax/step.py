@@ -141,7 +141,8 @@ class Static:
 
     def stencil(self, position):
         layout = self.layout
-        return exchange.stencil(position, layout.shape, layout.spacing, layout.periodic, self.kernel)
+        return exchange.stencil(position, layout.shape, layout.spacing, layout.periodic, self.kernel,
+                                layout.open_cells())
 
     def cell_vector(self, faces):
         """A face vector field averaged to cell centres, shape cells + (3,)."""

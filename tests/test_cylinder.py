@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 
 import cfddem_jax as cd
-from cfddem_jax import native, step
-from cfddem_jax.config import ConfigError
-from util import particles_only, run
+from cfddem_jax import fluid, native, step
+from cfddem_jax.config import (Config, ConfigError, ContactConfig, CouplingConfig, DomainConfig, FluidConfig,
+                               ParticlesConfig, TimeConfig)
+from cfddem_jax.simulation import layout
+from util import particles_only, run, value_and_gradient
 
 R, RADIUS, RHO = 0.1, 0.01, 2500.0  # cylinder and sphere radius (m), sphere density (kg/m^3)
 MASS = RHO * 4.0 / 3.0 * math.pi * RADIUS**3
@@ -102,7 +104,7 @@ def test_spheres_are_placed_inside_the_cylinder():
     ({"domain.diameter": 0.25}, "domain.diameter"),
     ({"domain.diameter": None}, "domain.diameter"),
     ({"domain.x_lo": "periodic", "domain.x_hi": "periodic"}, "domain.x_lo"),
-    ({"coupling.fluid_forces": True}, "domain.shape"),
+    ({"coupling.kernel": "centroid"}, "coupling.kernel"),
     ({"particles.positions": ((0.19, 0.19, 0.1),)}, "particles.positions"),
     ({"particles.radius": 0.12}, "particles.radius"),
 ])
@@ -136,3 +138,119 @@ def test_gradient_through_the_wall_matches_finite_differences():
     fd = (float(x_end(k0 + h)) - float(x_end(k0 - h))) / (2 * h)
     assert grad == pytest.approx(fd, rel=1e-6)
     assert grad != 0.0
+
+
+# ---------------------------------------------------------------------------
+# the fluid in the cylinder: the cells whose centre lies inside it, closed faces around them
+
+
+def _pipe(cells_per_diameter, preconditioner="auto", t_end=None):
+    """A viscous fluid (rho 1000, mu 1 Pa s) driven along a periodic pipe of diameter 0.1 m by a
+    pressure drop of 10 Pa over its 0.02 m, from rest to six viscous times R^2 / nu."""
+    d, length, n = 0.1, 0.02, cells_per_diameter
+    dt = 0.95 * fluid.viscous_time_step_limit(1e-3, (d / n, d / n, length / 4), CouplingConfig().eps_floor)
+    t_end = t_end or 6 * (d / 2) ** 2 / 1e-3
+    return cd.with_updates(Config(name="pipe", domain=DomainConfig(size=(d, d, length), cells=(n, n, 4),
+                                                                   z_lo="periodic", z_hi="periodic"),
+                                  fluid=FluidConfig(rho=1000.0, mu=1.0, preconditioner=preconditioner),
+                                  particles=ParticlesConfig(count=0), time=TimeConfig(dt=dt, t_end=t_end),
+                                  gravity=(0.0, 0.0, 0.0), precision="float64"),
+                           {"domain.shape": "cylinder", "domain.diameter": d, "domain.pressure_difference": 10.0,
+                            "output.interval": t_end})
+
+
+def test_pipe_flow_meets_poiseuille_at_twenty_cells_per_diameter():
+    # Hagen-Poiseuille: u(r) = G (R^2 - r^2) / (4 mu), flow rate pi R^4 G / (8 mu), G = 500 Pa/m.
+    # The stair-stepped wall (cells whose centre lies inside) at 10, 20 and 40 cells per diameter
+    # gives flow rates 1.7%, -0.54% and 0.12% off and centre speeds -2.0%, -0.98%, -0.12%
+    # (measured, float64, steady); pinned at 20 cells.
+    cfg = _pipe(20)
+    state, params = cd.init(cfg)
+    final, _ = run(cfg, cfg.n_steps, state=state, params=params)
+    u = [np.asarray(c) for c in final.fluid.u]
+    n, h, radius, g = 20, 0.1 / 20, 0.05, 10.0 / 0.02
+    centres = (np.arange(n) + 0.5) * h - 0.05
+    r = np.hypot(*np.meshgrid(centres, centres, indexing="ij"))
+    inside = r < radius
+    flow = u[2][:, :, 0].sum() * h * h
+    assert flow == pytest.approx(math.pi * radius**4 * g / (8 * 1.0), rel=1e-2)
+    assert u[2][inside].max() == pytest.approx(g * radius**2 / 4, rel=1.5e-2)
+    assert np.all(u[2][~inside] == 0.0)  # no flow in the closed cells' faces
+    np.testing.assert_allclose(u[2], u[2][:, :, :1] * np.ones((1, 1, 4)), rtol=1e-10)  # uniform along the pipe
+    assert np.abs(u[0]).max() < 1e-10 * u[2].max() and np.abs(u[1]).max() < 1e-10 * u[2].max()
+
+
+def test_pipe_projection_is_the_same_with_either_preconditioner():
+    # The V-cycle's coarse corrections reach the closed cells; kept at zero there, CG with it and
+    # with Jacobi solve the same problem (to the CG tolerance).
+    results = []
+    for name in ("jacobi", "multigrid"):
+        cfg = _pipe(16, name, t_end=0.2)
+        final, _ = run(cfg, cfg.n_steps)
+        results.append(np.asarray(final.fluid.u[2]))
+    np.testing.assert_allclose(results[1], results[0], rtol=0, atol=1e-6 * np.abs(results[0]).max())
+    assert np.abs(results[0]).max() > 0
+
+
+def test_a_cloud_in_the_cylinder_keeps_its_volume_in_the_fluid_cells():
+    # Two-way coupled, float64: the trilinear weights that would fall on cells outside the
+    # cylinder move onto the open ones, so the solid volume the voidage holds is the spheres' to
+    # round-off, the closed cells keep eps = 1, and the fluid's mass balance closes on the open
+    # cells (CG tolerance).
+    cfg = cd.with_updates(cd.cases.get("small-cloud"), {
+        "precision": "float64", "domain.shape": "cylinder", "domain.diameter": 0.4,
+        "particles.region": ((0.03, 0.03, 0.5), (0.37, 0.37, 0.7)), "particles.count": 400})
+    lay = layout(cfg)
+    closed = ~lay.open_cells()
+    assert closed.sum() == 12 * 16  # per layer, each corner cell and its two neighbours along the sides
+    state, params = cd.init(cfg)
+    before, _ = run(cfg, 9, state=state, params=params)
+    final = cd.make_step(cfg)(before, params)
+    volume = float(np.sum(4 / 3 * math.pi * np.asarray(state.particles.radius) ** 3))
+    for s in (state, final):
+        eps = np.asarray(s.fluid.eps)
+        assert np.sum(1.0 - eps) * cfg.domain.cell_volume == pytest.approx(volume, rel=1e-12)
+        assert np.all(eps[closed] == 1.0)
+    x = np.asarray(final.particles.position)
+    reach = np.hypot(x[:, 0] - 0.2, x[:, 1] - 0.2) + np.asarray(final.particles.radius)
+    assert reach.max() > 0.2 - 0.05  # some spheres sit in cells the wall cuts
+    residual = np.asarray(fluid.continuity_residual(lay, final.fluid.u, before.fluid.eps, final.fluid.eps,
+                                                    cfg.time.dt))
+    change = np.abs(np.asarray(final.fluid.eps) - np.asarray(before.fluid.eps)).max() / cfg.time.dt
+    assert change > 0  # the spheres moved the voidage: the balance has a source to close
+    assert np.abs(residual).max() < 1e-7 * change  # measured 2.3e-10 of it
+
+
+def _coupled_sphere(velocity):
+    # A 5 mm sphere two-way coupled in a 4.5 cm cylinder on 4 x 4 x 6 cells, off the axis so that
+    # its trilinear kernel reaches a corner cell outside the cylinder (its weight moved inwards).
+    return cd.with_updates(Config(
+        name="test", domain=DomainConfig(size=(0.045, 0.045, 0.09), cells=(4, 4, 6)),
+        fluid=FluidConfig(rho=1000.0, mu=0.01, cg_tol=1e-13, cg_maxiter=2000),
+        particles=ParticlesConfig(positions=((0.0325, 0.0325, 0.06),), velocities=(velocity,), radius=0.005),
+        contact=ContactConfig(stiffness=100.0), coupling=CouplingConfig(substeps=20),
+        time=TimeConfig(dt=5e-3, t_end=1.0), precision="float64"),
+        {"domain.shape": "cylinder", "domain.diameter": 0.045})
+
+
+@pytest.mark.parametrize("velocity", [(0.0, 0.0, 0.0), (0.01, 0.0, -0.05)], ids=["zero-slip", "moving"])
+def test_gradient_through_the_cylinders_fluid_matches_finite_differences(velocity):
+    # Float64, with respect to the drag constant a, against central differences; every constant's
+    # cotangent finite, also at zero slip.
+    cfg = _coupled_sphere(velocity)
+    assert not layout(cfg).open_cells()[3, 3, 0]  # the corner cell the sphere's kernel reaches is closed
+    state, params = cd.init(cfg)
+    stepper = cd.make_step(cfg)
+
+    def height(p):
+        final, _ = cd.rollout(stepper, state, p, n_steps=10, save_every=2)
+        return jax.numpy.mean(final.position[:, 2] + final.position[:, 0])
+
+    value, grad_fn = value_and_gradient(height)
+    grad = grad_fn(params)
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(grad))
+    h = 1e-4
+    shifted = [cd.with_params(params, {"drag.a": float(params.drag.a) + s}) for s in (h, -h)]
+    fd = (float(value(shifted[0])) - float(value(shifted[1]))) / (2 * h)
+    assert abs(fd) > 1e-7
+    assert float(grad.drag.a) == pytest.approx(fd, rel=1e-4)
