@@ -794,8 +794,8 @@ def _check_cylinder(cfg: Config) -> None:
         raise ConfigError("coupling.kernel", cfg.coupling.kernel, "must be trilinear in a cylinder (its weights move "
                           "off the cells outside it; a centroid cell there would lose the particle)")
     p = cfg.particles
-    if p.positions is None and p.packing in ("rsa", "relaxed"):
-        raise ConfigError("particles.packing", p.packing, "must be random or bcc in a cylinder (or give "
+    if p.positions is None and p.packing == "rsa":
+        raise ConfigError("particles.packing", p.packing, "must be random, bcc or relaxed in a cylinder (or give "
                           "particles.positions)")
     r_max = particle_radii_bounds(cfg)[1]
     if 2 * r_max >= d.diameter:

@@ -33,12 +33,26 @@ def _key(cfg: Config):
     def scaled(x):
         return tuple(float(f"{v / diameter:.12g}") for v in x)
 
-    return (p.solid_fraction, p.seed, scaled(lo), scaled(hi), scaled(size), tuple(d.periodic))
+    cylinder = None if d.shape != "cylinder" else scaled((0.5 * d.diameter, 0.5 * d.size[0], 0.5 * d.size[1]))
+    return (p.solid_fraction, p.seed, scaled(lo), scaled(hi), scaled(size), tuple(d.periodic), cylinder)
 
 
 def _count(key) -> int:
-    solid_fraction, _, lo, hi, _, _ = key
-    return int(round(solid_fraction * float(np.prod(np.subtract(hi, lo))) / (math.pi / 6.0)))
+    solid_fraction, _, lo, hi, _, _, cylinder = key
+    return int(round(solid_fraction * _volume(lo, hi, cylinder) / (math.pi / 6.0)))
+
+
+def _volume(lo, hi, cylinder, samples: int = 2000) -> float:
+    """The region's volume, inside the cylinder (radius, centre x, centre y) where there is one: its
+    cross-section summed on a ``samples``^2 grid of midpoints (relative error about 1e-4)."""
+    box = float(np.prod(np.subtract(hi, lo)))
+    if cylinder is None:
+        return box
+    radius, cx, cy = cylinder
+    x = lo[0] + (np.arange(samples) + 0.5) * (hi[0] - lo[0]) / samples
+    y = lo[1] + (np.arange(samples) + 0.5) * (hi[1] - lo[1]) / samples
+    inside = np.hypot(x[:, None] - cx, y[None, :] - cy) < radius
+    return box * float(inside.mean())
 
 
 def relaxed_count(cfg: Config) -> int:
@@ -49,8 +63,10 @@ def relaxed_count(cfg: Config) -> int:
 def relaxed_random(cfg: Config, max_iterations: int = 20000, chunk: int = 100):
     """Centres (N, 3) of a random packing of ``particles.radius`` spheres at ``particles.solid_fraction``.
 
-    Centres stay inside ``particles.region`` (and a radius clear of bounded walls); periodic axes
-    wrap. Raises ConfigError if the overlaps cannot be removed (solid fraction too high).
+    Centres stay inside ``particles.region`` (and a radius clear of bounded walls, and of a
+    cylinder's wall, where the solid fraction is of the region's part inside the cylinder);
+    periodic axes wrap. Raises ConfigError if the overlaps cannot be removed (solid fraction too
+    high).
     """
     with warnings.catch_warnings():
         # jax-md's FIRE asks for float64 sums; without x64 they are float32, which is enough here.
@@ -63,7 +79,7 @@ def _relaxed_random(key, max_iterations, chunk):
     """Centres in diameters (sigma = 1) for ``_key``'s problem."""
     energy, minimize, space = load("energy", "minimize", "space")
 
-    solid_fraction, seed, lo, hi, size, periodic = key
+    solid_fraction, seed, lo, hi, size, periodic, cylinder = key
     lo, hi, size = np.asarray(lo), np.asarray(hi), np.asarray(size)
     radius = 0.5
     n = _count(key)
@@ -78,10 +94,17 @@ def _relaxed_random(key, max_iterations, chunk):
     neighbor_fn, pair_energy = energy.soft_sphere_neighbor_list(
         displacement, jnp.asarray(sides), sigma=1.0, dr_threshold=0.3, capacity_multiplier=1.5)
     a_, b_, bound = jnp.asarray(a), jnp.asarray(b), jnp.asarray(~free)
+    # A cylinder holds the centres within R - 1/2 of its axis by the same harmonic wall, radially.
+    reach, axis = (None, None) if cylinder is None else (cylinder[0] - radius, np.asarray(cylinder[1:]))
 
     def total_energy(x, neighbor):
         outside = jnp.where(bound, jnp.maximum(a_ - x, 0.0) + jnp.maximum(x - b_, 0.0), 0.0)
-        return pair_energy(x, neighbor) + 0.5 * jnp.sum(outside**2)
+        e = pair_energy(x, neighbor) + 0.5 * jnp.sum(outside**2)
+        if reach is not None:
+            off = x[:, :2] - jnp.asarray(axis)
+            rho = jnp.sqrt(jnp.sum(off * off, axis=-1) + 1e-30)
+            e = e + 0.5 * jnp.sum(jnp.maximum(rho - reach, 0.0) ** 2)
+        return e
 
     def plain(nbrs):
         # jax-md keeps the cell size as an Array among the list's static fields; jax-md's inner
@@ -91,7 +114,14 @@ def _relaxed_random(key, max_iterations, chunk):
 
     init_fn, apply_fn = minimize.fire_descent(total_energy, shift, dt_start=0.05, dt_max=0.2)
     rng = np.random.default_rng(seed)
-    x = jnp.asarray(rng.uniform(a, b, size=(n, 3)))
+    if reach is None:
+        start = rng.uniform(a, b, size=(n, 3))
+    else:  # uniform in the region's part inside the cylinder, by rejection
+        start = np.zeros((0, 3))
+        while len(start) < n:
+            draw = rng.uniform(a, b, size=(2 * n + 16, 3))
+            start = np.concatenate([start, draw[np.hypot(*(draw[:, :2] - axis).T) <= reach]])[:n]
+    x = jnp.asarray(start)
     nbrs = plain(neighbor_fn.allocate(x))
 
     @jax.jit
@@ -121,6 +151,10 @@ def _relaxed_random(key, max_iterations, chunk):
                           "needs a solid fraction below about 0.6")
     pos = np.asarray(state.position, float)
     pos = np.where(free, np.mod(pos, sides), np.clip(pos, a, b))
+    if reach is not None:  # the last of the tolerated overlap with the wall, taken back to it
+        off = pos[:, :2] - axis
+        rho = np.hypot(off[:, 0], off[:, 1])
+        pos[:, :2] = axis + off * np.minimum(1.0, reach / np.maximum(rho, 1e-300))[:, None]
     pos.setflags(write=False)  # cached: callers get scaled copies
     return pos
 

@@ -254,3 +254,21 @@ def test_gradient_through_the_cylinders_fluid_matches_finite_differences(velocit
     fd = (float(value(shifted[0])) - float(value(shifted[1]))) / (2 * h)
     assert abs(fd) > 1e-7
     assert float(grad.drag.a) == pytest.approx(fd, rel=1e-4)
+
+
+def test_relaxed_packing_fills_the_cylinder_at_its_solid_fraction():
+    # particles.packing = relaxed in a cylinder of 10 diameters: as many spheres as fill the
+    # cylinder's volume pi R^2 H at the solid fraction, every one inside it and none overlapping.
+    radius, diameter, height = 0.0015, 0.03, 0.03
+    cfg = cd.with_updates(particles_only([(0.015, 0.015, 0.015)]), {
+        "particles.positions": None, "particles.packing": "relaxed", "particles.solid_fraction": 0.5,
+        "particles.radius": radius, "domain.size": (diameter, diameter, height), "domain.shape": "cylinder",
+        "domain.diameter": diameter, "coupling.substeps": 40, "contact.stiffness": 100.0})
+    state, _ = cd.init(cfg)
+    x = np.asarray(state.particles.position, float)
+    expected = 0.5 * math.pi * (diameter / 2) ** 2 * height / (4 / 3 * math.pi * radius**3)
+    assert abs(len(x) - expected) <= 1.0  # 750.0
+    assert np.hypot(x[:, 0] - 0.015, x[:, 1] - 0.015).max() <= diameter / 2 - radius + 1e-12
+    assert x[:, 2].min() >= radius - 1e-12 and x[:, 2].max() <= height - radius + 1e-12
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x))
+    assert d.min() > 2 * radius * (1 - 2e-4)
