@@ -124,7 +124,8 @@ def _parser():
     b = kinds.add_parser("grad", parents=[common], help="value+gradient over value of a coupled rollout")
     b.add_argument("--substeps", type=int, default=1000, help="DEM substeps of the rollout (default 1000)")
     b.add_argument("--particles", type=int, default=None, help="spheres of the cloud (default 150, the small-cloud "
-                   "case's; another count scales its radii to keep its solid fraction)")
+                   "case's; more scale its radii to keep its solid fraction and its stiffness to keep its "
+                   "contact time)")
     b.add_argument("--wrt", default="drag", choices=("drag", "all"),
                    help="differentiate with respect to the drag constants (default) or every constant")
     return p

@@ -253,7 +253,9 @@ _FACE = dict(choices=FACE_KINDS)
 
 @dataclass(frozen=True)
 class DomainConfig:
-    """Box [0, size] on a uniform grid; one boundary kind per face.
+    """Box [0, size] on a uniform grid; one boundary kind per face (``shape = cylinder``: a
+    cylindrical column inside the box, whose wall then replaces the x and y faces' for the fluid
+    and the particles).
 
     A face is ``periodic`` (both faces of the axis), ``wall`` (no-slip, also a
     DEM plane wall), ``inlet`` (fluid enters normal to the face at
@@ -774,15 +776,16 @@ def particle_count(cfg: Config) -> int:
 
 
 def _check_cylinder(cfg: Config) -> None:
-    """The rules of ``domain.shape = cylinder`` (the DEM wall is built; the fluid's closed cells
-    outside it are not, so the fluid may not act on the particles yet)."""
+    """The rules of ``domain.shape = cylinder``: a diameter that fits the box, walls on the x and y
+    faces, the trilinear kernel, and particles placed (or given) inside it."""
     d = cfg.domain
     if d.shape != "cylinder":
         if d.diameter is not None:
             raise ConfigError("domain.diameter", d.diameter, "needs domain.shape = cylinder (leave it out for a box)")
         return
     if d.diameter is None:
-        raise ConfigError("domain.diameter", None, "domain.shape = cylinder needs the cylinder's diameter in m")
+        raise ConfigError("domain.diameter", None, f"domain.shape = cylinder needs the cylinder's diameter: > 0 and at "
+                          f"most the box's x and y sides ({d.size[0]:g} m, {d.size[1]:g} m)")
     if d.diameter > min(d.size[0], d.size[1]) * (1 + 1e-12):
         raise ConfigError("domain.diameter", d.diameter,
                           f"must be at most the box's x and y sides ({d.size[0]:g} m, {d.size[1]:g} m)")
@@ -803,7 +806,7 @@ def _check_cylinder(cfg: Config) -> None:
     for i, x in enumerate(p.positions or ()):
         if math.hypot(x[0] - 0.5 * d.size[0], x[1] - 0.5 * d.size[1]) > 0.5 * d.diameter:
             raise ConfigError("particles.positions", f"particle {i} at {tuple(x)}",
-                              f"must lie inside the cylinder of diameter {d.diameter} m around the box's centre "
+                              f"centres must lie inside the cylinder of diameter {d.diameter} m around the box's centre "
                               f"({0.5 * d.size[0]:g}, {0.5 * d.size[1]:g})")
 
 

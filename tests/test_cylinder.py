@@ -1,5 +1,7 @@
-"""The cylindrical column's DEM wall (``domain.shape = cylinder``) against rigid-body mechanics and
-the contact laws' closed forms, on both contact paths (the compiled kernels and the JAX laws)."""
+"""The cylindrical column (``domain.shape = cylinder``): its DEM wall against rigid-body mechanics
+and the contact laws' closed forms on both contact paths (the compiled kernels and the JAX laws);
+its fluid against Poiseuille flow, the spheres' volume kept in its cells, gradients through it
+against finite differences; placement and packing inside it; bad settings."""
 
 import math
 

@@ -95,6 +95,15 @@ def _two_spheres(tmp_path, cfg, ids=(1, 2), extra=()):
     return path
 
 
+def test_liggghts_input_for_a_cylinder_is_refused_before_any_run(tmp_path):
+    # The written input has the box's plane walls only: a cylinder's spheres would leave it.
+    from cfddem_jax.partitioned import liggghts
+
+    cfg = cd.with_updates(cases.get("small-cloud"), {"domain.shape": "cylinder", "domain.diameter": 0.4})
+    with pytest.raises(pt.PartitionError, match="cylinder.*--dem own"):
+        liggghts.input_commands(cfg, str(tmp_path / "x.data"))
+
+
 def test_liggghts_own_input_file_brings_its_particles_in_id_order(tmp_path):
     """A user's input file replaces the written one: its particles are the run's, reported by id
     whatever LIGGGHTS' own storage order (ids swapped, atom sorting on)."""

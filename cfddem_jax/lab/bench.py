@@ -15,7 +15,8 @@ device, compile excluded. They return plain dicts (the ``--json`` objects).
   contacts are the tutorial's (Hertz, E = 1e8 Pa, nu = 0.35, friction 0.10 between spheres and
   0.09 at the walls); the stiffness and friction do not change the cost at a fixed substep count.
 - ``fluid``: the VANS step alone on a 64^3 periodic box (eps = 1, no particles).
-- ``grad``: value and value + gradient (w.r.t. the drag constants) of a coupled rollout.
+- ``grad``: value and value + gradient (w.r.t. the drag constants, or every constant) of a coupled
+  rollout of the small cloud, or of that cloud scaled to N spheres (``gradient_cloud``).
 """
 
 from __future__ import annotations

@@ -124,7 +124,12 @@ def write_data(path, cfg, position, velocity, radius):
 
 
 def input_commands(cfg, data_path):
-    """The LIGGGHTS input for ``cfg`` whose particles are in ``data_path`` (:func:`write_data`)."""
+    """The LIGGGHTS input for ``cfg`` whose particles are in ``data_path`` (:func:`write_data`).
+    PartitionError for a cylindrical column, whose wall this input does not write."""
+    if cfg.domain.shape == "cylinder":
+        raise PartitionError("--dem liggghts: the input written for LIGGGHTS has the box's plane walls only, not "
+                             "the cylinder's (domain.shape = cylinder); use --dem own, or your own input file "
+                             "(--dem liggghts:IN_FILE) with a zcylinder wall")
     _, _, radius = initial_particles(cfg)
     masses = cfg.particles.rho * 4.0 / 3.0 * math.pi * np.asarray(radius) ** 3
     _, skin = neighbour_settings(cfg)
