@@ -650,7 +650,8 @@ def cmd_info(args) -> int:
                  if len(data["radius"]) else "particles: 0")
     try:  # all lines first: a configuration that lacks a key gives one line, not half a description
         dom = cfg["domain"]
-        lines.append(f"domain: {tuple(dom['size'])} m on {tuple(dom['cells'])} cells, faces "
+        column = (f", a cylinder of diameter {dom['diameter']} m" if dom.get("shape", "box") == "cylinder" else "")
+        lines.append(f"domain: {tuple(dom['size'])} m on {tuple(dom['cells'])} cells{column}, faces "
                      + " ".join(f"{k}={dom[k]}" for k in ("x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi")))
         lines.append(f"fluid: rho {cfg['fluid']['rho']} kg/m^3, mu {cfg['fluid']['mu']} Pa s;  drag: "
                      f"{cfg['drag']['law']} ({cfg['drag']['slip']});  coupling: two_way={cfg['coupling']['two_way']}, "

@@ -274,3 +274,16 @@ def test_relaxed_packing_fills_the_cylinder_at_its_solid_fraction():
     assert x[:, 2].min() >= radius - 1e-12 and x[:, 2].max() <= height - radius + 1e-12
     d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x))
     assert d.min() > 2 * radius * (1 - 2e-4)
+
+
+def test_a_cylinder_run_writes_its_output_and_info_names_the_column(tmp_path, capsys):
+    from cfddem_jax import cli
+
+    case = tmp_path / "column.toml"
+    case.write_text('[domain]\nsize = [0.2, 0.2, 0.4]\ncells = [10, 10, 20]\nshape = "cylinder"\ndiameter = 0.2\n'
+                    '[time]\nt_end = 0.01\n')
+    out = tmp_path / "column.h5"
+    assert cli.main(["run", str(case), "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    assert cli.main(["info", str(out)]) == 0
+    assert "a cylinder of diameter 0.2 m" in capsys.readouterr().out
