@@ -95,13 +95,23 @@ def _two_spheres(tmp_path, cfg, ids=(1, 2), extra=()):
     return path
 
 
-def test_liggghts_input_for_a_cylinder_is_refused_before_any_run(tmp_path):
-    # The written input has the box's plane walls only: a cylinder's spheres would leave it.
-    from cfddem_jax.partitioned import liggghts
-
-    cfg = cd.with_updates(cases.get("small-cloud"), {"domain.shape": "cylinder", "domain.diameter": 0.4})
-    with pytest.raises(pt.PartitionError, match="cylinder.*--dem own"):
-        liggghts.input_commands(cfg, str(tmp_path / "x.data"))
+def test_liggghts_holds_a_sphere_in_a_cylindrical_column_as_our_dem_does():
+    # A steel sphere (r = 5 mm) thrown sideways in water in a 6 cm cylinder: LIGGGHTS' written
+    # input has the cylinder's wall (a zcylinder primitive) and no x or y planes, as ours. The
+    # sphere bounces off the wall (it would reach the box's x face, 0.035 m from the axis, without
+    # it) and its path stays ours to 0.6 mm through the first crossing (measured 0.5 mm; the
+    # partitioned coupling's lag parts them later).
+    cfg = cd.with_updates(cases.get("single-sphere"), {
+        "fluid.mu": 1e-3, "particles.radius": 0.005, "particles.rho": 8000.0, "contact.stiffness": 5e3,
+        "particles.positions": ((0.04, 0.04, 0.28),), "particles.velocities": ((1.0, 0.4, 0.0),),
+        "domain.shape": "cylinder", "domain.diameter": 0.06, "domain.cells": (4, 4, 16), "time.t_end": 0.3})
+    mono, frames_m = monolithic(cfg, save_every=cfg.save_every)
+    final, frames_p = partitioned(cfg, pt.InProcess(pt.dem_factory("liggghts")), save_every=cfg.save_every)
+    rho = [np.hypot(*(np.asarray(f.position)[:, 0, :2] - 0.04).T) for f in (frames_m, frames_p)]
+    for r in rho:
+        assert r.max() <= 0.025 + 5e-4  # R - r plus the contact's overlap
+        assert r[0] > 0.02 and r[3] < 0.005  # out to the wall within 0.02 s, back across the axis by 0.08 s
+    np.testing.assert_allclose(rho[1][:4], rho[0][:4], atol=6e-4)
 
 
 def test_liggghts_own_input_file_brings_its_particles_in_id_order(tmp_path):

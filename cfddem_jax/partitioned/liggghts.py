@@ -124,12 +124,9 @@ def write_data(path, cfg, position, velocity, radius):
 
 
 def input_commands(cfg, data_path):
-    """The LIGGGHTS input for ``cfg`` whose particles are in ``data_path`` (:func:`write_data`).
-    PartitionError for a cylindrical column, whose wall this input does not write."""
-    if cfg.domain.shape == "cylinder":
-        raise PartitionError("--dem liggghts: the input written for LIGGGHTS has the box's plane walls only, not "
-                             "the cylinder's (domain.shape = cylinder); use --dem own, or your own input file "
-                             "(--dem liggghts:IN_FILE) with a zcylinder wall")
+    """The LIGGGHTS input for ``cfg`` whose particles are in ``data_path`` (:func:`write_data`): the
+    plane walls of the bounded faces, or around a cylindrical column its wall (a ``zcylinder``
+    primitive) and the z faces' planes, as our DEM has them (``dem.Box.plane_axes``)."""
     _, _, radius = initial_particles(cfg)
     masses = cfg.particles.rho * 4.0 / 3.0 * math.pi * np.asarray(radius) ** 3
     _, skin = neighbour_settings(cfg)
@@ -141,11 +138,16 @@ def input_commands(cfg, data_path):
     materials, model = _materials(cfg, masses)
     lines += materials + [f"pair_style gran model {model} tangential history", "pair_coeff * *",
                           f"timestep {cfg.time.dt / cfg.coupling.substeps!r}"]
+    cylinder = cfg.domain.shape == "cylinder"
     for axis, name in enumerate("xyz"):
-        if not periodic[axis]:
+        if not periodic[axis] and not (cylinder and axis < 2):
             for side, at in (("lo", 0.0), ("hi", cfg.domain.size[axis])):
                 lines.append(f"fix wall_{name}{side} all wall/gran model {model} tangential history primitive "
                              f"type 2 {name}plane {at!r}")
+    if cylinder:
+        size = cfg.domain.size
+        lines.append(f"fix wall_cylinder all wall/gran model {model} tangential history primitive type 2 zcylinder "
+                     f"{0.5 * cfg.domain.diameter!r} {0.5 * size[0]!r} {0.5 * size[1]!r}")
     g = [float(x) for x in cfg.gravity]
     size = math.sqrt(sum(x * x for x in g))
     if size > 0:
