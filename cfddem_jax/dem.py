@@ -596,11 +596,13 @@ def _update_in_jax(box: Box, nbrs, position, history):
     return dataclasses.replace(nbrs, idx=idx, reference_position=reference, error=error), history
 
 
-# The remap's derivative by hand, as the compiled update's: reverse mode then keeps the two lists
-# and the flag per substep, not the remap's gather indices and masks. Under
-# ``lax.platform_dependent`` the branches' residuals share slots by type, so this one's would
-# otherwise be kept beside the compiled branch's on the CPU too.
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+# The remap's derivative by hand: the history's tangent goes through the remap from the old list
+# to the new one where the list was rebuilt, under jax.checkpoint, so reverse mode keeps the two
+# lists and the flag per substep and recomputes the remap's gather indices and masks. Under
+# ``lax.platform_dependent`` the branches' residuals share slots by type, so this branch's would
+# otherwise be kept beside the compiled branch's on the CPU too. A JVP rule (not a VJP rule) keeps
+# forward mode (jax.jvp, jax.jacfwd) working on this path.
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def _rebuilt_in_jax(box: Box, cell_capacity, position, reference, idx, history):
     n, k = idx.shape
     moved = _min_image(position - reference, box)
@@ -618,18 +620,24 @@ def _rebuilt_in_jax(box: Box, cell_capacity, position, reference, idx, history):
     return jax.lax.cond(stale, rebuild, keep, position, history)
 
 
-def _rebuilt_in_jax_fwd(box, cell_capacity, position, reference, idx, history):
-    out = _rebuilt_in_jax(box, cell_capacity, position, reference, idx, history)
-    return out, (idx, out[0], out[5])
+@functools.partial(jax.checkpoint, policy=jax.checkpoint_policies.nothing_saveable)
+def _remapped(old_idx, new_idx, rebuilt, history):
+    n = old_idx.shape[0]
+    return jax.lax.cond(rebuilt, lambda h: remap_history(old_idx, new_idx, h, n), lambda h: h, history)
 
 
-def _rebuilt_in_jax_bwd(box, cell_capacity, residuals, cotangents):
-    old_idx, new_idx, rebuilt = residuals
-    zero = jnp.zeros_like(cotangents[1])
-    return zero, zero, None, _history_bar(old_idx, new_idx, rebuilt, cotangents[2])
+@_rebuilt_in_jax.defjvp
+def _rebuilt_in_jax_jvp(box, cell_capacity, primals, tangents):
+    position, reference, idx, history = primals
+    out = _rebuilt_in_jax(box, cell_capacity, *primals)
+    new_idx, _, _, over, cell_over, rebuilt = out
 
+    def none(x):  # the tangent of an integer or boolean output
+        return np.zeros(np.shape(x), jax.dtypes.float0)
 
-_rebuilt_in_jax.defvjp(_rebuilt_in_jax_fwd, _rebuilt_in_jax_bwd)
+    # The list and the reference positions only decide when to rebuild: no tangent.
+    return out, (none(new_idx), jnp.zeros_like(reference), _remapped(idx, new_idx, rebuilt, tangents[3]), none(over),
+                 none(cell_over), none(rebuilt))
 
 
 def update_neighbours(box: Box, nbrs, position, history):

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import cfddem_jax as cd
 from cfddem_jax import dem
 
 jax.config.update("jax_enable_x64", True)
@@ -158,3 +159,42 @@ def test_history_cotangent_goes_back_through_the_remap():
     assert np.abs(np.asarray(expected) - np.asarray(w)).max() > 0.1
     # The positions get no cotangent from the update (they only decide when to rebuild).
     assert not np.any(np.asarray(jax.grad(loss, argnums=1)(h, moved)))
+
+
+def test_forward_mode_goes_through_the_update_and_a_rollout_with_contacts(monkeypatch):
+    # jax.jvp through the JAX update: the history's tangent remapped as the history is; and
+    # through a rollout of a pile with contacts and rebuilds (the path CFDDEM_NATIVE=0 and a GPU
+    # run), d(final height)/d(stiffness) against central differences in float64.
+    rng = np.random.default_rng(4)
+    n, r = 300, 0.0022
+    box = dem.Box(size=(0.04, 0.04, 0.04), periodic=(True, False, True), cutoff=2 * r, skin=0.5 * r)
+    x0 = jnp.asarray(rng.uniform(0.0, 0.04, (n, 3)))
+    nbrs = dem._allocate(box, x0)
+    h, t = (jnp.asarray(rng.normal(size=nbrs.idx.shape + (3,))) for _ in range(2))
+    moved = dem.wrap_positions(box, x0 + jnp.asarray(rng.normal(scale=0.5 * box.skin, size=(n, 3))))
+    new, _ = _update(box, nbrs, moved, h)
+    _, tangent = jax.jvp(lambda h: dem._update_in_jax(box, nbrs, moved, h)[1], (h,), (t,))
+    np.testing.assert_array_equal(np.asarray(tangent), np.asarray(dem.remap_history(nbrs.idx, new.idx, t, n)))
+
+    from cfddem_jax import native, step
+    from util import particles_only
+
+    monkeypatch.setattr(native, "usable", lambda dtype, dt: False)
+    monkeypatch.setattr(step, "_CHUNKS", {})
+    spheres = [(0.1 + 0.002 * (i % 2), 0.05, 0.0105 + 0.0199 * i) for i in range(5)]  # a touching stack
+    cfg = particles_only(spheres, radius=0.01, size=(0.2, 0.1, 0.3), **{"contact.stiffness": 1e4, "contact.skin": 1e-5,
+                                                                         "coupling.substeps": 20})
+    state, params = cd.init(cfg)
+    stepper = cd.make_step(cfg)
+
+    def height(k):
+        final, _ = cd.rollout(stepper, state, cd.with_params(params, {"contact.stiffness": k}), n_steps=40,
+                              save_every=40)
+        return jnp.mean(final.particles.position[:, 2])
+
+    final, _ = cd.rollout(stepper, state, params, n_steps=40, save_every=40)
+    assert np.any(np.asarray(final.neighbors.reference_position) != np.asarray(state.neighbors.reference_position))
+    _, slope = jax.jit(lambda k: jax.jvp(height, (k,), (jnp.ones_like(k),)))(jnp.asarray(1e4))
+    fd = (float(height(1e4 + 1.0)) - float(height(1e4 - 1.0))) / 2.0
+    assert abs(fd) > 0
+    assert float(slope) == pytest.approx(fd, rel=1e-5)
