@@ -492,6 +492,10 @@ def solve_pressure(lay: Layout, eps_f, rhs, tol, maxiter, preconditioner="auto")
     phi = jax.lax.custom_linear_solve(positive, -rhs, solve=cg, symmetric=True)
     if not lay.has_outlet:
         phi = _without_mean(lay, phi)
+    elif lay.cylinder is not None:
+        # Zero on the closed cells by construction; said so, the cotangent that reverse mode
+        # solves for is zero there too (the operator cannot reduce a residual on them).
+        phi = jnp.where(jnp.asarray(lay.open_cells()), phi, 0.0)
     return phi
 
 

@@ -348,7 +348,7 @@ def initial_velocity(cfg: Config, dtype):
         if "inlet" in lay.kinds[d]:
             value = (1.0 if lay.kinds[d][0] == "inlet" else -1.0) * cfg.domain.inlet_velocity
         u.append(jnp.asarray(np.full(lay.face_shape(d), value), dtype))
-    return tuple(u)
+    return fluid.masked(lay, u)  # no flow through a cylinder's closed faces
 
 
 def initial_particles_state(cfg: Config, dtype, capacity: Optional[int] = None, b: Optional[dem.Box] = None):

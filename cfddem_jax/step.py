@@ -157,7 +157,9 @@ class Static:
         cells of a bed the mean of the clear-fluid and in-bed speeds.
         """
         layout = self.layout
-        grad_p = fluid.gradient(layout, fl.p, outlet_pressure, fixed_faces="extrapolate")
+        # Around a cylinder the closed faces' differences reach the closed cells' pressure, which
+        # is no fluid's: they are left out of the particles' gradient.
+        grad_p = fluid.masked(layout, fluid.gradient(layout, fl.p, outlet_pressure, fixed_faces="extrapolate"))
         eps_f = fluid.face_voidage(layout, fl.eps)
         u_cell = self.cell_vector(tuple(eps_f[d] * fl.u[d] for d in range(3))) / fl.eps[..., None]
         return (exchange.interpolate(st, u_cell), exchange.interpolate(st, fl.eps),
@@ -307,7 +309,7 @@ def fluid_interval(s: Static, params: Params, fl: FluidState, st0, st1, volume, 
                                    s.preconditioner)
     if model_b:
         return new_fluid, clamped, jnp.zeros_like(impulse)
-    grad_phi = fluid.gradient(layout, phi, 0.0, fixed_faces="extrapolate")
+    grad_phi = fluid.masked(layout, fluid.gradient(layout, phi, 0.0, fixed_faces="extrapolate"))
     kick = exchange.interpolate(st1, s.cell_vector(grad_phi))
     # drag_to_faces gives the fluid the pressure force of the gradient f / eps inside each
     # cell; the particles there feel it too, or the fluid would gain momentum they do not lose.

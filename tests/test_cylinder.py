@@ -3,6 +3,7 @@ and the contact laws' closed forms on both contact paths (the compiled kernels a
 its fluid against Poiseuille flow, the spheres' volume kept in its cells, gradients through it
 against finite differences; placement and packing inside it; bad settings."""
 
+import dataclasses
 import math
 
 import jax
@@ -105,6 +106,7 @@ def test_spheres_are_placed_inside_the_cylinder():
 @pytest.mark.parametrize("updates,key", [
     ({"domain.diameter": 0.25}, "domain.diameter"),
     ({"domain.diameter": None}, "domain.diameter"),
+    ({"domain.diameter": 0.1}, "domain.diameter"),  # holds none of the 2 x 2 cells' centres: no fluid
     ({"domain.x_lo": "periodic", "domain.x_hi": "periodic"}, "domain.x_lo"),
     ({"coupling.kernel": "centroid"}, "coupling.kernel"),
     ({"particles.positions": ((0.19, 0.19, 0.1),)}, "particles.positions"),
@@ -223,7 +225,7 @@ def test_a_cloud_in_the_cylinder_keeps_its_volume_in_the_fluid_cells():
     assert np.abs(residual).max() < 1e-7 * change  # measured 2.3e-10 of it
 
 
-def _coupled_sphere(velocity):
+def _coupled_sphere(velocity, **faces):
     # A 5 mm sphere two-way coupled in a 4.5 cm cylinder on 4 x 4 x 6 cells, off the axis so that
     # its trilinear kernel reaches a corner cell outside the cylinder (its weight moved inwards).
     return cd.with_updates(Config(
@@ -232,14 +234,17 @@ def _coupled_sphere(velocity):
         particles=ParticlesConfig(positions=((0.0325, 0.0325, 0.06),), velocities=(velocity,), radius=0.005),
         contact=ContactConfig(stiffness=100.0), coupling=CouplingConfig(substeps=20),
         time=TimeConfig(dt=5e-3, t_end=1.0), precision="float64"),
-        {"domain.shape": "cylinder", "domain.diameter": 0.045})
+        {"domain.shape": "cylinder", "domain.diameter": 0.045, **faces})
 
 
+@pytest.mark.parametrize("faces", [{}, {"domain.z_hi": "outlet"}], ids=["closed", "outlet"])
 @pytest.mark.parametrize("velocity", [(0.0, 0.0, 0.0), (0.01, 0.0, -0.05)], ids=["zero-slip", "moving"])
-def test_gradient_through_the_cylinders_fluid_matches_finite_differences(velocity):
+def test_gradient_through_the_cylinders_fluid_matches_finite_differences(velocity, faces):
     # Float64, with respect to the drag constant a, against central differences; every constant's
-    # cotangent finite, also at zero slip.
-    cfg = _coupled_sphere(velocity)
+    # cotangent finite, also at zero slip. With an outlet the pressure solve has no mean to remove:
+    # its cotangent must still be zero on the closed cells, or the reverse CG cannot converge (it
+    # gave NaN).
+    cfg = _coupled_sphere(velocity, **{k: v for k, v in faces.items()})
     assert not layout(cfg).open_cells()[3, 3, 0]  # the corner cell the sphere's kernel reaches is closed
     state, params = cd.init(cfg)
     stepper = cd.make_step(cfg)
@@ -287,3 +292,24 @@ def test_a_cylinder_run_writes_its_output_and_info_names_the_column(tmp_path, ca
     capsys.readouterr()
     assert cli.main(["info", str(out)]) == 0
     assert "a cylinder of diameter 0.2 m" in capsys.readouterr().out
+
+
+def test_spheres_by_the_wall_feel_the_fluids_pressure_gradient_not_the_closed_cells():
+    # The closed cells keep the pressure they started with, which is no fluid's (in a flow the
+    # open cells' pressure moves away from it; the radial gradient across the closed faces came
+    # out 12x the axial one in a packed bed before they were left out). Sampled at spheres in the
+    # cells the wall cuts, the pressure gradient must not depend on it.
+    cfg = _pipe(10, t_end=0.01)
+    state, params = cd.init(cfg)
+    s = cd.make_step(cfg).static
+    closed = jax.numpy.asarray(~layout(cfg).open_cells())
+    angles = np.linspace(0.0, 2 * np.pi, 24, endpoint=False)
+    points = jax.numpy.asarray(np.stack([0.05 + 0.044 * np.cos(angles), 0.05 + 0.044 * np.sin(angles),
+                                         np.full(24, 0.01)], -1))
+    samples = []
+    for offset in (0.0, 1e4):
+        fl = dataclasses.replace(state.fluid, p=state.fluid.p + offset * closed)
+        samples.append(np.asarray(s.samples(fl, s.stencil(points), params.domain.outlet_pressure)[2]))
+    np.testing.assert_array_equal(samples[1], samples[0])
+    stencil = s.stencil(points)
+    assert np.all(np.asarray(stencil.weight).sum(axis=1) == pytest.approx(1.0))
