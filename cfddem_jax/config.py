@@ -789,10 +789,7 @@ def _check_cylinder(cfg: Config) -> None:
     if d.diameter > min(d.size[0], d.size[1]) * (1 + 1e-12):
         raise ConfigError("domain.diameter", d.diameter,
                           f"must be at most the box's x and y sides ({d.size[0]:g} m, {d.size[1]:g} m)")
-    h = d.spacing
-    centres = [(i + 0.5) * h[a] - 0.5 * d.size[a] for a in range(2) for i in range(d.cells[a])]
-    xs, ys = centres[:d.cells[0]], centres[d.cells[0]:]
-    if not any(math.hypot(x, y) < 0.5 * d.diameter for x in xs for y in ys):
+    if not fluid.cylinder_cells(tuple(d.cells), tuple(float(h) for h in d.spacing), 0.5 * float(d.diameter)).any():
         raise ConfigError("domain.diameter", d.diameter, f"holds no cell centre of the {d.cells[0]} x {d.cells[1]} "
                           f"grid, so the cylinder would hold no fluid: widen it or refine domain.cells")
     for name in FACE_NAMES[:4]:

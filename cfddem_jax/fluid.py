@@ -92,7 +92,7 @@ class Layout:
     def open_cells(self) -> Optional[np.ndarray]:
         """Which cells hold fluid (cells, bool): around a cylinder those whose centre lies inside it
         (a stair-stepped wall); None in the box (all of them)."""
-        return None if self.cylinder is None else _open_cells(self.shape, self.spacing, self.cylinder)
+        return None if self.cylinder is None else cylinder_cells(self.shape, self.spacing, self.cylinder)
 
     def open_faces(self, d: int) -> Optional[np.ndarray]:
         """Which faces of axis d carry flow (face shape, 0/1): both cells beside them open (a
@@ -114,7 +114,9 @@ class Layout:
 
 
 @functools.lru_cache(maxsize=16)
-def _open_cells(shape, spacing, radius) -> np.ndarray:
+def cylinder_cells(shape, spacing, radius) -> np.ndarray:
+    """The cells of grid ``shape`` x ``spacing`` (m) whose centre lies within ``radius`` (m) of the
+    z axis through the box's centre (read-only bool array)."""
     centres = [(np.arange(n) + 0.5) * h for n, h in zip(shape[:2], spacing[:2])]
     x, y = np.meshgrid(centres[0] - 0.5 * shape[0] * spacing[0], centres[1] - 0.5 * shape[1] * spacing[1],
                        indexing="ij")
